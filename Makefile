@@ -1,0 +1,30 @@
+# lightstage: set-up, demo, tests and benchmarks. Every target creates what it needs.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+OUT    := out
+# the test suite runs on both cores; set JOBS=1 to run it serially
+JOBS   ?= 2
+
+.PHONY: venv demo test bench schema clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[test]"
+	@touch $(STAMP)
+
+demo: venv
+	$(PY) -m lightstage_tools.demo --out $(OUT)/demo
+
+test: venv
+	$(PY) -m pytest -n $(JOBS) --durations=15 tests
+
+bench: venv
+	$(PY) -m lightstage_tools.bench --out $(OUT)/bench
+
+clean:
+	rm -rf $(OUT) .pytest_cache

@@ -1,0 +1,34 @@
+"""Errors the user can act on: each names the file and the problem."""
+
+from __future__ import annotations
+
+import os
+
+
+class LightstageError(Exception):
+    """Bad input or a failed step, reported to the user as ``path: problem``.
+
+    The command line prints the message and exits with a non-zero status; nothing else
+    in the package catches it.
+    """
+
+    def __init__(self, path: str | os.PathLike | None, problem: str):
+        self.path = None if path is None else os.fspath(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if self.path else problem)
+
+
+class CaptureError(LightstageError):
+    """A capture directory, manifest or frame that does not follow the capture format."""
+
+
+class EnvironmentMapError(LightstageError):
+    """An environment map that cannot be used (unreadable, wrong shape, NaN, colour space)."""
+
+
+class FieldError(LightstageError):
+    """A reflectance-field store that is missing, incomplete or inconsistent."""
+
+
+class AssetError(LightstageError):
+    """A USD asset that cannot be published, opened or validated."""

@@ -1,0 +1,315 @@
+"""The virtual light stage: writes a capture in the interchange format, with ground truth.
+
+``simulate(options)`` builds the scene, renders every camera under every light and writes::
+
+    OUT/capture.json                 the manifest
+    OUT/<camera>/<light>.exr|png     frames (and per exposure pass, ev<stop>/...)
+    OUT/<camera>/mask.png            subject mask (head and torso)
+    OUT/<camera>/flatfield.exr, dark.png      with --artifacts
+    OUT/face.obj                     the head mesh in the stage frame, with UVs
+    OUT/truth/scene.json             how to rebuild the scene (for truth from any camera)
+    OUT/truth/<camera>/*.exr         normal, albedo, specular, roughness, alpha0, alpha1,
+                                     specular_energy, mask, subject_mask, depth
+    OUT/truth/artifacts.json         lights with flare and bar (with --artifacts)
+    OUT/contact_sheet.png, OUT/mosaic_<camera>.png     pictures (paper figs. 5 and 3)
+
+The capture is written into a temporary directory beside OUT and renamed into place, so an
+interrupted run leaves no half capture.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from concurrent.futures import ThreadPoolExecutor
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .. import imageio, pictures
+from ..basis import LightBasis
+from ..camera import Camera
+from ..errors import LightstageError
+from ..log import get_logger, progress
+from . import artifacts as art
+from .render import SurfaceSample, sample_camera, shade
+from .scene import Scene, SceneDescription
+from .truth import truth_maps
+
+log = get_logger(__name__)
+
+#: Lights rendered together: bounds memory at (pixels, LIGHT_BATCH, 3) float32 per array.
+LIGHT_BATCH = 32
+
+
+@dataclass
+class CameraPlacement:
+    """A camera on a circle around the subject, aimed at the face."""
+
+    name: str
+    azimuth: float              # degrees, from +Z toward +X
+    elevation: float = 0.0      # degrees above the horizon
+    distance: float = 3.0       # metres (the paper: about three metres)
+
+
+@dataclass
+class SimulationOptions:
+    out: Path
+    mesh: str = "default"
+    grid: tuple[int, int] | None = (64, 32)
+    lights: int | None = None                 # scattered LED dome instead of the grid
+    size: tuple[int, int] = (360, 240)
+    cameras: list[CameraPlacement] = field(default_factory=lambda: [
+        CameraPlacement("left", -30.0), CameraPlacement("right", 30.0)])
+    light_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    artifacts: bool = False
+    exposures: list[float] | None = None      # stops, e.g. [-3, 0]
+    seed: int = 0
+    field_height: float = 0.40                # metres of the subject the image height spans
+    target: tuple[float, float, float] = (0.0, -0.03, 0.02)
+    scene: SceneDescription | None = None
+
+
+def parse_cameras(spec: str) -> list[CameraPlacement]:
+    """``NAME:AZIMUTH[:ELEVATION[:DISTANCE]]`` entries separated by commas, e.g.
+    ``left:-30,right:30`` (degrees, metres)."""
+    out = []
+    for entry in spec.split(","):
+        parts = entry.strip().split(":")
+        if len(parts) < 2 or not parts[0]:
+            raise LightstageError(None, f"--cameras entry {entry!r} is not NAME:AZIMUTH[:ELEVATION[:DISTANCE]]")
+        try:
+            values = [float(p) for p in parts[1:]]
+        except ValueError:
+            raise LightstageError(None, f"--cameras entry {entry!r} has a non-numeric angle") from None
+        out.append(CameraPlacement(parts[0], *values))
+    if len({c.name for c in out}) != len(out):
+        raise LightstageError(None, f"--cameras {spec!r} names a camera twice")
+    return out
+
+
+def make_basis(options: SimulationOptions) -> LightBasis:
+    if options.lights:
+        # an LED dome: the upper 80% of the sphere, as domes leave room for the floor
+        from ..sphere import fibonacci_directions
+        return LightBasis.scattered(fibonacci_directions(options.lights, 0.0, np.radians(150)))
+    return LightBasis.from_grid(*options.grid)
+
+
+def make_camera(p: CameraPlacement, options: SimulationOptions) -> Camera:
+    W, H = options.size
+    az, el = np.radians(p.azimuth), np.radians(p.elevation)
+    target = np.asarray(options.target)
+    eye = target + p.distance * np.array([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
+    focal = (H / 2) / (options.field_height / 2 / p.distance)
+    return Camera.look_at(p.name, eye, target, W, H, focal)
+
+
+def simulate(options: SimulationOptions) -> Path:
+    """Write a capture to ``options.out``; returns its path."""
+    out = Path(options.out)
+    if out.exists() and any(out.iterdir()):
+        if not (out / "capture.json").is_file():
+            raise LightstageError(out, "exists and is not a capture; refusing to overwrite it")
+    rng = np.random.default_rng(options.seed)
+    desc = options.scene or SceneDescription(mesh=options.mesh, seed=options.seed)
+    scene = Scene(desc)
+    basis = make_basis(options)
+    cameras = [make_camera(p, options) for p in options.cameras]
+    color = np.asarray(options.light_color, dtype=np.float64)
+    intensity = art.light_intensity(len(basis), rng) if options.artifacts else np.ones((len(basis), 3))
+    stops = sorted(set(options.exposures or [0.0]), reverse=True)
+    if 0.0 not in stops:
+        raise LightstageError(None, f"--exposures {options.exposures} has no base pass at stop 0")
+    integer_frames = options.artifacts or len(stops) > 1
+    ext = "png" if integer_frames else "exr"
+    encoding = "srgb" if options.artifacts else "linear"
+    gain = (6.0 if len(stops) > 1 else 3.0) if integer_frames else 1.0
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        manifest = {
+            "format": "lightstage-capture", "version": 1,
+            "subject": f"lightstage simulate (seed {options.seed})",
+            "lights": {"grid": list(basis.grid) if basis.grid else None,
+                       "directions": basis.directions.round(12).tolist(),
+                       "solid_angles": basis.solid_angles.tolist(),
+                       "color": color.tolist()},
+            "cameras": [], "frames": "{camera}/{light:04d}." + ext,
+            "geometry": "face.obj",
+        }
+        if basis.grid is None:
+            del manifest["lights"]["grid"]
+        if options.artifacts:
+            manifest["lights"]["intensity"] = intensity.round(6).tolist()
+        if len(stops) > 1:
+            manifest["exposures"] = [{"stop": 0}] + [
+                {"stop": s, "frames": f"{{camera}}/ev{s:+g}/{{light:04d}}.{ext}"} for s in stops if s != 0]
+        scene.head.write_obj(tmp / "face.obj")
+        (tmp / "truth").mkdir()
+        desc_saved = SceneDescription(**{**desc.__dict__, "mesh": "../face.obj",
+                                         "world_from_mesh": np.eye(4).tolist()})
+        desc_saved.to_json(tmp / "truth" / "scene.json")
+        truth_artifacts = {}
+        sheets, mosaics = [], {}
+        for cam in cameras:
+            entry, sheet, mosaic, truth_art = _render_camera(
+                scene, cam, basis, color, intensity, options, rng, tmp, stops, ext, encoding,
+                gain)
+            manifest["cameras"].append(entry)
+            sheets.append(sheet)
+            mosaics[cam.name] = mosaic
+            if truth_art:
+                truth_artifacts[cam.name] = truth_art
+        if truth_artifacts:
+            (tmp / "truth" / "artifacts.json").write_text(json.dumps(truth_artifacts, indent=1))
+        (tmp / "capture.json").write_text(json.dumps(manifest, indent=1))
+        pictures.write_contact_sheet(tmp / "contact_sheet.png", sheets, basis)
+        for name, m in mosaics.items():
+            imageio.write_png(tmp / f"mosaic_{name}.png", m)
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("wrote capture %s: %d camera(s) x %d lights, %dx%d", out, len(cameras),
+             len(basis), *options.size)
+    return out
+
+
+def _render_camera(scene, cam: Camera, basis, color, intensity, options, rng, tmp: Path, stops,
+                   ext, encoding, gain):
+    """Render, degrade and write one camera's frames; returns its manifest entry, its frames
+    for the contact sheet, its reflectance-function mosaic and its artifact truth."""
+    with ThreadPoolExecutor(2) as writer:  # OpenImageIO encodes files off the GIL
+        pending = []
+        result = _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp,
+                                       stops, ext, encoding, gain, writer, pending)
+        for job in pending:
+            job.result()
+    return result
+
+
+def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp, stops, ext,
+                          encoding, gain, writer, pending):
+    (tmp / cam.name).mkdir()
+    arts = art.camera_artifacts(basis, cam, rng, gain) if options.artifacts else None
+    # the ideal (undistorted) camera gives the truth; a distorting lens sees other rays
+    ideal = sample_camera(scene, cam)
+    if arts is not None:
+        u, v = cam.pixel_grid()
+        pts = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
+        und = cv2.undistortPoints(pts, cam.K, arts.distortion, P=cam.K).reshape(cam.height, cam.width, 2)
+        seen = sample_camera(scene, cam, und[..., 0], und[..., 1])
+    else:
+        seen = ideal
+    truth_dir = tmp / "truth" / cam.name
+    truth_dir.mkdir(parents=True)
+    for name, img in truth_maps(scene, ideal).items():
+        imageio.write_image(truth_dir / f"{name}.exr", img)
+    subject = seen.to_image(np.ones(len(seen), np.float32))
+    imageio.write_png(tmp / cam.name / "mask.png", subject)
+    entry = cam.to_dict()
+    entry["encoding"] = encoding
+    entry["color_space"] = "Linear Rec.709 (sRGB)"
+    if arts is not None:
+        entry["distortion"] = arts.distortion.tolist()
+        imageio.write_image(tmp / cam.name / "flatfield.exr", arts.flat)
+        imageio.write_image(tmp / cam.name / "dark.png", art.srgb_encode(arts.dark), dtype="uint16")
+        entry["flat_field"] = f"{cam.name}/flatfield.exr"
+        entry["dark_frame"] = f"{cam.name}/dark.png"
+        entry["invalid_lights"] = arts.dead_lights
+    # reflectance functions of a sparse pixel lattice, for the fig. 3 mosaic
+    lattice = _mosaic_lattice(ideal)
+    present = np.flatnonzero(lattice >= 0)
+    functions = np.zeros((len(lattice), len(basis), 3), np.float32)
+    sheet_lights = pictures.contact_sheet_lights(basis, cam)
+    sheet = {}
+    H, W = cam.height, cam.width
+    for start in progress(range(0, len(basis), LIGHT_BATCH), desc=f"simulate {cam.name}",
+                          unit="batch"):
+        idx = np.arange(start, min(len(basis), start + LIGHT_BATCH))
+        d, s = shade(scene, seen, basis.directions[idx])
+        clean = d + s                                                       # (P, B, 3)
+        if seen is ideal:
+            functions[np.ix_(present, idx)] = clean[lattice[present]]
+        else:
+            dl, sl = shade(scene, ideal.subset(lattice[present]), basis.directions[idx])
+            functions[np.ix_(present, idx)] = dl + sl
+        while len(pending) > 4 * LIGHT_BATCH:  # bound the frames waiting to be written
+            pending.pop(0).result()
+        for b, i in enumerate(idx):
+            frame = seen.to_image(clean[:, b])
+            if arts is None:
+                linear = frame * color
+                if len(stops) == 1:
+                    pending.append(writer.submit(imageio.write_image,
+                                                 tmp / cam.name / f"{i:04d}.{ext}", linear))
+                else:
+                    for stop in stops:
+                        pending.append(writer.submit(
+                            _write_pass, tmp, cam.name, i, stop,
+                            np.clip(linear * 2.0 ** stop, 0, 1), ext, None))
+            else:
+                for stop, codes in _degrade(cam, i, frame, color, intensity[i], arts, stops, rng):
+                    pending.append(writer.submit(_write_pass, tmp, cam.name, i, stop, codes, ext,
+                                                 art.srgb_encode))
+            if i in sheet_lights:
+                sheet[int(i)] = frame * color
+    truth_art = None
+    if arts is not None:
+        truth_art = {"flare": arts.flare_lights.tolist(), "bar": arts.bar_lights.tolist(),
+                     "dead": arts.dead_lights}
+    mosaic = pictures.reflectance_mosaic(functions, _lattice_shape(ideal), basis, cam)
+    return entry, {"camera": cam.name, "frames": sheet}, mosaic, truth_art
+
+
+def _write_pass(tmp, cam_name, light, stop, codes, ext, encode):
+    sub = "" if stop == 0 else f"ev{stop:+g}/"
+    path = tmp / cam_name / f"{sub}{light:04d}.{ext}"
+    if encode is not None:
+        codes = encode(codes)
+    imageio.write_image(path, codes, dtype="uint16" if ext == "png" else "float")
+
+
+def _degrade(cam, i, frame, color, intensity, arts, stops, rng):
+    """The linear sensor values, clipped, of light ``i``'s frame in each exposure pass."""
+    radiance = frame * color * intensity
+    if arts.flare[i] > 0:
+        radiance = radiance + art.flare_image(cam, float(arts.flare[i]))
+    hit = np.flatnonzero(arts.bar_lights == i)
+    if len(hit):
+        radiance = radiance * art.bar_image(cam, float(arts.bar_offset[hit[0]]))
+    if i in arts.dead_lights:
+        radiance = radiance * 0.0
+    for stop in stops:
+        linear = (2.0 ** stop) * arts.flat[..., None] * radiance + arts.dark
+        yield stop, np.clip(art.sensor_noise(linear, rng), 0, 1)
+
+
+def _lattice_shape(sample: SurfaceSample) -> tuple[int, int]:
+    H, W = sample.shape
+    return max(1, H // 16), max(1, W // 16)
+
+
+def _mosaic_lattice(sample: SurfaceSample) -> np.ndarray:
+    """Indices into ``sample`` of the pixels on a regular lattice (-1 where a lattice pixel
+    misses the subject)."""
+    rows, cols = _lattice_shape(sample)
+    H, W = sample.shape
+    ys = ((np.arange(rows) + 0.5) * H / rows).astype(int)
+    xs = ((np.arange(cols) + 0.5) * W / cols).astype(int)
+    want = (ys[:, None] * W + xs[None, :]).ravel()
+    lookup = np.full(H * W, -1)
+    lookup[sample.pixel] = np.arange(len(sample))
+    return lookup[want]

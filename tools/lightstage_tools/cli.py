@@ -1,0 +1,75 @@
+"""``lightstage``: the command line. Each subcommand lives in its own module here and only
+parses arguments and calls the library; errors the user can act on print ``path: problem`` and
+exit with status 2."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import re
+import sys
+
+from lightstage.errors import LightstageError
+from lightstage import log
+
+#: subcommand -> module in this package defining ``add_arguments(parser)`` and ``run(args)``
+COMMANDS = {
+    "simulate": "simulate_cmd",
+}
+
+
+def _plugin_path() -> None:
+    """Make our USD schema plugin visible to this process (PXR_PLUGINPATH_NAME)."""
+    from lightstage import plugin_path
+    plugin_path.register()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lightstage",
+        description="Relightable, publishable USD assets from light-stage captures of a face "
+                    "(Debevec et al., SIGGRAPH 2000).")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(f"lightstage_tools.{module_name}")
+        doc = (module.__doc__ or "").strip()
+        p = sub.add_parser(name, help=doc.splitlines()[0] if doc else None, description=doc,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--exposures -3,0`` -> ``--exposures=-3,0``: argparse would take ``-3,0`` for an
+    option, since only a single negative number looks like a value to it."""
+    out = []
+    for token in argv:
+        if out and out[-1].startswith("--") and "=" not in out[-1] and \
+                re.match(r"^-\d", token):
+            out[-1] = f"{out[-1]}={token}"
+        else:
+            out.append(token)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else argv))
+    log.configure(-1 if args.quiet else args.verbose)
+    try:
+        _plugin_path()
+        result = args._run(args)
+    except LightstageError as e:
+        print(f"lightstage {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"lightstage {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
