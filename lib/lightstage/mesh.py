@@ -81,7 +81,7 @@ class Mesh:
                              visual=visual, process=False)
         text = trimesh.exchange.obj.export_obj(tm, include_normals=True,
                                                include_texture=self.uvs is not None,
-                                               write_texture=False, mtl_name=None)
+                                               write_texture=False, mtl_name=None, digits=12)
         with atomic_path(path) as tmp:
             with open(tmp, "w", encoding="utf-8") as f:
                 f.write(text)

@@ -135,8 +135,9 @@ def torso_mesh(head: Mesh, depth: float = 0.55, segments: int = 64) -> Mesh:
     bottom = head.vertices[head.vertices[:, 1] < lo[1] + 0.1 * (hi[1] - lo[1])]
     x0, x1 = bottom[:, 0].min(), bottom[:, 0].max()
     z0, z1 = bottom[:, 2].min(), bottom[:, 2].max()
-    cx, cz = 0.5 * (x0 + x1), 0.5 * (z0 + z1)
-    rx, rz = max(0.19, 0.5 * (x1 - x0)), max(0.11, 0.5 * (z1 - z0))
+    # a chest a little deeper than the scan's cut, reaching 2 cm further forward
+    cx, cz = 0.5 * (x0 + x1), 0.5 * (z0 + z1) + 0.02
+    rx, rz = max(0.19, 0.5 * (x1 - x0)), max(0.13, 0.5 * (z1 - z0) + 0.02)
     y_top = lo[1] + 0.004
     a = np.arange(segments) * 2 * np.pi / segments
     ring = np.stack([cx + rx * np.sin(a), np.zeros(segments), cz + rz * np.cos(a)], axis=1)

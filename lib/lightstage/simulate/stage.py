@@ -68,8 +68,8 @@ class SimulationOptions:
     artifacts: bool = False
     exposures: list[float] | None = None      # stops, e.g. [-3, 0]
     seed: int = 0
-    field_height: float = 0.40                # metres of the subject the image height spans
-    target: tuple[float, float, float] = (0.0, -0.03, 0.02)
+    field_height: float = 0.34                # metres of the subject the image height spans
+    target: tuple[float, float, float] = (0.0, -0.02, 0.02)
     scene: SceneDescription | None = None
 
 
@@ -297,18 +297,30 @@ def _degrade(cam, i, frame, color, intensity, arts, stops, rng):
         yield stop, np.clip(art.sensor_noise(linear, rng), 0, 1)
 
 
-def _lattice_shape(sample: SurfaceSample) -> tuple[int, int]:
+def _lattice(sample: SurfaceSample, rows: int = 14) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel rows and columns of a regular lattice over the subject's bounding box, ``rows``
+    high (the paper's fig. 3 samples 15 x 44 pixels of a 480 x 720 image)."""
     H, W = sample.shape
-    return max(1, H // 16), max(1, W // 16)
+    y, x = np.divmod(sample.pixel, W)
+    y0, y1, x0, x1 = y.min(), y.max() + 1, x.min(), x.max() + 1
+    rows = max(1, min(rows, y1 - y0))
+    step = (y1 - y0) / rows
+    cols = max(1, int(round((x1 - x0) / step)))
+    ys = (y0 + (np.arange(rows) + 0.5) * step).astype(int)
+    xs = (x0 + (np.arange(cols) + 0.5) * (x1 - x0) / cols).astype(int)
+    return ys, xs
+
+
+def _lattice_shape(sample: SurfaceSample) -> tuple[int, int]:
+    ys, xs = _lattice(sample)
+    return len(ys), len(xs)
 
 
 def _mosaic_lattice(sample: SurfaceSample) -> np.ndarray:
-    """Indices into ``sample`` of the pixels on a regular lattice (-1 where a lattice pixel
+    """Indices into ``sample`` of the pixels on the mosaic lattice (-1 where a lattice pixel
     misses the subject)."""
-    rows, cols = _lattice_shape(sample)
+    ys, xs = _lattice(sample)
     H, W = sample.shape
-    ys = ((np.arange(rows) + 0.5) * H / rows).astype(int)
-    xs = ((np.arange(cols) + 0.5) * W / cols).astype(int)
     want = (ys[:, None] * W + xs[None, :]).ravel()
     lookup = np.full(H * W, -1)
     lookup[sample.pixel] = np.arange(len(sample))

@@ -159,7 +159,7 @@ def truth_maps(scene: Scene, sample: SurfaceSample) -> dict[str, np.ndarray]:
         "specular_energy": sample.to_image(specular_energy(scene, sample)),
         "mask": sample.to_image(head),
         "subject_mask": sample.to_image(np.ones(len(sample), np.float32)),
-        "depth": sample.to_image(sample.depth, fill=np.inf),
+        "depth": sample.to_image(sample.depth),
     }
 
 
