@@ -1,6 +1,6 @@
-"""``lightstage``: the command line. Each subcommand lives in its own module here and only
-parses arguments and calls the library; errors the user can act on print ``path: problem`` and
-exit with status 2."""
+"""``lightstage``: the command line. Each subcommand lives in its own module here
+(``<name>_cmd.py``) and only parses arguments and calls the library; errors the user can act
+on print ``path: problem`` and exit with status 2."""
 
 from __future__ import annotations
 
@@ -12,10 +12,20 @@ import sys
 from lightstage.errors import LightstageError
 from lightstage import log
 
-#: subcommand -> module in this package defining ``add_arguments(parser)`` and ``run(args)``
-COMMANDS = {
-    "simulate": "simulate_cmd",
-}
+def _discover() -> dict[str, str]:
+    """Subcommand -> module: every ``<name>_cmd.py`` in this package is the subcommand
+    ``<name>`` (underscores become hyphens) and defines ``add_arguments(parser)`` and
+    ``run(args)``."""
+    import pkgutil
+    import lightstage_tools
+    found = {}
+    for info in pkgutil.iter_modules(lightstage_tools.__path__):
+        if info.name.endswith("_cmd"):
+            found[info.name[:-4].replace("_", "-")] = info.name
+    return dict(sorted(found.items()))
+
+
+COMMANDS = _discover()
 
 
 def _plugin_path() -> None:

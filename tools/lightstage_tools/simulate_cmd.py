@@ -53,6 +53,11 @@ def add_arguments(p):
     p.add_argument("--exposures", help="exposure passes as stops, e.g. -3,0 (16-bit frames; "
                                        "the longer passes clip their highlights)")
     p.add_argument("--seed", type=int, default=0, help="random seed (materials, noise)")
+    p.add_argument("--encoding", choices=["linear", "srgb"],
+                   help="code values of the frames (default linear; srgb with --artifacts)")
+    p.add_argument("--format", choices=["exr", "png"],
+                   help="frame files: float EXR or 16-bit PNG (default exr; png with "
+                        "--artifacts or --exposures)")
 
 
 def run(args):
@@ -65,7 +70,7 @@ def run(args):
         light_color=tuple(_floats(args.light_color, "--light-color", 3)),
         artifacts=args.artifacts,
         exposures=_floats(args.exposures, "--exposures") if args.exposures else None,
-        seed=args.seed)
+        seed=args.seed, encoding=args.encoding, format=args.format)
     if opts.lights is not None and opts.lights < 4:
         raise LightstageError(None, "--lights needs at least 4 lights")
     if min(opts.light_color) <= 0:

@@ -68,6 +68,8 @@ class SimulationOptions:
     artifacts: bool = False
     exposures: list[float] | None = None      # stops, e.g. [-3, 0]
     seed: int = 0
+    encoding: str | None = None               # linear | srgb (default: srgb with artifacts)
+    format: str | None = None                 # exr | png (16-bit)
     field_height: float = 0.34                # metres of the subject the image height spans
     target: tuple[float, float, float] = (0.0, -0.02, 0.02)
     scene: SceneDescription | None = None
@@ -124,10 +126,14 @@ def simulate(options: SimulationOptions) -> Path:
     stops = sorted(set(options.exposures or [0.0]), reverse=True)
     if 0.0 not in stops:
         raise LightstageError(None, f"--exposures {options.exposures} has no base pass at stop 0")
-    integer_frames = options.artifacts or len(stops) > 1
-    ext = "png" if integer_frames else "exr"
-    encoding = "srgb" if options.artifacts else "linear"
-    gain = (6.0 if len(stops) > 1 else 3.0) if integer_frames else 1.0
+    ext = options.format or ("png" if options.artifacts or len(stops) > 1 else "exr")
+    encoding = options.encoding or ("srgb" if options.artifacts else "linear")
+    if ext == "exr" and (options.artifacts or len(stops) > 1):
+        raise LightstageError(None, "--artifacts and --exposures write 16-bit PNG frames "
+                              "(clipping is only defined for integer frames)")
+    # sensor gain (declared in the flat field): with several passes the longer ones clip
+    # (an integer capture of one pass is exposed so that even grazing highlights do not clip)
+    gain = 6.0 if len(stops) > 1 else 3.0 if options.artifacts else 0.25 if ext == "png" else 1.0
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -222,6 +228,11 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
     entry = cam.to_dict()
     entry["encoding"] = encoding
     entry["color_space"] = "Linear Rec.709 (sRGB)"
+    flat = None
+    if arts is None and gain != 1.0:
+        flat = np.full((cam.height, cam.width), gain, np.float32)
+        imageio.write_image(tmp / cam.name / "flatfield.exr", flat)
+        entry["flat_field"] = f"{cam.name}/flatfield.exr"
     if arts is not None:
         entry["distortion"] = arts.distortion.tolist()
         imageio.write_image(tmp / cam.name / "flatfield.exr", arts.flat)
@@ -234,6 +245,7 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
     present = np.flatnonzero(lattice >= 0)
     functions = np.zeros((len(lattice), len(basis), 3), np.float32)
     sheet_lights = pictures.contact_sheet_lights(basis, cam)
+    bar_hides = []
     sheet = {}
     H, W = cam.height, cam.width
     for start in progress(range(0, len(basis), LIGHT_BATCH), desc=f"simulate {cam.name}",
@@ -250,26 +262,34 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
             pending.pop(0).result()
         for b, i in enumerate(idx):
             frame = seen.to_image(clean[:, b])
+            encode = art.srgb_encode if encoding == "srgb" else None
             if arts is None:
-                linear = frame * color
-                if len(stops) == 1:
-                    pending.append(writer.submit(imageio.write_image,
-                                                 tmp / cam.name / f"{i:04d}.{ext}", linear))
-                else:
-                    for stop in stops:
-                        pending.append(writer.submit(
-                            _write_pass, tmp, cam.name, i, stop,
-                            np.clip(linear * 2.0 ** stop, 0, 1), ext, None))
+                linear = frame * color * (1.0 if flat is None else flat[..., None])
+                for stop in stops:
+                    sensor = linear * 2.0 ** stop
+                    if ext != "exr":
+                        sensor = np.clip(sensor, 0, 1)
+                    pending.append(writer.submit(_write_pass, tmp, cam.name, i, stop, sensor,
+                                                 ext, encode))
             else:
                 for stop, codes in _degrade(cam, i, frame, color, intensity[i], arts, stops, rng):
                     pending.append(writer.submit(_write_pass, tmp, cam.name, i, stop, codes, ext,
-                                                 art.srgb_encode))
+                                                 encode))
             if i in sheet_lights:
                 sheet[int(i)] = frame * color
+            if arts is not None and i in arts.bar_lights:
+                off = float(arts.bar_offset[np.flatnonzero(arts.bar_lights == i)[0]])
+                hidden = art.bar_image(cam, off).reshape(-1)[seen.pixel] < 0.5
+                lum = clean[:, b] @ np.array([0.2126, 0.7152, 0.0722])
+                lit = lum > 0.05 * max(lum.max(), 1e-12)
+                if np.mean(hidden & lit) > 0.02:
+                    bar_hides.append(int(i))
     truth_art = None
     if arts is not None:
-        truth_art = {"flare": arts.flare_lights.tolist(), "bar": arts.bar_lights.tolist(),
-                     "dead": arts.dead_lights}
+        # "bar": the bar lights whose band hides a visible share of the lit subject (the
+        # others darken only background or unlit skin, which changes nothing)
+        truth_art = {"flare": arts.flare_lights.tolist(), "bar": sorted(bar_hides),
+                     "bar_all": arts.bar_lights.tolist(), "dead": arts.dead_lights}
     mosaic = pictures.reflectance_mosaic(functions, _lattice_shape(ideal), basis, cam)
     return entry, {"camera": cam.name, "frames": sheet}, mosaic, truth_art
 

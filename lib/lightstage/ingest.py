@@ -1,0 +1,284 @@
+"""Ingest: a capture's frames into a reflectance field (the paper's section 3.2).
+
+For each camera, in two passes over the data so that memory stays bounded by one frame and
+then by one pixel tile:
+
+1. Per light (threads: OpenImageIO decodes off the GIL): read every exposure pass, linearise
+   (the camera's ``encoding``), subtract the dark frame, divide by the flat field as it is,
+   merge the passes to HDR (clipped pixels of a pass ignored; each pass divided by 2^stop),
+   undistort with OpenCV, divide by the light's intensity and by the light colour. The frame
+   goes tile by tile into a scratch file (light-major), and a block-averaged thumbnail is kept.
+2. Unusable lights are found on the thumbnails (:mod:`lightstage.artifacts`): those the
+   manifest declares, plus lens flare and the phi bar, which "appear in the same places across
+   images". Per pixel tile the reflectance functions are gathered from the scratch file,
+   unusable lights filled from their neighbours (for relighting; analysis ignores them), and
+   the tile written to the field.
+
+The field is written aside and moved into place at the end: a failure leaves nothing at OUT.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import __version__, artifacts, capture as capmod
+from .basis import LightBasis
+from .camera import Camera
+from .capture import Capture, CameraSpec
+from .errors import CaptureError
+from .field import DEFAULT_TILE, ReflectanceField, Tile
+from .log import get_logger, progress
+
+log = get_logger(__name__)
+
+#: Thumbnails for artifact detection are at most this many pixels across.
+THUMB_TARGET = 96
+
+
+@dataclass
+class IngestOptions:
+    tile: int = DEFAULT_TILE
+    detect_artifacts: bool = True
+    threads: int = max(1, min(4, os.cpu_count() or 1))
+
+
+def ingest(capture_path, out_path, options: IngestOptions | None = None) -> Path:
+    """Turn the capture at ``capture_path`` into a reflectance field at ``out_path``."""
+    options = options or IngestOptions()
+    t0 = time.perf_counter()
+    cap = capmod.load(capture_path)
+    log.info("read %s: %d camera(s), %d lights (%s), %d exposure pass(es)", cap.manifest_path,
+             len(cap.cameras), cap.n_lights,
+             "grid %dx%d" % cap.basis.grid if cap.basis.grid else "scattered",
+             len(cap.exposures))
+    cap.check_frames_exist()
+    for spec in cap.cameras:
+        _check_colorspace(cap, spec)
+    field = ReflectanceField.create(out_path, cap.basis, tile=options.tile,
+                                    light_color=cap.color.tolist(),
+                                    provenance=provenance(cap))
+    try:
+        for spec in cap.cameras:
+            ingest_camera(cap, spec, field, options)
+        if cap.geometry is not None:
+            field.set_geometry(cap.geometry)
+        final = field.commit()
+    except BaseException:
+        field.discard()
+        raise
+    log.info("wrote field %s in %.1f s", final, time.perf_counter() - t0)
+    return final
+
+
+def provenance(cap: Capture) -> dict:
+    digest = hashlib.sha256(cap.manifest_path.read_bytes()).hexdigest()
+    return {"capture": str(cap.root.resolve()), "manifest_sha256": digest,
+            "subject": cap.subject, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "tool": f"lightstage {__version__}"}
+
+
+def _check_colorspace(cap: Capture, spec: CameraSpec) -> None:
+    try:
+        from . import colour
+    except ImportError:  # colour management not built yet
+        return
+    try:
+        cfg = colour.config()
+        if cfg.getColorSpace(spec.color_space) is None:
+            raise CaptureError(cap.manifest_path, f"camera {spec.name!r} color_space "
+                               f"{spec.color_space!r} is not in the OCIO config")
+    except AttributeError:
+        return
+
+
+# --- per camera ------------------------------------------------------------------------------
+
+class FrameDecoder:
+    """Turns one light's files into a radiometrically calibrated, undistorted frame."""
+
+    def __init__(self, cap: Capture, spec: CameraSpec):
+        self.cap, self.spec = cap, spec
+        cam = spec.camera
+        self.shape = (cam.height, cam.width)
+        self.dark = self._calibration(spec.dark_frame, "dark frame", linearise=True)
+        self.flat = self._calibration(spec.flat_field, "flat field", linearise=False)
+        if self.flat is not None:
+            if np.any(self.flat <= 0):
+                raise CaptureError(spec.flat_field, "flat field has zero or negative pixels")
+        self.maps = None
+        if cam.distortion is not None:
+            self.maps = cv2.initUndistortRectifyMap(cam.K, cam.distortion, None, cam.K,
+                                                    (cam.width, cam.height), cv2.CV_32FC1)
+        self.capture_mask = cap.read_mask(spec.name)   # in the captured (distorted) image
+        self.mask = self.capture_mask
+        if self.mask is not None and self.maps is not None:
+            self.mask = self.undistort(self.mask.astype(np.float32)[..., None],
+                                       cv2.INTER_NEAREST)[..., 0] > 0.5
+        self.clipped_pixels = 0
+
+    def _calibration(self, path, what, linearise):
+        if path is None:
+            return None
+        pixels, is_int = self.cap.read_camera_image(self.spec.name, path, what)
+        if linearise and is_int:
+            pixels = self.spec.encoding.to_linear(pixels)
+        return pixels
+
+    def undistort(self, img: np.ndarray, interpolation=cv2.INTER_LINEAR) -> np.ndarray:
+        if self.maps is None:
+            return img
+        out = cv2.remap(img, self.maps[0], self.maps[1], interpolation,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return out.reshape(img.shape)
+
+    def linear(self, codes: np.ndarray) -> np.ndarray:
+        """Linearise, subtract the dark frame, divide by the flat field."""
+        x = self.spec.encoding.to_linear(codes)
+        if self.dark is not None:
+            x = x - self.dark
+        if self.flat is not None:
+            x = x / self.flat
+        return x
+
+    def frame(self, light: int) -> np.ndarray:
+        """Light ``light``'s frame in the field's units (HDR-merged, undistorted, white)."""
+        total = np.zeros(self.shape + (3,), np.float64)
+        weight = np.zeros(self.shape + (1,), np.float64)
+        shortest = None
+        shortest_stop = min(e.stop for e in self.cap.exposures)
+        for ex in self.cap.exposures:
+            codes, is_int = self.cap.read_frame(self.spec.name, light, ex.frames)
+            if ex.stop == shortest_stop:  # clipped here, the value is lost in every pass
+                self.cap.check_saturation(self.cap.frame_path(self.spec.name, light, ex.frames),
+                                          codes, is_int, self.capture_mask)
+            estimate = self.linear(codes) / (2.0 ** ex.stop)
+            if len(self.cap.exposures) == 1:
+                total, weight = estimate.astype(np.float64), None
+                break
+            ok = np.ones(self.shape + (1,), bool) if not is_int else \
+                ~np.any(codes >= capmod.SATURATION_LEVEL, axis=-1, keepdims=True)
+            w = ok * (2.0 ** ex.stop)  # longer exposures carry less noise
+            total += w * estimate
+            weight += w
+            if shortest is None or ex.stop < shortest[0]:
+                shortest = (ex.stop, estimate)
+        if weight is not None:
+            none = weight[..., 0] == 0
+            self.clipped_pixels += int(none.sum())
+            merged = total / np.maximum(weight, 1e-30)
+            merged[none] = shortest[1][none]
+            total = merged
+        frame = self.undistort(total.astype(np.float32))
+        frame /= (self.cap.intensity[light] * self.cap.color).astype(np.float32)
+        return frame
+
+
+def ingest_camera(cap: Capture, spec: CameraSpec, field: ReflectanceField,
+                  options: IngestOptions) -> None:
+    cam = spec.camera
+    n = cap.n_lights
+    T = field.tile
+    decoder = FrameDecoder(cap, spec)
+    ideal = Camera(cam.name, cam.width, cam.height, cam.K, cam.camera_from_world, None,
+                   cam.projection)
+    field.add_camera(ideal, color_space=spec.color_space, declared_invalid=spec.invalid_lights,
+                     source={"encoding": spec.encoding.kind, "distortion":
+                             None if cam.distortion is None else cam.distortion.tolist(),
+                             "flat_field": str(spec.flat_field) if spec.flat_field else None,
+                             "dark_frame": str(spec.dark_frame) if spec.dark_frame else None,
+                             "exposures": [e.stop for e in cap.exposures]})
+    n_ty, n_tx = -(-cam.height // T), -(-cam.width // T)
+    scratch_path = field.path / cam.name / ".frames.scratch"
+    scratch = np.lib.format.open_memmap(scratch_path, mode="w+", dtype=np.float32,
+                                        shape=(n, n_ty, n_tx, T, T, 3))
+    factor = max(1, int(np.ceil(max(cam.width, cam.height) / THUMB_TARGET)))
+    th, tw = -(-cam.height // factor), -(-cam.width // factor)
+    thumbs = np.zeros((n, th, tw, 3), np.float32)
+
+    def decode(i):
+        frame = decoder.frame(i)
+        padded = np.zeros((n_ty * T, n_tx * T, 3), np.float32)
+        padded[:cam.height, :cam.width] = frame
+        scratch[i] = padded.reshape(n_ty, T, n_tx, T, 3).transpose(0, 2, 1, 3, 4)
+        thumbs[i] = _block_mean(frame, factor)
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(options.threads) as pool:
+        list(progress(pool.map(decode, range(n)), total=n, desc=f"ingest {cam.name}",
+                      unit="frame"))
+    seconds = time.perf_counter() - t0
+    log.info("camera %s: read %d frames x %d pass(es) in %.1f s (%.0f frames/s)", cam.name, n,
+             len(cap.exposures), seconds, n / max(seconds, 1e-9))
+    if decoder.clipped_pixels:
+        log.warning("camera %s: %d pixel(s) clipped in every exposure pass (kept as the "
+                    "shortest pass's clipped value)", cam.name, decoder.clipped_pixels)
+
+    # unusable lights: declared, plus flare and bar found in the data
+    thumb_mask = None if decoder.mask is None else _block_mean(
+        decoder.mask.astype(np.float32)[..., None], factor)[..., 0] > 0.5
+    declared = np.zeros(n, bool)
+    declared[list(spec.invalid_lights)] = True
+    flagged = {"declared": sorted(int(i) for i in spec.invalid_lights)}
+    if options.detect_artifacts:
+        found = artifacts.detect(thumbs, cap.basis, declared, thumb_mask)
+        flagged.update({k: v.tolist() for k, v in found.items()})
+        for kind, lights in found.items():
+            if len(lights):
+                log.info("camera %s: %s in %d light(s): %s", cam.name, kind, len(lights),
+                         _ranges(lights))
+    valid = ~declared
+    for kind in ("flare", "bar"):
+        valid[flagged.get(kind, [])] = False
+    log.info("camera %s: %d of %d lights usable; the others are filled from neighbours",
+             cam.name, int(valid.sum()), n)
+    field.set_valid(cam.name, valid)
+    field.set_camera_attrs(cam.name, flagged=flagged)
+    fill = artifacts.fill_matrix(cap.basis, valid)
+
+    # subject mask: the capture's, else where the frames see something
+    threshold = None
+    if decoder.mask is None:
+        mean_lum = np.tensordot(thumbs[valid].mean(axis=0), [0.2126, 0.7152, 0.0722], axes=1)
+        threshold = 1e-3 * max(float(np.percentile(mean_lum, 99)), 1e-12)
+    for tile in progress(field.tiles(cam.name), desc=f"tiles {cam.name}", unit="tile"):
+        h, w = tile.shape
+        block = np.ascontiguousarray(scratch[:, tile.ty, tile.tx, :h, :w].transpose(1, 2, 0, 3))
+        block = artifacts.apply_fill(block, fill)
+        field.write_tile(cam.name, tile, block)
+        if decoder.mask is not None:
+            m = decoder.mask[tile.y0:tile.y1, tile.x0:tile.x1]
+        else:
+            lum = block[:, :, valid] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+            m = lum.mean(axis=2) > threshold
+        field.write_mask(cam.name, tile, m)
+        field.mark_done(cam.name, tile)
+    del scratch
+    os.unlink(scratch_path)
+
+
+def _block_mean(img: np.ndarray, factor: int) -> np.ndarray:
+    """Mean over ``factor x factor`` blocks (the last partial blocks averaged too)."""
+    H, W, C = img.shape
+    th, tw = -(-H // factor), -(-W // factor)
+    pad = np.zeros((th * factor, tw * factor, C), np.float64)
+    cnt = np.zeros((th * factor, tw * factor, 1), np.float64)
+    pad[:H, :W] = img
+    cnt[:H, :W] = 1
+    s = pad.reshape(th, factor, tw, factor, C).sum(axis=(1, 3))
+    c = cnt.reshape(th, factor, tw, factor, 1).sum(axis=(1, 3))
+    return (s / np.maximum(c, 1)).astype(np.float32)
+
+
+def _ranges(values) -> str:
+    values = sorted(int(v) for v in values)
+    if len(values) > 12:
+        return ", ".join(map(str, values[:12])) + f", ... ({len(values)})"
+    return ", ".join(map(str, values))
