@@ -29,10 +29,22 @@ def configure(verbosity: int = 0) -> None:
     root = logging.getLogger(_ROOT)
     root.setLevel(level)
     if not any(getattr(h, "_lightstage", False) for h in root.handlers):
-        handler = logging.StreamHandler(sys.stderr)
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
         handler._lightstage = True  # type: ignore[attr-defined]
         root.addHandler(handler)
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is when a record is emitted (tests swap it)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
 
 
 def _progress_enabled() -> bool:

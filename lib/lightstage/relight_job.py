@@ -1,0 +1,178 @@
+"""Batch relighting to files: what ``lightstage relight`` does, as a library.
+
+A :class:`RelightJob` opens what is to be relit once (a reflectance field, or a published
+asset's compressed texel field), turns each :class:`Lighting` (an environment with rotation,
+exposure and intensity) into eq. 4 weights on the light basis, relights everything in one pass
+over the data, and writes scene-linear EXRs, OCIO display images and the filtered light maps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import colour, environment, imageio
+from .basis import LightBasis
+from .environment import Environment
+from .errors import LightstageError
+from .log import get_logger
+from .relight import eq4_weights
+
+log = get_logger(__name__)
+
+
+@dataclass
+class Lighting:
+    """An environment as lit for one render: turned, exposed and scaled."""
+
+    env: Environment
+    rotation: float = 0.0
+    exposure: float = 0.0
+    intensity: float = 1.0
+    label: str = ""
+
+    @classmethod
+    def load(cls, path, working_space: str, *, rotation=0.0, exposure=0.0, intensity=1.0,
+             layout="auto", colorspace=None, config=None) -> "Lighting":
+        env = environment.load(path, layout=layout, colorspace=colorspace,
+                               working_space=working_space, config=config)
+        return cls(env, rotation, exposure, intensity, Path(path).stem)
+
+    @property
+    def lit(self) -> Environment:
+        return self.env.rotated(self.rotation).exposed(self.exposure).scaled(self.intensity)
+
+    def light_map(self, basis: LightBasis) -> np.ndarray:
+        """``Lbar (n, 3)``: the mean radiance over each light's cell."""
+        return environment.project(self.lit, basis)
+
+
+def exr_attributes(color_space: str) -> dict:
+    """Header attributes naming a scene-linear image's colour space."""
+    return {"oiio:ColorSpace": color_space, "colorSpace": color_space}
+
+
+class Relightable:
+    """Something eq. 4 applies to: named views (cameras, or the texture) over one basis."""
+
+    basis: LightBasis
+    color_space: str
+    views: list[str]
+
+    def relight(self, view: str, weights: np.ndarray) -> np.ndarray:  # (K, H, W, 3)
+        raise NotImplementedError
+
+
+class FieldRelightable(Relightable):
+    """A reflectance field: each capture camera is a view, in its own pixel grid."""
+
+    def __init__(self, path, camera: str | None = None, clothing_color=None):
+        from .field import ReflectanceField
+        self.field = ReflectanceField.open(path)
+        self.basis = self.field.basis
+        self.views = [camera] if camera else self.field.cameras
+        for v in self.views:
+            self.field.camera(v)
+        spaces = {self.field.color_space(v) for v in self.views}
+        if len(spaces) > 1:
+            raise LightstageError(path, f"cameras are in different colour spaces {sorted(spaces)}; "
+                                  "relight one --camera at a time")
+        self.color_space = spaces.pop()
+        self.clothing_color = clothing_color
+        if clothing_color is not None:
+            raise LightstageError(path, "--clothing-color needs a field made by "
+                                  "'lightstage clothing'")
+
+    def relight(self, view, weights):
+        from .relight import relight_field
+        return relight_field(self.field, view, weights)
+
+
+def open_relightable(path, camera=None, clothing_color=None) -> Relightable:
+    path = Path(path)
+    if path.suffix.lower() in (".usd", ".usda", ".usdc", ".usdz"):
+        from .texrelight import AssetRelightable
+        return AssetRelightable(path, clothing_color=clothing_color)
+    if (path / "zarr.json").is_file():
+        from .field import ReflectanceField
+        kind = ReflectanceField.open(path).attrs.get("kind", "field")
+        if kind == "clothing":
+            from .clothing import ClothingRelightable
+            return ClothingRelightable(path, camera, clothing_color)
+    return FieldRelightable(path, camera, clothing_color)
+
+
+class RelightJob:
+    """Relight one input under several lightings and write the results."""
+
+    def __init__(self, path, camera=None, ocio=None, clothing_color=None):
+        self.config = colour.config(ocio)
+        self.target = open_relightable(path, camera, clothing_color)
+        self.color_space = self.target.color_space
+
+    def run(self, lightings: list[Lighting], out: Path, display: Path | None = None,
+            display_name: str | None = None, view: str | None = None, looks: str | None = None
+            ) -> list[Path]:
+        basis = self.target.basis
+        maps = np.stack([l.light_map(basis) for l in lightings])            # (K, n, 3)
+        weights = eq4_weights(basis, maps)
+        written = []
+        names = _output_names(self.target.views, lightings)
+        for k, lighting in enumerate(lightings):
+            stem = names[(None, k)]
+            self._write_light_map(out, stem + "_lightmap", basis, maps[k], display is not None)
+        for v in self.target.views:
+            images = self.target.relight(v, weights)
+            for k, lighting in enumerate(lightings):
+                stem = names[(v, k)]
+                exr = _with_stem(out, stem)
+                imageio.write_image(exr, images[k], attributes=exr_attributes(self.color_space))
+                written.append(exr)
+                log.info("wrote %s (%s, %s, rotation %g, exposure %+g)", exr, v,
+                         lighting.label, lighting.rotation, lighting.exposure)
+                if display is not None:
+                    png = _with_stem(display, stem)
+                    shown = colour.display(images[k], self.color_space, display_name, view, looks,
+                                           config=self.config)
+                    imageio.write_png(png, shown)
+                    written.append(png)
+                    log.info("wrote %s (display %s)", png, display_name or "default")
+        return written
+
+    def _write_light_map(self, out, stem, basis, light_map, png):
+        img = environment.light_map_image(basis, light_map)
+        base = _with_stem(out, stem)
+        imageio.write_image(base, img, attributes=exr_attributes(self.color_space))
+        if png:
+            import cv2
+            scale = max(1, 256 // img.shape[1])
+            big = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale),
+                             interpolation=cv2.INTER_NEAREST)
+            shown = colour.display(big, self.color_space, config=self.config)
+            imageio.write_png(base.with_suffix(".png"), shown)
+
+
+def _with_stem(path: Path, template: str) -> Path:
+    """``path`` renamed to ``template`` (``{stem}`` is the path's own stem), same suffix."""
+    return path.with_name(template.format(stem=path.stem) + path.suffix)
+
+
+def _output_names(views, lightings) -> dict:
+    """File stems: OUT's own stem, with the parts that vary in the batch appended."""
+    multi_view = len(views) > 1
+    labels = [l.label for l in lightings]
+    multi_env = len(set(labels)) > 1
+    multi_rot = len({(l.label, l.rotation) for l in lightings}) > len(set(labels))
+    names = {}
+    for k, l in enumerate(lightings):
+        parts = []
+        if multi_env:
+            parts.append(l.label)
+        if multi_rot:
+            parts.append(f"r{l.rotation:g}")
+        names[(None, k)] = "_".join(["{stem}"] + parts)
+        for v in views:
+            names[(v, k)] = "_".join(["{stem}"] + ([v] if multi_view else []) + parts)
+    return names

@@ -1,0 +1,63 @@
+"""Relight a reflectance field (or a published asset) under HDR environments (eq. 4).
+
+FIELD: every camera (or --camera), in the capture camera's own pixel grid and colour space.
+ASSET.usd: the published asset's texel field, relit straight from its compressed data.
+Several --env and a turntable of --rotate angles are done in one pass over the data. Writes
+OUT.exr (scene-linear, colour space in the header), --display OUT.png through OCIO, and the
+filtered light map of each lighting (OUT_lightmap.exr / .png, like the insets of fig. 6).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from lightstage.errors import LightstageError
+
+
+def _floats(text, what):
+    try:
+        return [float(x) for x in str(text).split(",") if x != ""]
+    except ValueError:
+        raise LightstageError(None, f"{what} {text!r} is not a list of numbers") from None
+
+
+def add_arguments(p):
+    p.add_argument("input", type=Path, help="reflectance field (FIELD) or published ASSET.usd")
+    p.add_argument("--env", action="append", required=True, type=Path,
+                   help="environment map (lat-long, angular probe or mirrored ball; any format "
+                        "OpenImageIO reads); repeat for a batch")
+    p.add_argument("--env-layout", default="auto", choices=["auto", "latlong", "angular", "mirrorball"])
+    p.add_argument("--env-colorspace", help="colour space of the maps (default: from the file, "
+                                            "else Linear Rec.709 (sRGB))")
+    p.add_argument("--rotate", default="0", help="rotation(s) about +Y in degrees, e.g. 0,90,180")
+    p.add_argument("--turntable", type=int, help="N rotations evenly over 360 degrees")
+    p.add_argument("--exposure", type=float, default=0.0, help="exposure in stops")
+    p.add_argument("--intensity", type=float, default=1.0, help="radiance scale")
+    p.add_argument("--camera", help="only this camera of the field")
+    p.add_argument("--out", type=Path, required=True, help="OUT.exr (scene-linear)")
+    p.add_argument("--display", type=Path, help="also write a display image (PNG) through OCIO")
+    p.add_argument("--display-name", help="OCIO display (default 'sRGB - Display')")
+    p.add_argument("--view", help="OCIO view (default: the config's default view)")
+    p.add_argument("--looks", help="OCIO looks to apply")
+    p.add_argument("--ocio", help="OCIO config (default $OCIO, else ocio://default)")
+    p.add_argument("--clothing-color", help="tint of the clothing's indirect light R,G,B "
+                                            "(fields made by 'lightstage clothing')")
+
+
+def run(args):
+    from lightstage.relight_job import Lighting, RelightJob
+    rotations = _floats(args.rotate, "--rotate")
+    if args.turntable:
+        if args.turntable < 1:
+            raise LightstageError(None, "--turntable needs at least 1 step")
+        rotations = [r + 360.0 * k / args.turntable for r in rotations for k in range(args.turntable)]
+    job = RelightJob(args.input, camera=args.camera, ocio=args.ocio,
+                     clothing_color=_floats(args.clothing_color, "--clothing-color")
+                     if args.clothing_color else None)
+    lightings = [Lighting.load(env, job.color_space, rotation=r, exposure=args.exposure,
+                               intensity=args.intensity, layout=args.env_layout,
+                               colorspace=args.env_colorspace, config=job.config)
+                 for env in args.env for r in rotations]
+    job.run(lightings, args.out, display=args.display, display_name=args.display_name,
+            view=args.view, looks=args.looks)
+    return 0
