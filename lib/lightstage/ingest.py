@@ -196,9 +196,7 @@ def ingest_camera(cap: Capture, spec: CameraSpec, field: ReflectanceField,
                              "dark_frame": str(spec.dark_frame) if spec.dark_frame else None,
                              "exposures": [e.stop for e in cap.exposures]})
     n_ty, n_tx = -(-cam.height // T), -(-cam.width // T)
-    scratch_path = field.path / cam.name / ".frames.scratch"
-    scratch = np.lib.format.open_memmap(scratch_path, mode="w+", dtype=np.float32,
-                                        shape=(n, n_ty, n_tx, T, T, 3))
+    scratch = LightMajorScratch(field.path / cam.name / ".frames.scratch", n, n_ty, n_tx, T)
     factor = max(1, int(np.ceil(max(cam.width, cam.height) / THUMB_TARGET)))
     th, tw = -(-cam.height // factor), -(-cam.width // factor)
     thumbs = np.zeros((n, th, tw, 3), np.float32)
@@ -207,7 +205,7 @@ def ingest_camera(cap: Capture, spec: CameraSpec, field: ReflectanceField,
         frame = decoder.frame(i)
         padded = np.zeros((n_ty * T, n_tx * T, 3), np.float32)
         padded[:cam.height, :cam.width] = frame
-        scratch[i] = padded.reshape(n_ty, T, n_tx, T, 3).transpose(0, 2, 1, 3, 4)
+        scratch.write_frame(i, padded.reshape(n_ty, T, n_tx, T, 3).transpose(0, 2, 1, 3, 4))
         thumbs[i] = _block_mean(frame, factor)
 
     t0 = time.perf_counter()
@@ -250,7 +248,8 @@ def ingest_camera(cap: Capture, spec: CameraSpec, field: ReflectanceField,
         threshold = 1e-3 * max(float(np.percentile(mean_lum, 99)), 1e-12)
     for tile in progress(field.tiles(cam.name), desc=f"tiles {cam.name}", unit="tile"):
         h, w = tile.shape
-        block = np.ascontiguousarray(scratch[:, tile.ty, tile.tx, :h, :w].transpose(1, 2, 0, 3))
+        block = np.ascontiguousarray(scratch.read_tile(tile.ty, tile.tx)[:, :h, :w]
+                                     .transpose(1, 2, 0, 3))
         block = artifacts.apply_fill(block, fill)
         field.write_tile(cam.name, tile, block)
         if decoder.mask is not None:
@@ -260,8 +259,41 @@ def ingest_camera(cap: Capture, spec: CameraSpec, field: ReflectanceField,
             m = lum.mean(axis=2) > threshold
         field.write_mask(cam.name, tile, m)
         field.mark_done(cam.name, tile)
-    del scratch
-    os.unlink(scratch_path)
+    scratch.remove()
+
+
+class LightMajorScratch:
+    """Calibrated frames on disk, light-major and tiled: light ``i``'s tile ``(ty, tx)`` is one
+    contiguous block, so pass 1 writes whole frames and pass 2 gathers one tile of every light
+    with ``n`` small reads. Plain file I/O (not a memory map) keeps the process's resident
+    memory to a frame and a tile."""
+
+    def __init__(self, path: Path, n: int, n_ty: int, n_tx: int, tile: int):
+        self.path = Path(path)
+        self.n, self.n_ty, self.n_tx, self.tile = n, n_ty, n_tx, tile
+        self.block = tile * tile * 3 * 4
+        self.frame_bytes = n_ty * n_tx * self.block
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.ftruncate(self.fd, n * self.frame_bytes)
+
+    def write_frame(self, light: int, tiles: np.ndarray) -> None:
+        """``tiles (n_ty, n_tx, T, T, 3)`` float32 of one light."""
+        data = np.ascontiguousarray(tiles, dtype=np.float32).tobytes()
+        os.pwrite(self.fd, data, light * self.frame_bytes)
+
+    def read_tile(self, ty: int, tx: int) -> np.ndarray:
+        """Tile ``(ty, tx)`` of every light: ``(n, T, T, 3)`` float32."""
+        out = np.empty((self.n, self.tile, self.tile, 3), np.float32)
+        view = memoryview(out).cast("B")
+        offset = (ty * self.n_tx + tx) * self.block
+        for i in range(self.n):
+            os.preadv(self.fd, [view[i * self.block:(i + 1) * self.block]],
+                      i * self.frame_bytes + offset)
+        return out
+
+    def remove(self) -> None:
+        os.close(self.fd)
+        os.unlink(self.path)
 
 
 def _block_mean(img: np.ndarray, factor: int) -> np.ndarray:
