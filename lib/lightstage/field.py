@@ -236,7 +236,7 @@ class ReflectanceField:
         arr = self._array(name, "reflectance")
         chunk = self.path / name / "reflectance" / "c" / str(tile.ty) / str(tile.tx) / "0" / "0"
         if _is_raw(arr) and chunk.is_file():
-            full = np.memmap(chunk, dtype="<f4", mode="r", shape=arr.chunks)
+            full = _map_chunk(chunk, arr.chunks)
             h, w = tile.shape
             return full[:h, :w]
         return self.read_tile(name, tile)
@@ -331,6 +331,16 @@ class ReflectanceField:
                          f"invalid {len(a.get('declared_invalid', []))} declared, "
                          + ", ".join(f"{len(v)} {k}" for k, v in flagged.items()))
         return "\n".join(lines)
+
+
+def _map_chunk(path: Path, shape) -> np.ndarray:
+    """A read-only float32 view of a raw chunk file, its pages read in at once (MAP_POPULATE,
+    faster than faulting them in one by one) where the platform has it."""
+    import mmap
+    flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+    with open(path, "rb") as f:
+        m = mmap.mmap(f.fileno(), 0, flags=flags, prot=mmap.PROT_READ)
+    return np.frombuffer(m, dtype="<f4").reshape(shape)
 
 
 def _is_raw(arr) -> bool:
