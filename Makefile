@@ -26,5 +26,9 @@ test: venv
 bench: venv
 	$(PY) -m lightstage_tools.bench --out $(OUT)/bench
 
+# regenerate the USD plugin (plugins/lightStage/) from schemas/schema.usda
+schema: venv
+	$(PY) -m lightstage_tools.genschema
+
 clean:
 	rm -rf $(OUT) .pytest_cache

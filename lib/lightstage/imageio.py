@@ -106,6 +106,7 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
 
     dtype:        pixel type in the file: ``float``, ``half``, ``uint16`` or ``uint8``. Integer
                   types take values in [0, 1] (clipped and rounded by OpenImageIO).
+                  ``uint32`` (EXR's UINT) stores integer pixels as they are, e.g. packed bits.
     attributes:   extra header attributes, e.g. ``{"oiio:ColorSpace": "..."}``.
     compression:  e.g. ``zip``, ``zips``, ``zstd``, ``piz`` for EXR (default zip for EXR).
     tile:         write a tiled file with square tiles of this size (EXR).
@@ -115,7 +116,7 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
         pixels = pixels[..., None]
     h, w, c = pixels.shape
     type_desc = {"float": oiio.FLOAT, "half": oiio.HALF, "uint16": oiio.UINT16,
-                 "uint8": oiio.UINT8}[dtype]
+                 "uint8": oiio.UINT8, "uint32": oiio.UINT32}[dtype]
     spec = oiio.ImageSpec(w, h, c, type_desc)
     if channel_names:
         spec.channelnames = tuple(channel_names)
@@ -128,7 +129,7 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
         spec.tile_width = spec.tile_height = int(tile)
     for key, value in (attributes or {}).items():
         spec.attribute(key, value)
-    src = pixels.astype(np.float32) if dtype in ("float", "half") else pixels.astype(np.float32)
+    src = pixels.astype(np.uint32) if dtype == "uint32" else pixels.astype(np.float32)
     with atomic_path(path) as tmp:
         out = oiio.ImageOutput.create(tmp)
         if out is None or not out.open(tmp, spec):
