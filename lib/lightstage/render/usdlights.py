@@ -1,0 +1,177 @@
+"""UsdLux lights as the light basis sees them: each becomes a light map ``Lbar (n, 3)``.
+
+The reflectance field is non-local (section 2.1): light arrives from far away. So every light
+is taken as seen from the subject's origin:
+
+* **DomeLight / DomeLight_1**: ``inputs:texture:file`` (format ``automatic``, ``latlong``,
+  ``angular``, ``mirroredBall``), radiance ``texture x color x intensity x 2^exposure``, the
+  prim's rotation (and DomeLight_1's ``poleAxis``); a rotation about +Y stays exact, any other
+  is resampled. No texture: a constant dome.
+* **DistantLight**: a cone of angular diameter ``inputs:angle`` around the light's +Z axis (it
+  emits along -Z), radiance ``color x intensity x 2^exposure``; with ``inputs:normalize`` the
+  intensity is the illuminance instead (radiance divided by the cone's solid angle).
+* **SphereLight**: the cone the sphere subtends from the origin; with ``inputs:normalize`` the
+  radiance is divided by the sphere's surface area (UsdLux's rule), without it the intensity is
+  the radiance.
+
+A cone's energy goes to the cells it covers: it is sampled with stratified directions and each
+sample's share ``L dOmega_cone / samples`` lands in the nearest light's cell, so
+``Lbar_i = (energy in cell i) / dOmega_i`` and ``sum_i Lbar_i dOmega_i`` is the cone's energy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import environment, sphere
+from ..basis import LightBasis
+from ..environment import Environment
+from ..log import get_logger
+
+log = get_logger(__name__)
+
+LAYOUTS = {"automatic": "auto", "latlong": "latlong", "angular": "angular",
+           "mirroredBall": "mirrorball"}
+CONE_SAMPLES = 4096
+
+
+@dataclass
+class DomeItem:
+    path: str
+    env: Environment                     # radiance already scaled by colour and intensity
+    world_from_dome: np.ndarray          # 3x3 rotation, stage frame from the dome's frame
+
+    def light_map(self, basis: LightBasis) -> np.ndarray:
+        R = self.world_from_dome
+        yaw = np.degrees(np.arctan2(R[0, 2], R[2, 2]))
+        if np.allclose(R, sphere.rotation_y(yaw), atol=1e-9):
+            return environment.project(self.env.rotated(yaw), basis)
+        # a general rotation: resample the map in the stage frame (supersampled)
+        h, w = self.env.height, self.env.width
+        W, H = max(w, 2 * h) * 2, max(w, 2 * h)
+        dirs = sphere.latlong_directions(W, H)                 # stage-frame directions
+        img = self.env.radiance_at(dirs @ R)                   # dome frame: R^T w
+        small = environment.resample_latlong(img.astype(np.float32), w, h)
+        return environment.project(environment.from_array(small, self.env.color_space), basis)
+
+
+@dataclass
+class ConeItem:
+    path: str
+    direction: np.ndarray                # unit, subject toward the light (stage frame)
+    half_angle: float                    # radians
+    radiance: np.ndarray                 # RGB
+
+    @property
+    def solid_angle(self) -> float:
+        return 2 * np.pi * (1 - np.cos(self.half_angle))
+
+    def light_map(self, basis: LightBasis) -> np.ndarray:
+        dirs = cone_directions(self.direction, max(self.half_angle, 1e-6), CONE_SAMPLES)
+        idx = basis.nearest(dirs)
+        energy = np.zeros((len(basis), 3))
+        np.add.at(energy, idx, np.broadcast_to(self.radiance * self.solid_angle / len(dirs),
+                                               (len(dirs), 3)))
+        return energy / basis.solid_angles[:, None]
+
+
+@dataclass
+class LightRig:
+    """Every light of a stage, with what changed since the last read."""
+
+    domes: list[DomeItem] = field(default_factory=list)
+    cones: list[ConeItem] = field(default_factory=list)
+
+    def light_map(self, basis: LightBasis) -> np.ndarray:
+        total = np.zeros((len(basis), 3))
+        for item in [*self.domes, *self.cones]:
+            total += item.light_map(basis)
+        return total
+
+
+def cone_directions(axis: np.ndarray, half_angle: float, n: int) -> np.ndarray:
+    """``n`` directions stratified uniformly in solid angle over a cone."""
+    g = int(np.ceil(np.sqrt(n)))
+    u, v = np.meshgrid((np.arange(g) + 0.5) / g, (np.arange(g) + 0.5) / g)
+    cos_t = 1 - u.ravel() * (1 - np.cos(half_angle))
+    sin_t = np.sqrt(np.clip(1 - cos_t ** 2, 0, 1))
+    psi = 2 * np.pi * v.ravel()
+    t1, t2 = sphere.orthonormal_basis(axis)
+    return (sin_t * np.cos(psi))[:, None] * t1 + (sin_t * np.sin(psi))[:, None] * t2 \
+        + cos_t[:, None] * np.asarray(axis)
+
+
+def _emission(light, time) -> np.ndarray:
+    intensity = light.GetIntensityAttr().Get(time)
+    exposure = light.GetExposureAttr().Get(time)
+    color = np.asarray(light.GetColorAttr().Get(time), dtype=np.float64)
+    if light.GetEnableColorTemperatureAttr().Get(time):
+        log.warning("%s: colour temperature is not supported; using inputs:color only",
+                    light.GetPrim().GetPath())
+    return color * float(intensity) * 2.0 ** float(exposure)
+
+
+def read_lights(stage, time, stage_from_usd: np.ndarray, working_space: str,
+                config=None) -> LightRig:
+    """The stage's dome, distant and sphere lights in the stage frame (metres, +Y up)."""
+    from pxr import Usd, UsdGeom, UsdLux
+    rig = LightRig()
+    cache = UsdGeom.XformCache(time)
+    for prim in stage.Traverse():
+        is_dome = prim.IsA(UsdLux.DomeLight) or (hasattr(UsdLux, "DomeLight_1")
+                                                 and prim.IsA(UsdLux.DomeLight_1))
+        if not (is_dome or prim.IsA(UsdLux.DistantLight) or prim.IsA(UsdLux.SphereLight)):
+            continue
+        if UsdGeom.Imageable(prim).ComputeVisibility(time) == UsdGeom.Tokens.invisible:
+            continue
+        world = stage_from_usd @ np.array(cache.GetLocalToWorldTransform(prim), np.float64).T
+        R = world[:3, :3] / np.linalg.norm(world[:3, :3], axis=0, keepdims=True)
+        if is_dome:
+            light = UsdLux.DomeLight(prim) if prim.IsA(UsdLux.DomeLight) else UsdLux.DomeLight_1(prim)
+            scale = _emission(light, time)
+            asset = light.GetTextureFileAttr().Get(time)
+            fmt = str(light.GetTextureFormatAttr().Get(time) or "automatic")
+            if asset and (asset.resolvedPath or asset.path):
+                path = asset.resolvedPath or asset.path
+                cs = light.GetTextureFileAttr().GetColorSpace() or None
+                env = environment.load(path, layout=LAYOUTS.get(fmt, "auto"), colorspace=cs,
+                                       working_space=working_space, config=config)
+            else:
+                env = environment.constant(1.0, color_space=working_space)
+            env = environment.from_array(env.radiance * scale.astype(np.float32), env.color_space,
+                                         source=env.source)
+            pole = np.eye(3)
+            if prim.IsA(getattr(UsdLux, "DomeLight_1", type(None))):
+                axis = str(prim.GetAttribute("poleAxis").Get(time) or "scene")
+                usd_up = UsdGeom.GetStageUpAxis(stage)
+                if axis == "Z" or (axis == "scene" and usd_up == UsdGeom.Tokens.z):
+                    pole = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # +Y -> +Z
+            rig.domes.append(DomeItem(str(prim.GetPath()), env, R @ pole))
+            continue
+        if prim.IsA(UsdLux.DistantLight):
+            light = UsdLux.DistantLight(prim)
+            radiance = _emission(light, time)
+            half = np.radians(float(light.GetAngleAttr().Get(time))) / 2
+            direction = sphere.normalize(R[:, 2])           # emits along -Z: light sits at +Z
+            item = ConeItem(str(prim.GetPath()), direction, half, radiance)
+            if light.GetNormalizeAttr().Get(time):
+                item.radiance = radiance / max(item.solid_angle, 1e-12)
+            rig.cones.append(item)
+        else:
+            light = UsdLux.SphereLight(prim)
+            radiance = _emission(light, time)
+            centre = world[:3, 3]
+            # the radius in metres: the prim's scale and the stage's unit are both in `world`
+            r = float(light.GetRadiusAttr().Get(time)) * np.cbrt(abs(np.linalg.det(world[:3, :3])))
+            d = np.linalg.norm(centre)
+            if d <= r:
+                log.warning("%s: sphere light around the subject; ignored", prim.GetPath())
+                continue
+            half = np.arcsin(r / d)
+            if light.GetNormalizeAttr().Get(time):
+                radiance = radiance / (4 * np.pi * r * r)
+            rig.cones.append(ConeItem(str(prim.GetPath()), centre / d, half, radiance))
+    return rig
