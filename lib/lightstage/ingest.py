@@ -41,6 +41,7 @@ log = get_logger(__name__)
 
 #: Thumbnails for artifact detection are at most this many pixels across.
 THUMB_TARGET = 96
+LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 @dataclass
@@ -181,12 +182,38 @@ class FrameDecoder:
         return frame
 
 
-def ingest_camera(cap: Capture, spec: CameraSpec, field: ReflectanceField,
-                  options: IngestOptions) -> None:
+@dataclass
+class CameraPlan:
+    """What it takes to ingest one camera, in a form that travels to other processes (the
+    distributed pipeline runs the steps below as tasks)."""
+
+    capture: str          # the capture directory
+    camera: str
+    n_lights: int
+    tile: int
+    height: int
+    width: int
+    thumb_factor: int
+    scratch: str          # the light-major scratch file
+
+    @property
+    def n_ty(self) -> int:
+        return -(-self.height // self.tile)
+
+    @property
+    def n_tx(self) -> int:
+        return -(-self.width // self.tile)
+
+    @property
+    def thumb_shape(self) -> tuple[int, int]:
+        return -(-self.height // self.thumb_factor), -(-self.width // self.thumb_factor)
+
+
+def plan_camera(cap: Capture, spec: CameraSpec, field: ReflectanceField,
+                scratch_dir: Path | None = None) -> CameraPlan:
+    """Create the camera's arrays in the field and describe its ingest."""
     cam = spec.camera
-    n = cap.n_lights
     T = field.tile
-    decoder = FrameDecoder(cap, spec)
     ideal = Camera(cam.name, cam.width, cam.height, cam.K, cam.camera_from_world, None,
                    cam.projection)
     field.add_camera(ideal, color_space=spec.color_space, declared_invalid=spec.invalid_lights,
@@ -195,86 +222,157 @@ def ingest_camera(cap: Capture, spec: CameraSpec, field: ReflectanceField,
                              "flat_field": str(spec.flat_field) if spec.flat_field else None,
                              "dark_frame": str(spec.dark_frame) if spec.dark_frame else None,
                              "exposures": [e.stop for e in cap.exposures]})
-    n_ty, n_tx = -(-cam.height // T), -(-cam.width // T)
-    scratch = LightMajorScratch(field.path / cam.name / ".frames.scratch", n, n_ty, n_tx, T)
     factor = max(1, int(np.ceil(max(cam.width, cam.height) / THUMB_TARGET)))
-    th, tw = -(-cam.height // factor), -(-cam.width // factor)
-    thumbs = np.zeros((n, th, tw, 3), np.float32)
+    scratch = Path(scratch_dir or field.path / cam.name) / f".{cam.name}.frames.scratch"
+    return CameraPlan(str(cap.root), cam.name, cap.n_lights, T, cam.height, cam.width, factor,
+                      str(scratch))
 
-    def decode(i):
-        frame = decoder.frame(i)
-        padded = np.zeros((n_ty * T, n_tx * T, 3), np.float32)
-        padded[:cam.height, :cam.width] = frame
-        scratch.write_frame(i, padded.reshape(n_ty, T, n_tx, T, 3).transpose(0, 2, 1, 3, 4))
-        thumbs[i] = _block_mean(frame, factor)
 
-    t0 = time.perf_counter()
-    with ThreadPoolExecutor(options.threads) as pool:
-        list(progress(pool.map(decode, range(n)), total=n, desc=f"ingest {cam.name}",
-                      unit="frame"))
-    seconds = time.perf_counter() - t0
-    log.info("camera %s: read %d frames x %d pass(es) in %.1f s (%.0f frames/s)", cam.name, n,
-             len(cap.exposures), seconds, n / max(seconds, 1e-9))
-    if decoder.clipped_pixels:
-        log.warning("camera %s: %d pixel(s) clipped in every exposure pass (kept as the "
-                    "shortest pass's clipped value)", cam.name, decoder.clipped_pixels)
+def decode_lights(plan: CameraPlan, lights, cap: Capture | None = None, threads: int = 1,
+                  show_progress: bool = False) -> tuple[np.ndarray, int]:
+    """Pass 1 for some lights: decode each frame into the scratch file. Returns their
+    thumbnails ``(len(lights), th, tw, 3)`` and the count of pixels clipped in every pass."""
+    cap = cap or capmod.load(plan.capture)
+    decoder = FrameDecoder(cap, cap.camera(plan.camera))
+    scratch = LightMajorScratch(Path(plan.scratch), plan.n_lights, plan.n_ty, plan.n_tx,
+                                plan.tile)
+    lights = list(lights)
+    th, tw = plan.thumb_shape
+    thumbs = np.zeros((len(lights), th, tw, 3), np.float32)
+    T = plan.tile
 
-    # unusable lights: declared, plus flare and bar found in the data
-    thumb_mask = None if decoder.mask is None else _block_mean(
-        decoder.mask.astype(np.float32)[..., None], factor)[..., 0] > 0.5
+    def decode(k):
+        frame = decoder.frame(lights[k])
+        padded = np.zeros((plan.n_ty * T, plan.n_tx * T, 3), np.float32)
+        padded[:plan.height, :plan.width] = frame
+        scratch.write_frame(lights[k], padded.reshape(plan.n_ty, T, plan.n_tx, T, 3)
+                            .transpose(0, 2, 1, 3, 4))
+        thumbs[k] = _block_mean(frame, plan.thumb_factor)
+
+    try:
+        if threads > 1:
+            with ThreadPoolExecutor(threads) as pool:
+                jobs = pool.map(decode, range(len(lights)))
+                if show_progress:
+                    jobs = progress(jobs, total=len(lights), desc=f"ingest {plan.camera}",
+                                    unit="frame")
+                list(jobs)
+        else:
+            for k in range(len(lights)):
+                decode(k)
+    finally:
+        scratch.close()
+    return thumbs, decoder.clipped_pixels
+
+
+def subject_mask(plan: CameraPlan, cap: Capture | None = None) -> np.ndarray | None:
+    """The capture's subject mask for the camera, undistorted, or None."""
+    cap = cap or capmod.load(plan.capture)
+    return FrameDecoder(cap, cap.camera(plan.camera)).mask
+
+
+def unusable_lights(plan: CameraPlan, cap: Capture, thumbs: np.ndarray,
+                    mask: np.ndarray | None, detect: bool = True) -> tuple[dict, np.ndarray]:
+    """Lights to leave out of analysis: declared, flare and bar. Returns the flags and
+    ``valid (n,)``."""
+    spec = cap.camera(plan.camera)
+    n = plan.n_lights
+    thumb_mask = None if mask is None else _block_mean(
+        mask.astype(np.float32)[..., None], plan.thumb_factor)[..., 0] > 0.5
     declared = np.zeros(n, bool)
     declared[list(spec.invalid_lights)] = True
     flagged = {"declared": sorted(int(i) for i in spec.invalid_lights)}
-    if options.detect_artifacts:
+    if detect:
         found = artifacts.detect(thumbs, cap.basis, declared, thumb_mask)
         flagged.update({k: v.tolist() for k, v in found.items()})
         for kind, lights in found.items():
             if len(lights):
-                log.info("camera %s: %s in %d light(s): %s", cam.name, kind, len(lights),
+                log.info("camera %s: %s in %d light(s): %s", plan.camera, kind, len(lights),
                          _ranges(lights))
     valid = ~declared
     for kind in ("flare", "bar"):
         valid[flagged.get(kind, [])] = False
     log.info("camera %s: %d of %d lights usable; the others are filled from neighbours",
-             cam.name, int(valid.sum()), n)
-    field.set_valid(cam.name, valid)
-    field.set_camera_attrs(cam.name, flagged=flagged)
-    fill = artifacts.fill_matrix(cap.basis, valid)
+             plan.camera, int(valid.sum()), n)
+    return flagged, valid
 
-    # subject mask: the capture's, else where the frames see something
-    threshold = None
-    if decoder.mask is None:
-        mean_lum = np.tensordot(thumbs[valid].mean(axis=0), [0.2126, 0.7152, 0.0722], axes=1)
-        threshold = 1e-3 * max(float(np.percentile(mean_lum, 99)), 1e-12)
-    for tile in progress(field.tiles(cam.name), desc=f"tiles {cam.name}", unit="tile"):
+
+def mask_threshold(thumbs: np.ndarray, valid: np.ndarray) -> float:
+    """Where the frames see something, when the capture has no mask: a mean luminance over the
+    usable lights above 1e-3 of its 99th percentile."""
+    mean_lum = np.tensordot(thumbs[valid].mean(axis=0), LUMA, axes=1)
+    return 1e-3 * max(float(np.percentile(mean_lum, 99)), 1e-12)
+
+
+def assemble_tile(plan: CameraPlan, field: ReflectanceField, tile: Tile, fill, valid,
+                  mask: np.ndarray | None, threshold: float | None, step: str = "ingest") -> None:
+    """Pass 2 for one tile: gather every light's tile from the scratch file, fill the unusable
+    lights, write the tile and its mask, mark it done."""
+    scratch = LightMajorScratch(Path(plan.scratch), plan.n_lights, plan.n_ty, plan.n_tx,
+                                plan.tile)
+    try:
         h, w = tile.shape
         block = np.ascontiguousarray(scratch.read_tile(tile.ty, tile.tx)[:, :h, :w]
                                      .transpose(1, 2, 0, 3))
-        block = artifacts.apply_fill(block, fill)
-        field.write_tile(cam.name, tile, block)
-        if decoder.mask is not None:
-            m = decoder.mask[tile.y0:tile.y1, tile.x0:tile.x1]
-        else:
-            lum = block[:, :, valid] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-            m = lum.mean(axis=2) > threshold
-        field.write_mask(cam.name, tile, m)
-        field.mark_done(cam.name, tile)
-    scratch.remove()
+    finally:
+        scratch.close()
+    block = artifacts.apply_fill(block, fill)
+    field.write_tile(plan.camera, tile, block)
+    if mask is not None:
+        m = mask[tile.y0:tile.y1, tile.x0:tile.x1]
+    else:
+        m = (block[:, :, valid] @ LUMA).mean(axis=2) > threshold
+    field.write_mask(plan.camera, tile, m)
+    field.mark_done(plan.camera, tile, step)
+
+
+def ingest_camera(cap: Capture, spec: CameraSpec, field: ReflectanceField,
+                  options: IngestOptions) -> None:
+    """Both passes for one camera, in this process (frames decoded on a thread pool)."""
+    plan = plan_camera(cap, spec, field)
+    LightMajorScratch.create(Path(plan.scratch), plan.n_lights, plan.n_ty, plan.n_tx, plan.tile)
+    t0 = time.perf_counter()
+    thumbs, clipped = decode_lights(plan, range(plan.n_lights), cap, options.threads,
+                                    show_progress=True)
+    seconds = time.perf_counter() - t0
+    log.info("camera %s: read %d frames x %d pass(es) in %.1f s (%.0f frames/s)", plan.camera,
+             plan.n_lights, len(cap.exposures), seconds, plan.n_lights / max(seconds, 1e-9))
+    if clipped:
+        log.warning("camera %s: %d pixel(s) clipped in every exposure pass (kept as the "
+                    "shortest pass's clipped value)", plan.camera, clipped)
+    mask = subject_mask(plan, cap)
+    flagged, valid = unusable_lights(plan, cap, thumbs, mask, options.detect_artifacts)
+    field.set_valid(plan.camera, valid)
+    field.set_camera_attrs(plan.camera, flagged=flagged)
+    fill = artifacts.fill_matrix(cap.basis, valid)
+    threshold = None if mask is not None else mask_threshold(thumbs, valid)
+    for tile in progress(field.tiles(plan.camera), desc=f"tiles {plan.camera}", unit="tile"):
+        assemble_tile(plan, field, tile, fill, valid, mask, threshold)
+    os.unlink(plan.scratch)
 
 
 class LightMajorScratch:
     """Calibrated frames on disk, light-major and tiled: light ``i``'s tile ``(ty, tx)`` is one
     contiguous block, so pass 1 writes whole frames and pass 2 gathers one tile of every light
-    with ``n`` small reads. Plain file I/O (not a memory map) keeps the process's resident
-    memory to a frame and a tile."""
+    with ``n`` small reads. Plain file I/O (not a memory map) keeps a process's resident memory
+    to a frame and a tile, and lets several processes write their lights into one file."""
 
     def __init__(self, path: Path, n: int, n_ty: int, n_tx: int, tile: int):
         self.path = Path(path)
         self.n, self.n_ty, self.n_tx, self.tile = n, n_ty, n_tx, tile
         self.block = tile * tile * 3 * 4
         self.frame_bytes = n_ty * n_tx * self.block
-        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
-        os.ftruncate(self.fd, n * self.frame_bytes)
+        self.fd = os.open(self.path, os.O_RDWR)
+
+    @classmethod
+    def create(cls, path: Path, n: int, n_ty: int, n_tx: int, tile: int) -> None:
+        """Make the (sparse) file, sized for every light."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            os.ftruncate(fd, n * n_ty * n_tx * tile * tile * 3 * 4)
+        finally:
+            os.close(fd)
 
     def write_frame(self, light: int, tiles: np.ndarray) -> None:
         """``tiles (n_ty, n_tx, T, T, 3)`` float32 of one light."""
@@ -291,9 +389,8 @@ class LightMajorScratch:
                       i * self.frame_bytes + offset)
         return out
 
-    def remove(self) -> None:
+    def close(self) -> None:
         os.close(self.fd)
-        os.unlink(self.path)
 
 
 def _block_mean(img: np.ndarray, factor: int) -> np.ndarray:
