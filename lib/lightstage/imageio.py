@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -107,7 +108,9 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
     dtype:        pixel type in the file: ``float``, ``half``, ``uint16`` or ``uint8``. Integer
                   types take values in [0, 1] (clipped and rounded by OpenImageIO).
                   ``uint32`` (EXR's UINT) stores integer pixels as they are, e.g. packed bits.
-    attributes:   extra header attributes, e.g. ``{"oiio:ColorSpace": "..."}``.
+    attributes:   extra header attributes, e.g. ``{"oiio:ColorSpace": "..."}``. OpenImageIO
+                  stamps ``DateTime`` with the current time unless it is given here or
+                  ``$SOURCE_DATE_EPOCH`` is set (then that time, for bit-identical files).
     compression:  e.g. ``zip``, ``zips``, ``zstd``, ``piz`` for EXR (default zip for EXR).
     tile:         write a tiled file with square tiles of this size (EXR).
     """
@@ -127,7 +130,12 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
         spec.attribute("compression", compression)
     if tile:
         spec.tile_width = spec.tile_height = int(tile)
-    for key, value in (attributes or {}).items():
+    attributes = dict(attributes or {})
+    if "DateTime" not in attributes and os.environ.get("SOURCE_DATE_EPOCH"):
+        # reproducible files (the reproducible-builds convention): OpenImageIO would stamp now
+        stamp = time.gmtime(int(os.environ["SOURCE_DATE_EPOCH"]))
+        attributes["DateTime"] = time.strftime("%Y:%m:%d %H:%M:%S", stamp)
+    for key, value in attributes.items():
         spec.attribute(key, value)
     src = pixels.astype(np.uint32) if dtype == "uint32" else pixels.astype(np.float32)
     with atomic_path(path) as tmp:
