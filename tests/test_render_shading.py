@@ -1,0 +1,68 @@
+"""The renderer's fused resynthesis + relighting kernel against the array-level view synthesis
+(lightstage.viewsynth) and eq. 4."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lightstage import skin, viewsynth
+from lightstage.basis import LightBasis
+from lightstage.relight import eq4_weights, relight_functions
+from lightstage.render.shading import relight_resynthesized
+from lightstage.simulate.render import SurfaceSample, sample_camera, shade, visibility
+from lightstage.simulate.scene import HEAD, Scene, SceneDescription
+from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
+
+
+@pytest.fixture(scope="module")
+def texels():
+    scene = Scene(SceneDescription())
+    opts = SimulationOptions(out=None, size=(48, 32))
+    left = make_camera(CameraPlacement("left", -30), opts)
+    right = make_camera(CameraPlacement("right", 30), opts)
+    s = sample_camera(scene, left)
+    s = s.subset(np.flatnonzero((s.part == HEAD) & (s.normals[:, 2] > 0.4)))
+    basis = LightBasis.from_grid(64, 32)
+    d, sp = [], []
+    for a in range(0, len(basis), 512):
+        x, y = shade(scene, s, basis.directions[a:a + 512])
+        d.append(x)
+        sp.append(y)
+    D, S = np.concatenate(d, 1), np.concatenate(sp, 1)[..., 0] * np.sqrt(3)
+    lit = visibility(scene, s, basis.directions) > 0
+    vn = right.view_directions(s.points)
+    rng = np.random.default_rng(0)
+    lm = 0.5 + 0.5 * np.abs(basis.directions @ [0.3, 0.8, 0.5])[:, None] * [1.0, 0.9, 0.8]
+    lm = np.stack([lm, rng.uniform(0.2, 1.0, (len(basis), 3))])
+    return s, D, S, lit, vn, basis, lm
+
+
+def test_source_view_is_exact(texels):
+    s, D, S, lit, vn, basis, lm = texels
+    got = relight_resynthesized(D, S, lit, s.normals, s.views, s.views, s.material.alpha0,
+                                s.material.alpha1, basis, lm, 1.4)
+    want = relight_functions(D + S[..., None] * skin.WHITE, eq4_weights(basis, lm))
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-7)
+
+
+def test_new_view_matches_viewsynth(texels):
+    s, D, S, lit, vn, basis, lm = texels
+    got = relight_resynthesized(D, np.zeros_like(S), lit, s.normals, s.views, vn,
+                                s.material.alpha0, s.material.alpha1, basis, lm, 1.4)
+    Dn = viewsynth.shift_diffuse(D, s.normals, s.views, vn, s.material.alpha0, s.material.alpha1, basis)
+    exact = relight_functions(Dn, eq4_weights(basis, lm))
+    base = relight_functions(D, eq4_weights(basis, lm))
+    err = np.abs(got - exact).sum() / np.abs(exact).sum()
+    shift = np.abs(exact - base).sum() / np.abs(exact).sum()
+    print(f"diffuse chroma shift left->right: {shift:.4f} of the relit diffuse, first order "
+          f"off by {err:.5f} (L1), max {np.abs(got - exact).max() / exact.max():.4f} of the peak")
+    assert err < 0.05 * shift and np.abs(got - exact).max() < 0.01 * exact.max()
+    # specular: the change of variables agrees with eq. 9 gathered on the new lights
+    spec = relight_resynthesized(np.zeros_like(D), S, lit, s.normals, s.views, vn,
+                                 s.material.alpha0, s.material.alpha1, basis, lm[:1], 1.4)[0]
+    Sn = viewsynth.resynthesize_specular(S, s.normals, s.views, vn, basis, lit=lit)
+    gathered = relight_functions(Sn[..., None] * skin.WHITE, eq4_weights(basis, lm[:1]))[0]
+    rel = np.abs(spec - gathered).sum() / np.abs(gathered).sum()
+    print(f"specular relit: change of variables vs gather, relative L1 {rel:.4f}")
+    assert rel < 0.05
