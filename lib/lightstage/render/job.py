@@ -1,0 +1,91 @@
+"""``lightstage render`` as a library: a stage, a camera, frames -> EXR and display images.
+
+The scene reader (:mod:`.scene`) and the renderer (:mod:`.renderer`) stay separate, as in
+Hydra: the job reads items at each frame's time (re-reading only what changed), hands them to
+one renderer (which keeps its caches), and writes the results. The scene-linear colour space is
+the face asset's (else ``Linear Rec.709 (sRGB)``); the display goes through OCIO with the
+stage's ``colorConfiguration`` if it names one, else ``$OCIO``, else ``ocio://default``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .. import colour, imageio
+from ..errors import LightstageError
+from ..log import get_logger, progress
+from ..relight_job import exr_attributes
+from .renderer import Renderer
+from .scene import SceneReader
+
+log = get_logger(__name__)
+
+
+def frame_path(path: Path, frame: int | None) -> Path:
+    """``OUT.exr`` for a still; ``OUT.0012.exr`` (or ``OUT.####.exr`` filled in) per frame."""
+    if frame is None:
+        return path
+    name = path.name
+    if "#" in name:
+        width = name.count("#")
+        return path.with_name(name.replace("#" * width, f"{frame:0{width}d}", 1))
+    return path.with_name(f"{path.stem}.{frame:04d}{path.suffix}")
+
+
+def stage_config(stage, ocio=None):
+    """The OCIO config: ``ocio`` if given, else the stage's ``colorConfiguration``, else
+    ``$OCIO``, else the built-in default."""
+    if ocio:
+        return colour.config(ocio)
+    cfg = stage.GetMetadata("colorConfiguration") if stage.HasAuthoredMetadata(
+        "colorConfiguration") else None
+    if cfg and (cfg.resolvedPath or cfg.path):
+        return colour.config(cfg.resolvedPath or cfg.path)
+    return colour.config()
+
+
+class RenderJob:
+    def __init__(self, stage_path, camera: str | None = None, resolution=None, ocio=None):
+        self.reader = SceneReader(stage_path)
+        self.config = stage_config(self.reader.stage, ocio)
+        self.reader.config = self.config
+        self.renderer = Renderer()
+        self.camera_path = camera
+        self.resolution = resolution
+
+    @property
+    def color_space(self) -> str:
+        items = self.reader.items()
+        if items.faces:
+            return self.renderer.face(items.faces[0]).asset.color_space
+        return colour.LINEAR_REC709
+
+    def render(self, time=None):
+        items = self.reader.items(time)
+        self.reader.working_space = self.color_space
+        camera = self.reader.camera(self.camera_path, time, self.resolution)
+        return self.renderer.render(items, camera)
+
+    def run(self, out: Path, display: Path | None = None, frames: tuple[int, int] | None = None,
+            display_name=None, view=None, looks=None) -> list[Path]:
+        times = [None] if frames is None else list(range(frames[0], frames[1] + 1))
+        written = []
+        space = self.color_space
+        for t in progress(times, desc="render", unit="frame") if len(times) > 1 else times:
+            result = self.render(t)
+            rgba = np.concatenate([result.rgb, result.alpha[..., None]], axis=-1)
+            path = frame_path(out, t)
+            imageio.write_image(path, rgba, attributes=exr_attributes(space),
+                                channel_names=["R", "G", "B", "A"])
+            written.append(path)
+            log.info("wrote %s (%dx%d, %d face texels%s)", path, rgba.shape[1], rgba.shape[0],
+                     result.stats.get("texels", 0), "" if t is None else f", time {t}")
+            if display is not None:
+                png = frame_path(display, t)
+                shown = colour.display(result.rgb, space, display_name, view, looks,
+                                       config=self.config)
+                imageio.write_png(png, shown)
+                written.append(png)
+        return written

@@ -1,0 +1,49 @@
+"""Render a USD stage with lightStage faces from any camera under its UsdLux lights.
+
+Reads the stage as Hydra's scene delegate would (UsdGeomCamera, UsdLuxDomeLight, distant and
+sphere lights, meshes bound to a lightStage field, other meshes with a simple fallback; the
+stage's metersPerUnit and upAxis; UsdRender settings), resynthesises the faces' reflectance
+functions for the view (eq. 9, chroma shift), relights them and blends the capture cameras.
+Writes scene-linear EXR (RGBA) and, with --display, an OCIO display image.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from lightstage.errors import LightstageError
+
+
+def add_arguments(p):
+    p.add_argument("stage", type=Path, help="USD stage (e.g. a shot referencing the asset)")
+    p.add_argument("--camera", help="camera prim path (default: the render settings', else the first)")
+    p.add_argument("--out", type=Path, default=Path("render.exr"), help="OUT.exr (default render.exr)")
+    p.add_argument("--display", type=Path, help="also write a display image (PNG) through OCIO")
+    p.add_argument("--res", help="resolution WxH (default: UsdRender settings, else 720x480)")
+    p.add_argument("--frames", help="A:B renders frames A to B (time codes) as OUT.####.exr")
+    p.add_argument("--display-name", help="OCIO display (default 'sRGB - Display')")
+    p.add_argument("--view", help="OCIO view (default: the config's default)")
+    p.add_argument("--looks", help="OCIO looks")
+    p.add_argument("--ocio", help="OCIO config (default: the stage's colorConfiguration, $OCIO, "
+                                  "ocio://default)")
+
+
+def run(args):
+    from lightstage.render.job import RenderJob
+    res = None
+    if args.res:
+        try:
+            res = tuple(int(x) for x in args.res.lower().split("x"))
+            assert len(res) == 2 and min(res) > 0
+        except (ValueError, AssertionError):
+            raise LightstageError(None, f"--res {args.res!r} is not WxH") from None
+    frames = None
+    if args.frames:
+        try:
+            a, b = (int(x) for x in args.frames.split(":"))
+        except ValueError:
+            raise LightstageError(None, f"--frames {args.frames!r} is not A:B") from None
+        frames = (a, b)
+    job = RenderJob(args.stage, args.camera, res, args.ocio)
+    job.run(args.out, args.display, frames, args.display_name, args.view, args.looks)
+    return 0
