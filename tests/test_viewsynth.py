@@ -77,3 +77,83 @@ def test_interpolation_reproduces_grid_samples():
     values = rng.uniform(size=(5, len(basis)))
     got = viewsynth.interpolate_functions(basis, values, np.broadcast_to(basis.directions, (5, len(basis), 3)))
     np.testing.assert_allclose(got, values, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_fig12_left_resynthesised_for_right(tmp_path):
+    """The paper's fig. 12 check on analysed data: the left camera's reflectance functions,
+    separated by the analysis, resynthesised for the right camera's view, against the right
+    camera's actual functions at the same surface points."""
+    from lightstage import mesh as meshio
+    from lightstage.analysis.field_analysis import analyze_field
+    from lightstage.field import ReflectanceField
+    from lightstage.ingest import ingest
+    from lightstage.raytrace import Tracer
+    from lightstage.simulate.stage import simulate
+    cap = simulate(SimulationOptions(out=tmp_path / "cap", grid=(64, 32), size=(96, 64), seed=2))
+    field_path = ingest(cap, tmp_path / "field")
+    analyze_field(field_path)
+    field = ReflectanceField.open(field_path)
+    left, right = field.camera("left"), field.camera("right")
+    mesh = meshio.load(field.geometry_path)
+    tracer = Tracer([mesh])
+    # left subject pixels -> surface points -> right pixels (visible, inside the image)
+    mask = field.mask("left")
+    o, d = left.rays()
+    hits = tracer.intersect(o, d)
+    ys, xs = np.nonzero(mask & hits.valid)
+    pts = o[ys, xs] + d[ys, xs] * hits.t[ys, xs][:, None]
+    u, v, _ = right.project(pts)
+    to_cam = right.centre - pts
+    dist = np.linalg.norm(to_cam, axis=1)
+    seen = ~tracer.occluded(pts + 1e-4 * sphere.normalize(to_cam), sphere.normalize(to_cam), dist - 2e-3)
+    # the right camera's functions at the exact projection: bilinear over its 4 pixels
+    u0, v0i = np.floor(u).astype(int), np.floor(v).astype(int)
+    inside = (u0 >= 0) & (u0 + 1 < right.width) & (v0i >= 0) & (v0i + 1 < right.height)
+    rmask = field.mask("right")
+    corners_in = np.ones(len(u), bool)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            corners_in &= rmask[(v0i + dy).clip(0, right.height - 1), (u0 + dx).clip(0, right.width - 1)]
+    keep = inside & seen & corners_in
+    ys, xs, u, v, pts = ys[keep], xs[keep], u[keep], v[keep], pts[keep]
+    assert len(ys) > 30
+
+    def gather(cam, ry, rx, key=None):
+        out = []
+        for y, x in zip(ry, rx):
+            if key is None:
+                out.append(field.read_tile(cam, _tile(field, cam, y, x))[y % 32, x % 32])
+            else:
+                out.append(field.read_map(cam, key, _tile(field, cam, y, x))[y % 32, x % 32])
+        return np.asarray(out)
+
+    R_left = gather("left", ys, xs)
+    fu, fv = u - np.floor(u), v - np.floor(v)
+    u0, v0i = np.floor(u).astype(int), np.floor(v).astype(int)
+    R_right = sum(((fu if dx else 1 - fu) * (fv if dy else 1 - fv))[:, None, None]
+                  * gather("right", v0i + dy, u0 + dx) for dy in (0, 1) for dx in (0, 1))
+    S = gather("left", ys, xs, "specular")
+    D = R_left - S[..., None] * skin.WHITE.astype(np.float32)
+    normal = sphere.normalize(gather("left", ys, xs, "normal"))
+    a0, a1 = gather("left", ys, xs, "alpha0"), gather("left", ys, xs, "alpha1")
+    lit = gather("left", ys, xs, "shadow").astype(bool)
+    v0, vn = left.view_directions(pts), right.view_directions(pts)
+    basis = field.basis
+    synth = viewsynth.resynthesize(D, S, normal, v0, vn, a0, a1, basis, lit=lit)
+    valid = field.valid("left") & field.valid("right")
+    err = np.sqrt(np.mean((synth - R_right)[:, valid] ** 2))
+    err_copy = np.sqrt(np.mean((R_left - R_right)[:, valid] ** 2))
+    print(f"fig. 12: left->right RMS error {err:.4e} resynthesised, {err_copy:.4e} copied "
+          f"({len(ys)} points)")
+    import os
+    if os.environ.get("LS_DEBUG"):
+        np.savez("/tmp/fig12.npz", D=D, S=S, normal=normal, a0=a0, a1=a1, lit=lit, v0=v0, vn=vn,
+                 R_left=R_left, R_right=R_right, pts=pts, valid=valid, ys=ys, xs=xs)
+    assert err < err_copy
+
+
+def _tile(field, cam, y, x):
+    for t in field.tiles(cam):
+        if t.y0 <= y < t.y1 and t.x0 <= x < t.x1:
+            return t

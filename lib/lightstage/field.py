@@ -208,6 +208,10 @@ class ReflectanceField:
     def attrs(self) -> dict:
         return dict(self._group.attrs)
 
+    def set_attrs(self, **values) -> None:
+        """Set field-level attributes (e.g. ``kind="clothing"``, see lightstage.clothing)."""
+        self._group.attrs.update(values)
+
     def set_camera_attrs(self, name: str, **values) -> None:
         self.camera(name)
         self._group[name].attrs.update(values)

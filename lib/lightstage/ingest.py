@@ -69,6 +69,10 @@ def ingest(capture_path, out_path, options: IngestOptions | None = None) -> Path
     try:
         for spec in cap.cameras:
             ingest_camera(cap, spec, field, options)
+        if cap.polarized:  # cross- and parallel-polarised passes: the separated parts (fig. 9)
+            from .polarized import ingest_polarized
+            for spec in cap.cameras:
+                ingest_polarized(cap, spec, field, options.threads)
         if cap.geometry is not None:
             field.set_geometry(cap.geometry)
         final = field.commit()

@@ -107,10 +107,12 @@ def open_relightable(path, camera=None, clothing_color=None) -> Relightable:
 class RelightJob:
     """Relight one input under several lightings and write the results."""
 
-    def __init__(self, path, camera=None, ocio=None, clothing_color=None):
+    def __init__(self, path, camera=None, ocio=None, clothing_color=None, local_light=None):
         self.config = colour.config(ocio)
         self.target = open_relightable(path, camera, clothing_color)
         self.color_space = self.target.color_space
+        #: a per-pixel modulation image (lightstage.local_light; not physically valid)
+        self.local_light = local_light
 
     def run(self, lightings: list[Lighting], out: Path, display: Path | None = None,
             display_name: str | None = None, view: str | None = None, looks: str | None = None
@@ -125,6 +127,10 @@ class RelightJob:
             self._write_light_map(out, stem + "_lightmap", basis, maps[k], display is not None)
         for v in self.target.views:
             images = self.target.relight(v, weights)
+            if self.local_light is not None:
+                from .local_light import load_modulation, modulate
+                images = modulate(images, load_modulation(self.local_light, images.shape[2],
+                                                          images.shape[1]))
             for k, lighting in enumerate(lightings):
                 stem = names[(v, k)]
                 exr = _with_stem(out, stem)

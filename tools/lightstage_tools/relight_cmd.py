@@ -42,6 +42,10 @@ def add_arguments(p):
     p.add_argument("--ocio", help="OCIO config (default $OCIO, else ocio://default)")
     p.add_argument("--clothing-color", help="tint of the clothing's indirect light R,G,B "
                                             "(fields made by 'lightstage clothing')")
+    p.add_argument("--local-light", type=Path,
+                   help="per-pixel modulation image multiplying the lighting of each pixel "
+                        "(dappled light, a shaft of light; approximate: changes to the "
+                        "indirect light are not considered)")
 
 
 def run(args):
@@ -53,7 +57,7 @@ def run(args):
         rotations = [r + 360.0 * k / args.turntable for r in rotations for k in range(args.turntable)]
     job = RelightJob(args.input, camera=args.camera, ocio=args.ocio,
                      clothing_color=_floats(args.clothing_color, "--clothing-color")
-                     if args.clothing_color else None)
+                     if args.clothing_color else None, local_light=args.local_light)
     lightings = [Lighting.load(env, job.color_space, rotation=r, exposure=args.exposure,
                                intensity=args.intensity, layout=args.env_layout,
                                colorspace=args.env_colorspace, config=job.config)

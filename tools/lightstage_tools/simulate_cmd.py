@@ -5,6 +5,12 @@ Renders a head (the shipped Lee Perry-Smith scan, or --mesh) with spatially vary
 each light of the paper's 64 x 32 grid (or a scattered LED dome with --lights), with cast
 shadows traced by Embree. Writes OUT/capture.json and frames in the capture format,
 OUT/truth/ (maps and scene), a contact sheet and reflectance-function mosaics.
+
+Beyond the plain capture (the paper's section 3.4, fig. 9 and appendix): --clothing dresses the
+torso in a colour with one bounce of its light onto the face; --backdrop shows the stage's
+lights where the camera sees no subject (use --exposures to capture them in HDR); --object adds
+a glass or chrome sphere; --polarized writes cross- and parallel-polarised passes; --matte
+writes coded backdrop patterns for environment matting.
 """
 
 from __future__ import annotations
@@ -55,13 +61,69 @@ def add_arguments(p):
     p.add_argument("--seed", type=int, default=0, help="random seed (materials, noise)")
     p.add_argument("--encoding", choices=["linear", "srgb"],
                    help="code values of the frames (default linear; srgb with --artifacts)")
+    p.add_argument("--clothing", help="cloth colour of the torso, R,G,B albedo or white|black, "
+                                      "with one bounce of its light onto the face")
+    p.add_argument("--cloth-bounce", type=int, default=64,
+                   help="hemisphere rays per head point for the cloth's light (default 64)")
+    p.add_argument("--backdrop", action="store_true",
+                   help="pixels that see no subject see the light stage (each light fills its "
+                        "cell of directions, radiance 1/solid angle)")
+    p.add_argument("--object", help="glass|chrome[:X,Y,Z,R]: a sphere (metres) seen against "
+                                    "the backdrop (implies --backdrop)")
+    p.add_argument("--polarized", action="store_true",
+                   help="also write cross- and parallel-polarised passes (fig. 9)")
+    p.add_argument("--matte", action="store_true",
+                   help="also write coded backdrop patterns for environment matting")
+    p.add_argument("--matte-bits", default="9,9", help="Gray-code bits in x,y (default 9,9)")
+    p.add_argument("--matte-region", default="135,225,45,135",
+                   help="backdrop region THETA0,THETA1,PHI0,PHI1 degrees (default "
+                        "135,225,45,135: behind the subject)")
     p.add_argument("--format", choices=["exr", "png"],
                    help="frame files: float EXR or 16-bit PNG (default exr; png with "
                         "--artifacts or --exposures)")
 
 
+def _clothing(text: str | None):
+    if text is None:
+        return None
+    from lightstage.clothing import BLACK_ALBEDO, WHITE_ALBEDO
+    named = {"white": WHITE_ALBEDO, "black": BLACK_ALBEDO}
+    if text.lower() in named:
+        return tuple(named[text.lower()])
+    vals = _floats(text, "--clothing")
+    if len(vals) == 1:
+        vals = vals * 3
+    if len(vals) != 3 or min(vals) < 0 or max(vals) > 1:
+        raise LightstageError(None, f"--clothing {text!r} is not white, black or an R,G,B "
+                              "albedo in [0, 1]")
+    return tuple(vals)
+
+
+def _object(text: str | None):
+    if text is None:
+        return None, None, None
+    kind, _, place = text.partition(":")
+    if kind not in ("glass", "chrome"):
+        raise LightstageError(None, f"--object {text!r}: the object is glass or chrome")
+    if not place:
+        return kind, None, None
+    vals = _floats(place, "--object position", 4)
+    if vals[3] <= 0:
+        raise LightstageError(None, f"--object {text!r}: the radius must be positive")
+    return kind, tuple(vals[:3]), vals[3]
+
+
 def run(args):
     from lightstage.simulate.stage import SimulationOptions, parse_cameras, simulate
+    kind, centre, radius = _object(args.object)
+    bits = tuple(int(b) for b in _floats(args.matte_bits, "--matte-bits", 2))
+    if min(bits) < 1 or max(bits) > 16:
+        raise LightstageError(None, f"--matte-bits {args.matte_bits!r} must be 1 to 16")
+    region = tuple(_floats(args.matte_region, "--matte-region", 4))
+    if not (region[0] < region[1] and region[2] < region[3]):
+        raise LightstageError(None, f"--matte-region {args.matte_region!r} is empty")
+    if args.cloth_bounce < 1:
+        raise LightstageError(None, "--cloth-bounce needs at least 1 ray")
     opts = SimulationOptions(
         out=args.out, mesh=args.mesh,
         grid=None if args.lights else _pair(args.grid, "x", "--grid"),
@@ -70,7 +132,10 @@ def run(args):
         light_color=tuple(_floats(args.light_color, "--light-color", 3)),
         artifacts=args.artifacts,
         exposures=_floats(args.exposures, "--exposures") if args.exposures else None,
-        seed=args.seed, encoding=args.encoding, format=args.format)
+        seed=args.seed, encoding=args.encoding, format=args.format,
+        clothing=_clothing(args.clothing), cloth_bounce=args.cloth_bounce,
+        backdrop=args.backdrop, object=kind, object_center=centre, object_radius=radius,
+        polarized=args.polarized, matte=args.matte, matte_bits=bits, matte_region=region)
     if opts.lights is not None and opts.lights < 4:
         raise LightstageError(None, "--lights needs at least 4 lights")
     if min(opts.light_color) <= 0:

@@ -3,7 +3,10 @@
 ``SurfaceSample`` holds, per camera pixel that hits the subject, the surface point, normals,
 view direction and reflectance. :func:`shade` gives the diffuse and specular radiance of those
 points under a batch of directional lights of unit irradiance (the capture's radiometric
-convention), with cast shadows traced by Embree. Everything here is the simulator's own
+convention), with cast shadows traced by Embree, plus (scenes with ``cloth_bounce``) one bounce
+of indirect light from the cloth onto the head (:mod:`.interreflection`). Pixels that see the
+glass or chrome object or the backdrop are not in a ``SurfaceSample``: :mod:`.optics` renders
+them. Everything here is the simulator's own
 physics; ground truth (``truth.py``) and capture frames (``capture.py``) are built from it.
 """
 
@@ -17,7 +20,7 @@ from .. import brdf, skin
 from ..camera import Camera
 from ..sphere import normalize
 from .materials import SurfaceMaterial
-from .scene import HEAD, Scene
+from .scene import HEAD, OBJECT, Scene
 
 #: Shadow rays start this far (metres) off the surface, along the geometric normal.
 SHADOW_EPSILON = 2e-4
@@ -37,6 +40,8 @@ class SurfaceSample:
     depth: np.ndarray          # (P,) camera z
     material: SurfaceMaterial
     uv: np.ndarray | None = None  # (P, 2) head texture coordinates (zeros on the torso)
+    #: the cloth seen from each head point (interreflection.ClothView), made on first use
+    cloth_view: object | None = None
 
     def __len__(self):
         return len(self.pixel)
@@ -62,10 +67,13 @@ class SurfaceSample:
 
 def sample_camera(scene: Scene, camera: Camera, u=None, v=None) -> SurfaceSample:
     """Trace one ray per pixel (centres, or the given ``(u, v)`` positions of each pixel, e.g.
-    distorted ones) and describe the surface where they hit."""
+    distorted ones) and describe the subject's surface where they hit (pixels that see the
+    object or nothing are left out)."""
     origins, dirs = camera.rays(u, v)
     hits = scene.tracer.intersect(origins, dirs)
-    pixel = np.flatnonzero(hits.valid.ravel())
+    valid = hits.valid.ravel()
+    part_all = scene.part_of_geom[np.maximum(hits.geom.ravel(), 0)]
+    pixel = np.flatnonzero(valid & (part_all != OBJECT))
     geom = hits.geom.ravel()[pixel]
     prim = hits.prim.ravel()[pixel]
     bu, bv = hits.u.ravel()[pixel], hits.v.ravel()[pixel]
@@ -75,21 +83,22 @@ def sample_camera(scene: Scene, camera: Camera, u=None, v=None) -> SurfaceSample
     normals = np.zeros_like(points)
     geom_normals = np.zeros_like(points)
     uv = np.zeros((len(pixel), 2))
+    part = scene.part_of_geom[geom]
     for k, mesh in enumerate(scene.meshes):
         sel = geom == k
         if not np.any(sel):
             continue
         normals[sel] = mesh.interpolate(mesh.normals, prim[sel], bu[sel], bv[sel])
         geom_normals[sel] = mesh.face_normals()[prim[sel]]
-        if k == HEAD and mesh.uvs is not None:
+        if scene.part_of_geom[k] == HEAD and mesh.uvs is not None:
             uv[sel] = mesh.interpolate(mesh.uvs, prim[sel], bu[sel], bv[sel])
     normals = normalize(normals)
     views = camera.view_directions(points)
     flip = np.sum(geom_normals * views, axis=1) < 0
     geom_normals[flip] *= -1
     _, _, depth = camera.project(points)
-    material = scene.material(geom, points)
-    return SurfaceSample(camera, pixel, geom, points, normals, geom_normals, views, depth,
+    material = scene.material(part, points)
+    return SurfaceSample(camera, pixel, part, points, normals, geom_normals, views, depth,
                          material, uv)
 
 
@@ -118,6 +127,9 @@ def shade(scene: Scene, sample: SurfaceSample, lights: np.ndarray, shadows: bool
 
     diffuse:  ``|rho_d| normalize(d0 + f (d0 - s)) max(n.l, 0) / pi``  (eqs. 6-7, Lambertian)
     specular: ``rho_s D G F / (4 n.v)``                                  (eq. 8, Torrance-Sparrow)
+
+    With ``scene.desc.cloth_bounce`` the diffuse part of head points also holds the light the
+    lit cloth reflects onto them (:func:`.interreflection.cloth_bounce`, one bounce).
     """
     lights = np.asarray(lights, dtype=np.float64).reshape(-1, 3)
     n = sample.normals[:, None, :]
@@ -139,4 +151,7 @@ def shade(scene: Scene, sample: SurfaceSample, lights: np.ndarray, shadows: bool
     spec = brdf.specular_radiance(n, v, l, mat.roughness[:, None], mat.specular[:, None],
                                   mat.eta) * vis
     specular = np.repeat(spec[..., None].astype(np.float32), 3, axis=-1)
+    if scene.desc.cloth_bounce and shadows:
+        from .interreflection import cloth_bounce
+        diffuse += cloth_bounce(scene, sample, lights)
     return diffuse, specular

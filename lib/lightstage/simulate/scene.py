@@ -1,5 +1,10 @@
 """The virtual subject: a head mesh with skin, a torso with cloth, and an Embree scene.
 
+Optionally (the paper's section 3.4 and appendix): one bounce of indirect light from the cloth
+onto the face (``cloth_bounce``, :mod:`.interreflection`), a backdrop that shows the light
+stage's lights where the camera sees no geometry (``backdrop``), and a glass or chrome sphere
+(``object``) whose reflections and refractions are traced to the backdrop (:mod:`.optics`).
+
 The head is any mesh in the stage frame (the shipped Lee Perry-Smith scan by default); the
 torso and shoulders are an elliptic cylinder with a closed top placed below it, so that low
 lights are blocked as in the paper's fig. 4(b). A :class:`SceneDescription` (saved as
@@ -24,7 +29,7 @@ from .materials import ClothMaterial, SkinMaterial, SurfaceMaterial
 
 log = get_logger(__name__)
 
-HEAD, TORSO = 0, 1
+HEAD, TORSO, OBJECT = 0, 1, 2
 
 
 def default_mesh_path() -> Path:
@@ -45,6 +50,20 @@ class SceneDescription:
     #: constant overrides of skin maps, e.g. {"specular": 0, "alpha1": 0} for a Lambertian
     #: subject; keys: albedo (RGB), alpha0, alpha1, roughness, specular
     skin_overrides: dict = field(default_factory=dict)
+    #: one bounce of indirect light from the cloth onto the head: hemisphere directions traced
+    #: per head point (0: no interreflection, the default; see .interreflection)
+    cloth_bounce: int = 0
+    #: pixels that see no subject see the light stage: light i fills its cell (see .optics)
+    backdrop: bool = False
+    #: a "glass" or "chrome" sphere seen against the backdrop (None: no object)
+    object: str | None = None
+    object_center: tuple = (0.24, 0.0, 0.12)
+    object_radius: float = 0.05
+    #: glass: index of refraction and RGB transmittance along one diameter; chrome: reflectance
+    object_eta: float = 1.5
+    object_tint: tuple = (0.9, 0.96, 0.92)
+    #: sub-rays per pixel side for the backdrop and the object (the pixel footprint)
+    optics_samples: int = 2
 
     def to_json(self, path) -> None:
         Path(path).write_text(json.dumps(asdict(self), indent=1))
@@ -52,8 +71,9 @@ class SceneDescription:
     @classmethod
     def from_json(cls, path) -> "SceneDescription":
         d = json.loads(Path(path).read_text())
-        for k in ("skin_albedo", "cloth_albedo"):
-            d[k] = tuple(d[k])
+        for k in ("skin_albedo", "cloth_albedo", "object_center", "object_tint"):
+            if k in d:
+                d[k] = tuple(d[k])
         return cls(**d)
 
 
@@ -79,7 +99,21 @@ class Scene:
             meshes.append(self.torso)
         else:
             self.torso = None
+        #: the subject alone (head, torso): what paths from the object can end on
+        self.subject_tracer = None
+        self.object = None
+        if desc.object is not None:
+            if desc.object not in ("glass", "chrome"):
+                raise ValueError(f"object {desc.object!r} is neither 'glass' nor 'chrome'")
+            self.object = sphere_mesh(desc.object_center, desc.object_radius)
+            self.subject_tracer = Tracer(list(meshes))
+            meshes.append(self.object)
+        #: the part (HEAD, TORSO, OBJECT) of each Embree geometry id
+        self.part_of_geom = np.array([HEAD] + [TORSO] * (self.torso is not None)
+                                     + [OBJECT] * (self.object is not None))
         self.tracer = Tracer(meshes)
+        if self.subject_tracer is None:
+            self.subject_tracer = self.tracer
         lo, hi = self.head.bounds
         log.info("subject: %s, %d triangles, %.3f x %.3f x %.3f m%s", path.name,
                  len(self.head.faces), *(hi - lo), ", with torso" if self.torso else "")
@@ -127,6 +161,15 @@ def placement(path: Path, mesh: Mesh) -> np.ndarray:
     M[:3, :3] *= s
     M[:3, 3] = -s * 0.5 * (lo + hi)
     return M
+
+
+def sphere_mesh(center, radius: float, subdivisions: int = 5) -> Mesh:
+    """An icosphere (for shadows and first hits; :mod:`.optics` intersects the exact sphere)."""
+    import trimesh
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    v = np.asarray(s.vertices, dtype=np.float64)
+    return Mesh(v * radius + np.asarray(center, dtype=np.float64), np.asarray(s.faces), None,
+                v, "object")
 
 
 def torso_mesh(head: Mesh, depth: float = 0.55, segments: int = 64) -> Mesh:

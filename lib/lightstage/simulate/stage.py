@@ -12,6 +12,14 @@
                                      specular_energy, mask, subject_mask, depth
     OUT/truth/artifacts.json         lights with flare and bar (with --artifacts)
     OUT/contact_sheet.png, OUT/mosaic_<camera>.png     pictures (paper figs. 5 and 3)
+    OUT/<camera>/cross/, parallel/   polarised passes (with --polarized, manifest "polarized")
+    OUT/matte/<camera>/<pattern>.exr coded backdrop patterns for environment matting (with
+                                     --matte; manifest extension "x-environment-matte")
+
+Options beyond the plain capture (the paper's section 3.4, fig. 9 and appendix):
+``clothing`` (cloth colour and one bounce of its light onto the face, .interreflection),
+``backdrop`` and ``object`` (the light stage seen behind the subject and through a glass or
+chrome sphere, .optics), ``polarized`` (cross- and parallel-polarised passes) and ``matte``.
 
 The capture is written into a temporary directory beside OUT and renamed into place, so an
 interrupted run leaves no half capture.
@@ -19,6 +27,7 @@ interrupted run leaves no half capture.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from concurrent.futures import ThreadPoolExecutor
@@ -35,6 +44,7 @@ from ..camera import Camera
 from ..errors import LightstageError
 from ..log import get_logger, progress
 from . import artifacts as art
+from . import optics
 from .render import SurfaceSample, sample_camera, shade
 from .scene import Scene, SceneDescription
 from .truth import truth_maps
@@ -73,6 +83,21 @@ class SimulationOptions:
     field_height: float = 0.34                # metres of the subject the image height spans
     target: tuple[float, float, float] = (0.0, -0.02, 0.02)
     scene: SceneDescription | None = None
+    #: cloth albedo RGB of the torso, with one bounce of its light onto the face (section 3.4)
+    clothing: tuple[float, float, float] | None = None
+    cloth_bounce: int = 64                    # hemisphere rays per head point (with clothing)
+    #: the light stage seen where the camera sees no subject (lights fill their cells)
+    backdrop: bool = False
+    #: "glass" or "chrome": a sphere seen against the backdrop (implies the backdrop)
+    object: str | None = None
+    object_center: tuple[float, float, float] | None = None
+    object_radius: float | None = None
+    #: cross- and parallel-polarised passes (fig. 9): cross = D / 2, parallel = D / 2 + S
+    polarized: bool = False
+    #: coded backdrop patterns for environment matting (needs backdrop or object)
+    matte: bool = False
+    matte_bits: tuple[int, int] = (9, 9)
+    matte_region: tuple[float, float, float, float] = (135.0, 225.0, 45.0, 135.0)
 
 
 def parse_cameras(spec: str) -> list[CameraPlacement]:
@@ -117,8 +142,11 @@ def simulate(options: SimulationOptions) -> Path:
         if not (out / "capture.json").is_file():
             raise LightstageError(out, "exists and is not a capture; refusing to overwrite it")
     rng = np.random.default_rng(options.seed)
-    desc = options.scene or SceneDescription(mesh=options.mesh, seed=options.seed)
+    desc = scene_description(options)
     scene = Scene(desc)
+    if options.matte and not optics.active(scene):
+        raise LightstageError(None, "--matte needs a backdrop to show the patterns on "
+                              "(--backdrop or --object)")
     basis = make_basis(options)
     cameras = [make_camera(p, options) for p in options.cameras]
     color = np.asarray(options.light_color, dtype=np.float64)
@@ -155,6 +183,16 @@ def simulate(options: SimulationOptions) -> Path:
         if len(stops) > 1:
             manifest["exposures"] = [{"stop": 0}] + [
                 {"stop": s, "frames": f"{{camera}}/ev{s:+g}/{{light:04d}}.{ext}"} for s in stops if s != 0]
+        if options.polarized:
+            manifest["polarized"] = {k: f"{{camera}}/{k}/{{light:04d}}.{ext}"
+                                     for k in ("cross", "parallel")}
+        if options.matte:
+            region = optics.MatteRegion(*options.matte_region)
+            manifest["x-environment-matte"] = {
+                "frames": "matte/{camera}/{pattern}." + ext, "code": "gray",
+                "bits": list(options.matte_bits), "region": region.to_dict(),
+                "patterns": [p[0] for p in optics.matte_patterns(options.matte_bits)],
+                "level": matte_level(ext, gain)}
         scene.head.write_obj(tmp / "face.obj")
         (tmp / "truth").mkdir()
         desc_saved = SceneDescription(**{**desc.__dict__, "mesh": "../face.obj",
@@ -193,6 +231,25 @@ def simulate(options: SimulationOptions) -> Path:
     return out
 
 
+def scene_description(options: SimulationOptions) -> SceneDescription:
+    """The scene ``options`` ask for: ``options.scene`` (or the default subject) with the
+    clothing, backdrop and object options applied."""
+    desc = options.scene or SceneDescription(mesh=options.mesh, seed=options.seed)
+    changes = {}
+    if options.clothing is not None:
+        changes.update(cloth_albedo=tuple(float(c) for c in options.clothing),
+                       cloth_bounce=int(options.cloth_bounce))
+    if options.backdrop or options.object:
+        changes["backdrop"] = True
+    if options.object:
+        changes["object"] = options.object
+        if options.object_center is not None:
+            changes["object_center"] = tuple(options.object_center)
+        if options.object_radius is not None:
+            changes["object_radius"] = float(options.object_radius)
+    return dataclasses.replace(desc, **changes) if changes else desc
+
+
 def _render_camera(scene, cam: Camera, basis, color, intensity, options, rng, tmp: Path, stops,
                    ext, encoding, gain):
     """Render, degrade and write one camera's frames; returns its manifest entry, its frames
@@ -219,6 +276,10 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
         seen = sample_camera(scene, cam, und[..., 0], und[..., 1])
     else:
         seen = ideal
+    escapes = None
+    if optics.active(scene):  # the backdrop and the object, through the same (lens) rays
+        escapes = optics.trace_escapes(scene, cam, *((und[..., 0], und[..., 1])
+                                                      if arts is not None else ()))
     truth_dir = tmp / "truth" / cam.name
     truth_dir.mkdir(parents=True)
     for name, img in truth_maps(scene, ideal).items():
@@ -253,6 +314,7 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
         idx = np.arange(start, min(len(basis), start + LIGHT_BATCH))
         d, s = shade(scene, seen, basis.directions[idx])
         clean = d + s                                                       # (P, B, 3)
+        backdrop = None if escapes is None else optics.light_frames(escapes, basis, idx)
         if seen is ideal:
             functions[np.ix_(present, idx)] = clean[lattice[present]]
         else:
@@ -262,7 +324,20 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
             pending.pop(0).result()
         for b, i in enumerate(idx):
             frame = seen.to_image(clean[:, b])
+            if backdrop is not None:
+                frame = frame + backdrop[b]
             encode = art.srgb_encode if encoding == "srgb" else None
+            if options.polarized:
+                # ideal polarisers: the specular reflection (and the lights seen directly or
+                # through the object) keep the light's polarisation, the diffuse light is
+                # depolarised, so the camera's polariser passes half of it either way
+                half = seen.to_image(0.5 * d[:, b])
+                parallel = half + seen.to_image(s[:, b])
+                if backdrop is not None:
+                    parallel = parallel + backdrop[b]
+                for kind, img in (("cross", half), ("parallel", parallel)):
+                    pending.extend(_write_polarized(writer, tmp, cam, i, kind, img, color,
+                                                    intensity[i], flat, arts, ext, encode, rng))
             if arts is None:
                 linear = frame * color * (1.0 if flat is None else flat[..., None])
                 for stop in stops:
@@ -281,8 +356,8 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
                 off = float(arts.bar_offset[np.flatnonzero(arts.bar_lights == i)[0]])
                 hidden = art.bar_image(cam, off).reshape(-1)[seen.pixel] < 0.5
                 lum = clean[:, b] @ np.array([0.2126, 0.7152, 0.0722])
-                lit = lum > 0.05 * max(lum.max(), 1e-12)
-                if np.mean(hidden & lit) > 0.02:
+                lit = lum > 0.05 * max(lum.max(initial=0.0), 1e-12)
+                if len(lit) and np.mean(hidden & lit) > 0.02:
                     bar_hides.append(int(i))
     truth_art = None
     if arts is not None:
@@ -290,8 +365,55 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
         # others darken only background or unlit skin, which changes nothing)
         truth_art = {"flare": arts.flare_lights.tolist(), "bar": sorted(bar_hides),
                      "bar_all": arts.bar_lights.tolist(), "dead": arts.dead_lights}
+    if options.matte:
+        _write_matte_patterns(tmp, cam, escapes, options, ext, encoding, gain, flat, arts)
     mosaic = pictures.reflectance_mosaic(functions, _lattice_shape(ideal), basis, cam)
     return entry, {"camera": cam.name, "frames": sheet}, mosaic, truth_art
+
+
+def _write_polarized(writer, tmp, cam, i, kind, radiance, color, intensity, flat, arts,
+                     ext, encode, rng):
+    """Queue one polarised frame (base exposure only); returns the pending writes."""
+    path = tmp / cam.name / kind / f"{i:04d}.{ext}"
+    path.parent.mkdir(exist_ok=True)
+    if arts is None:
+        sensor = radiance * color * (1.0 if flat is None else flat[..., None])
+        if ext != "exr":
+            sensor = np.clip(sensor, 0, 1)
+    else:
+        sensor = next(_degrade(cam, i, radiance, color, intensity, arts, [0.0], rng))[1]
+    if encode is not None:
+        sensor = encode(sensor)
+    return [writer.submit(imageio.write_image, path, sensor,
+                          dtype="uint16" if ext == "png" else "float")]
+
+
+def matte_level(ext: str, gain: float) -> float:
+    """Radiance of the lit stripes of the matting patterns: 1, or for integer frames low
+    enough that the camera's gain does not clip them."""
+    return 1.0 if ext == "exr" else 0.5 / gain
+
+
+def _write_matte_patterns(tmp, cam, escapes, options, ext, encoding, gain, flat, arts) -> None:
+    """The coded backdrop patterns (Zongker et al. 1999), through the same camera as the
+    frames (flat field, dark frame, encoding; no noise): every light off, the matte region
+    of the backdrop showing each stripe pattern at radiance :func:`matte_level`."""
+    d = tmp / "matte" / cam.name
+    d.mkdir(parents=True, exist_ok=True)
+    region = optics.MatteRegion(*options.matte_region)
+    level = matte_level(ext, gain)
+    for name, axis, bit in optics.matte_patterns(options.matte_bits):
+        img = optics.pattern_image(escapes, region, options.matte_bits, axis,
+                                   1 if name == "white" else bit, level)
+        if arts is not None:
+            img = img * arts.flat[..., None] + arts.dark
+        elif flat is not None:
+            img = img * flat[..., None]
+        if ext != "exr":
+            img = np.clip(img, 0, 1)
+        if encoding == "srgb":
+            img = art.srgb_encode(img)
+        imageio.write_image(d / f"{name}.{ext}", img, dtype="uint16" if ext == "png" else "float")
 
 
 def _write_pass(tmp, cam_name, light, stop, codes, ext, encode):
@@ -321,6 +443,8 @@ def _lattice(sample: SurfaceSample, rows: int = 14) -> tuple[np.ndarray, np.ndar
     """Pixel rows and columns of a regular lattice over the subject's bounding box, ``rows``
     high (the paper's fig. 3 samples 15 x 44 pixels of a 480 x 720 image)."""
     H, W = sample.shape
+    if len(sample) == 0:  # the camera sees no subject (e.g. only the object and backdrop)
+        return np.array([H // 2]), np.array([W // 2])
     y, x = np.divmod(sample.pixel, W)
     y0, y1, x0, x1 = y.min(), y.max() + 1, x.min(), x.max() + 1
     rows = max(1, min(rows, y1 - y0))

@@ -6,6 +6,10 @@ draws many directions from the environment image itself (importance sampled by r
 pixel solid angle, with a uniform share so dark regions are still sampled), weights each by
 radiance over probability, and shades them with visibility. Diffuse and specular parts are
 returned separately.
+
+:func:`render_frames` gives the ideal (noise-free, unclipped, white-light) frames of any
+lights, backdrop and object included; :func:`render_optics` the backdrop and the object under
+an environment (or any radiance function of direction), traced at the object's full detail.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import numpy as np
 from .. import brdf, sphere
 from ..camera import Camera
 from ..log import progress
+from . import optics
 from .render import SurfaceSample, sample_camera, shade, visibility
 from .scene import HEAD, Scene
 
@@ -53,6 +58,31 @@ def render_weighted(scene: Scene, sample: SurfaceSample, directions: np.ndarray,
         diffuse += np.einsum("pbc,bc->pc", d, weights[idx])
         specular += np.einsum("pbc,bc->pc", s, weights[idx])
     return Render(sample.to_image(diffuse), sample.to_image(specular))
+
+
+def render_frames(scene: Scene, camera: Camera, basis, lights) -> np.ndarray:
+    """The ideal frames ``(B, H, W, 3)`` float32 of ``lights`` (indices into ``basis``): the
+    subject under each light of unit irradiance, white, plus what the backdrop and the object
+    show (:mod:`.optics`): what a capture's frames hold before any sensor clips them."""
+    lights = np.asarray(lights, dtype=np.int64).reshape(-1)
+    sample = sample_camera(scene, camera)
+    out = np.zeros((len(lights), camera.height, camera.width, 3), np.float32)
+    esc = optics.trace_escapes(scene, camera) if optics.active(scene) else None
+    for start in range(0, len(lights), BATCH):
+        idx = lights[start:start + BATCH]
+        d, s = shade(scene, sample, basis.directions[idx])
+        for b in range(len(idx)):
+            out[start + b] = sample.to_image(d[:, b] + s[:, b])
+        if esc is not None:
+            out[start:start + len(idx)] += optics.light_frames(esc, basis, idx)
+    return out
+
+
+def render_optics(scene: Scene, camera: Camera, radiance) -> np.ndarray:
+    """The pixels that do not see the subject, ``(H, W, 3)``, when the backdrop shows
+    ``radiance``: a function from unit directions ``(Q, 3)`` to RGB ``(Q, 3)`` (e.g. a
+    lat-long lookup); zero on the subject's pixels."""
+    return optics.environment_image(optics.trace_escapes(scene, camera), radiance)
 
 
 def render_basis(scene: Scene, sample: SurfaceSample, basis, light_map: np.ndarray) -> Render:
@@ -163,5 +193,6 @@ def truth_maps(scene: Scene, sample: SurfaceSample) -> dict[str, np.ndarray]:
     }
 
 
-__all__ = ["Render", "render_weighted", "render_basis", "render_environment",
+__all__ = ["Render", "render_weighted", "render_basis", "render_environment", "render_frames",
+           "render_optics",
            "environment_samples", "specular_energy", "truth_maps", "visibility"]
