@@ -146,10 +146,6 @@ def test_fig12_left_resynthesised_for_right(tmp_path):
     err_copy = np.sqrt(np.mean((R_left - R_right)[:, valid] ** 2))
     print(f"fig. 12: left->right RMS error {err:.4e} resynthesised, {err_copy:.4e} copied "
           f"({len(ys)} points)")
-    import os
-    if os.environ.get("LS_DEBUG"):
-        np.savez("/tmp/fig12.npz", D=D, S=S, normal=normal, a0=a0, a1=a1, lit=lit, v0=v0, vn=vn,
-                 R_left=R_left, R_right=R_right, pts=pts, valid=valid, ys=ys, xs=xs)
     assert err < err_copy
 
 
