@@ -13,17 +13,21 @@ bilinearly at each hit.
 
 Caches (what "moving the camera does not reload the asset" means): the asset's data and texel
 geometry per asset; per layer and lighting, the relit diffuse base (straight from the
-compressed coefficients) and the chroma-shift slope of every texel computed so far. A camera
-move then costs the rays, the specular resynthesis of the visible texels and the slopes of
-newly visible ones; turning the dome costs the lighting caches.
+compressed coefficients) and the chroma-shift slope of every texel computed so far; per camera
+view (the last :data:`VIEW_CACHE` views), the rays' hits, each hit's texel footprint, the
+layers' blend shares and the decoded functions of the texels to resynthesise. A camera move
+then costs the rays, the specular resynthesis of the visible texels and the slopes of newly
+visible ones; turning the dome at an unchanged view costs only the lighting-dependent sums.
 """
 
 from __future__ import annotations
 
 import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse
 
 from .. import sphere
 from ..basis import LightBasis
@@ -39,8 +43,17 @@ log = get_logger(__name__)
 
 #: Keeps the view-dependent blend finite at a capture camera's own view.
 BLEND_EPSILON = 1e-6
+#: A layer whose share of a texel's blend is below this is left out there (the others'
+#: shares renormalised): at a capture camera the other layers' shares are ~1e-6, and
+#: resynthesising them would cost most of a relight for no visible change.
+MIN_SHARE = 1e-4
+#: Texels seen within this angle of a layer's own camera (cosine) are relit straight from the
+#: compressed coefficients: resynthesis for the source view is the identity.
+SAME_VIEW_COS = np.cos(1e-3)
 #: Lighting of the fallback-drawn meshes is evaluated on this grid.
 FALLBACK_GRID = (32, 16)
+#: Camera views whose lighting-independent work the renderer keeps (see the module doc).
+VIEW_CACHE = 2
 
 
 @dataclass
@@ -74,7 +87,7 @@ class FaceAsset:
         self.eta = float(getattr(self.asset.view, "eta", 1.4) or 1.4)
         self.lut = light_lookup(self.basis)
         self._lighting_key = None
-        self._base: dict[int, np.ndarray] = {}
+        self._projected: dict = {}
         self._slope: dict[int, np.ndarray] = {}
         self._slope_done: dict[int, np.ndarray] = {}
 
@@ -85,16 +98,34 @@ class FaceAsset:
         self._lighting_key = key
         self.light_map = np.asarray(light_map, np.float64)
         self.weights = self.light_map * self.basis.solid_angles[:, None]
-        self._base.clear()
+        self._projected: dict = {}
         self._slope.clear()
         self._slope_done.clear()
 
-    def base(self, c: int) -> np.ndarray:
-        """Layer ``c``'s diffuse part relit at its own view, every texel: ``(H, W, 3)``."""
-        if c not in self._base:
-            comp = self.asset.layers[c].component("diffuse")
-            self._base[c] = comp.relight(self.weights[None])[0].astype(np.float64)
-        return self._base[c]
+    def relit_source(self, c: int, which: str, rows, cols) -> np.ndarray:
+        """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
+        coefficients: the weights are projected onto each tile's bases once per lighting, then
+        ``k`` multiply-adds a texel and channel): ``(m, 3)``."""
+        comp = self.asset.layers[c].component(which)
+        if comp is None:
+            return np.zeros((len(rows), 3))
+        key = (c, which)
+        if key not in self._projected:
+            if hasattr(comp, "project"):
+                self._projected[key] = comp.project(self.weights[None].astype(np.float32))
+            else:                                   # stored uncompressed
+                self._projected[key] = None
+        proj = self._projected[key]
+        if proj is None:
+            return comp.relight(self.weights[None])[0][rows, cols].astype(np.float64)
+        P, M = proj
+        t = comp.tile_index(rows, cols)
+        a = comp.coefficients[rows, cols].astype(np.float64)               # (m, K)
+        out = np.empty((len(a), 3))
+        for tile in np.unique(t):                  # one (s, K) x (K, 3) product per tile
+            sel = t == tile
+            out[sel] = a[sel] @ P[tile, :, 0, :].astype(np.float64) + M[tile, 0, :]
+        return out
 
     def slope(self, c: int, rows: np.ndarray, cols: np.ndarray, D: np.ndarray) -> np.ndarray:
         """The chroma-shift slopes of layer ``c`` at texels (computed once per lighting)."""
@@ -127,6 +158,7 @@ class Renderer:
         self._faces: dict[str, FaceAsset] = {}
         self._tracer = None
         self._tracer_key = None
+        self._views: OrderedDict = OrderedDict()
 
     # -- caches --------------------------------------------------------------------------------
     def face(self, item: FaceItem) -> FaceAsset:
@@ -152,10 +184,31 @@ class Renderer:
             self._kinds = kinds
             self._meshes = meshes
             self._tracer_key = key
+            self._views.clear()
         return self._tracer
 
+    def _view(self, camera: Camera, tracer) -> dict:
+        """The lighting-independent work for ``camera`` (cached): its rays' hits, and per
+        render item whatever :meth:`_shade_face` keeps."""
+        key = (camera.width, camera.height, camera.projection, camera.K.tobytes(),
+               camera.camera_from_world.tobytes(),
+               None if camera.distortion is None else camera.distortion.tobytes())
+        view = self._views.get(key)
+        if view is None:
+            origins, dirs = camera.rays()
+            view = {"hits": tracer.intersect(origins, dirs), "dirs": dirs, "items": {}}
+            self._views[key] = view
+            while len(self._views) > VIEW_CACHE:
+                self._views.popitem(last=False)
+        self._views.move_to_end(key)
+        return view
+
     # -- rendering -----------------------------------------------------------------------------
-    def render(self, items: RenderItems, camera: Camera) -> RenderResult:
+    def render(self, items: RenderItems, camera: Camera,
+               components=("diffuse", "specular"), output: str = "beauty") -> RenderResult:
+        """Render ``camera``'s view. ``components``: which parts of the faces' reflectance
+        (diffuse, specular); ``output``: ``beauty``, or a fitted map of the faces seen through
+        the camera (``normal``, ``albedo``, ``specular_energy``, ``roughness``, ...)."""
         H, W = camera.height, camera.width
         rgb = np.zeros((H * W, 3), np.float32)
         alpha = np.zeros(H * W, np.float32)
@@ -164,19 +217,26 @@ class Renderer:
         stats = {"texels": 0}
         if tracer is None:
             return RenderResult(rgb.reshape(H, W, 3), alpha.reshape(H, W), face_px.reshape(H, W), stats)
-        origins, dirs = camera.rays()
-        hits = tracer.intersect(origins, dirs)
+        view = self._view(camera, tracer)
+        hits, dirs = view["hits"], view["dirs"]
         geom = hits.geom.ravel()
         alpha[geom >= 0] = 1.0
         for g, (kind, k) in enumerate(self._kinds):
-            sel = np.flatnonzero(geom == g)
+            cache = view["items"].setdefault(g, {})
+            if "sel" not in cache:
+                sel = np.flatnonzero(geom == g)
+                cache["sel"] = (sel, hits.prim.ravel()[sel], hits.u.ravel()[sel],
+                                hits.v.ravel()[sel])
+            sel, prim, bu, bv = cache["sel"]
             if not len(sel):
                 continue
-            prim = hits.prim.ravel()[sel]
-            bu, bv = hits.u.ravel()[sel], hits.v.ravel()[sel]
             if kind == "face":
                 item = items.faces[k]
-                rgb[sel] = self._shade_face(item, items.lights, camera, prim, bu, bv, stats)
+                if output == "beauty":
+                    rgb[sel] = self._shade_face(item, items.lights, camera, prim, bu, bv, stats,
+                                                tuple(components), cache)
+                else:
+                    rgb[sel] = self._map(item, output, prim, bu, bv)
                 face_px[sel] = True
             else:
                 mesh = self._meshes[g]
@@ -185,65 +245,128 @@ class Renderer:
                 rgb[sel] = _fallback(items.meshes[k].color, n, items.lights)
         return RenderResult(rgb.reshape(H, W, 3), alpha.reshape(H, W), face_px.reshape(H, W), stats)
 
-    def _shade_face(self, item: FaceItem, rig: LightRig, camera: Camera, prim, bu, bv, stats):
+    def _shade_face(self, item: FaceItem, rig: LightRig, camera: Camera, prim, bu, bv, stats,
+                    components=("diffuse", "specular"), cache: dict | None = None):
+        cache = {} if cache is None else cache
         fa = self.face(item)
         M = item.world_from_asset
         R = M[:3, :3] / np.cbrt(abs(np.linalg.det(M[:3, :3])))
         # the lighting in the asset's frame: the asset's basis turned into the world
         light_map = _asset_light_map(rig, fa.basis, R)
         fa.set_lighting(_key(light_map), light_map)
-        # hit -> uv -> bilinear texel footprint
+        if "footprint" not in cache:
+            # hit -> uv -> bilinear texel footprint
+            uv = fa.mesh.interpolate(fa.mesh.uvs, prim, bu, bv)
+            Ht, Wt = fa.shape
+            x = uv[:, 0] * Wt - 0.5
+            y = (1.0 - uv[:, 1]) * Ht - 0.5
+            x0 = np.floor(x).astype(np.int64)
+            y0 = np.floor(y).astype(np.int64)
+            fx, fy = x - x0, y - y0
+            taps_r = np.stack([y0, y0, y0 + 1, y0 + 1], 1).clip(0, Ht - 1)
+            taps_c = np.stack([x0, x0 + 1, x0, x0 + 1], 1).clip(0, Wt - 1)
+            taps_w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+            flat = taps_r * Wt + taps_c
+            need, inverse = np.unique(flat.ravel(), return_inverse=True)
+            rows, cols = np.divmod(need, Wt)
+            cache["footprint"] = (taps_w, inverse.reshape(flat.shape), rows, cols)
+        taps_w, inverse, rows, cols = cache["footprint"]
+        relit, weight = self._texels(fa, M, camera, rows, cols, components, cache)
+        stats["texels"] += len(rows)
+        if "splat" not in cache:
+            # hits <- texels: the taps' weights over the texels that have data, normalised
+            tw = taps_w * weight[inverse]
+            total = tw.sum(1, keepdims=True)
+            tw = np.where(total > 0, tw / np.maximum(total, 1e-30), 0.0)
+            cache["splat"] = scipy.sparse.csr_matrix(
+                (tw.ravel(), (np.repeat(np.arange(len(tw)), 4), inverse.ravel())),
+                shape=(len(tw), len(rows)))
+        return (cache["splat"] @ relit).astype(np.float32)
+
+    def _map(self, item: FaceItem, key: str, prim, bu, bv) -> np.ndarray:
+        """A fitted map of the face at the hits (nearest texel), as RGB."""
+        fa = self.face(item)
         uv = fa.mesh.interpolate(fa.mesh.uvs, prim, bu, bv)
         Ht, Wt = fa.shape
-        x = uv[:, 0] * Wt - 0.5
-        y = (1.0 - uv[:, 1]) * Ht - 0.5
-        x0 = np.floor(x).astype(np.int64)
-        y0 = np.floor(y).astype(np.int64)
-        fx, fy = x - x0, y - y0
-        taps_r = np.stack([y0, y0, y0 + 1, y0 + 1], 1).clip(0, Ht - 1)
-        taps_c = np.stack([x0, x0 + 1, x0, x0 + 1], 1).clip(0, Wt - 1)
-        taps_w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
-        flat = taps_r * Wt + taps_c
-        need, inverse = np.unique(flat.ravel(), return_inverse=True)
-        rows, cols = np.divmod(need, Wt)
-        relit, weight = self._texels(fa, M, camera, rows, cols)
-        stats["texels"] += len(need)
-        tw = taps_w * weight[inverse].reshape(flat.shape)
-        total = tw.sum(1, keepdims=True)
-        value = np.einsum("pk,pkc->pc", tw, relit[inverse].reshape(flat.shape + (3,)))
-        return np.where(total > 0, value / np.maximum(total, 1e-30), 0.0).astype(np.float32)
+        c = np.clip((uv[:, 0] * Wt).astype(np.int64), 0, Wt - 1)
+        r = np.clip(((1.0 - uv[:, 1]) * Ht).astype(np.int64), 0, Ht - 1)
+        img = fa.asset.image(key)
+        values = img[r, c].astype(np.float32)
+        if values.shape[1] == 1:
+            values = np.repeat(values, 3, axis=1)
+        return values[:, :3]
 
-    def _texels(self, fa: FaceAsset, M, camera: Camera, rows, cols):
-        """Relit values ``(m, 3)`` of texels seen from ``camera`` and their total layer
-        weight ``(m,)`` (0: no layer has the texel)."""
+    def _texel_view(self, fa: FaceAsset, M, camera: Camera, rows, cols) -> tuple[list, np.ndarray]:
+        """What relighting texels ``(rows, cols)`` seen from ``camera`` needs that does not
+        depend on the lighting: per contributing layer its texels, blend shares, which of them
+        it sees from its own camera, and the decoded functions of the others; and the total
+        blend weight ``(m,)``."""
         R = M[:3, :3] / np.cbrt(abs(np.linalg.det(M[:3, :3])))
         points = fa.geometry.points[rows, cols] @ M[:3, :3].T + M[:3, 3]
         vn = camera.view_directions(points) @ R          # into the asset's frame
         normal = fa.normals[rows, cols]
-        total = np.zeros((len(rows), 3))
-        wsum = np.zeros(len(rows))
-        for c, layer in enumerate(fa.asset.layers):
+        layers = fa.asset.layers
+        # blend weights of every layer first: those that contribute nothing are skipped
+        weights = np.zeros((len(layers), len(rows)))
+        views = []
+        for c, layer in enumerate(layers):
             cov = layer.weight[rows, cols].astype(np.float64)
-            has = cov > 0
-            if not np.any(has):
+            v0 = layer.view_directions[rows, cols].astype(np.float64)
+            weights[c] = np.where(cov > 0, cov / (1.0 - np.sum(v0 * vn, -1) + BLEND_EPSILON), 0)
+            views.append(v0)
+        wsum = weights.sum(0)
+        share = weights / np.maximum(wsum, 1e-30)
+        share = np.where(share > MIN_SHARE, share, 0.0)
+        share /= np.maximum(share.sum(0), 1e-30)
+        plan = []
+        for c, layer in enumerate(layers):
+            has = np.flatnonzero(share[c] > 0)
+            if not len(has):
                 continue
             r, q = rows[has], cols[has]
-            lt = layer.decode(r, q)
-            v0 = lt.view_directions.astype(np.float64)
-            vnh = vn[has]
-            spec = np.zeros((1, len(r), 3))
-            specular_splat(np.ascontiguousarray(lt.specular, np.float32),
-                           np.ascontiguousarray(lt.shadow, np.bool_), normal[has], v0, vnh,
-                           fa.basis.directions, fa.light_map[None], fa.basis.solid_angles,
-                           fa.lut, fa.eta, _white(), spec)
-            slope = fa.slope(c, r, q, lt.diffuse)
-            value = fa.base(c)[r, q] + shift_factor(normal[has], v0, vnh, fa.alpha0[r, q],
-                                                     fa.alpha1[r, q])[:, None] * slope + spec[0]
-            w = cov[has] / (1.0 - np.sum(v0 * vnh, -1) + BLEND_EPSILON)
-            total[has] += w[:, None] * value
-            wsum[has] += w
-        relit = np.where(wsum[:, None] > 0, total / np.maximum(wsum, 1e-30)[:, None], 0.0)
-        return relit, (wsum > 0).astype(np.float64)
+            v0, vnh = views[c][has], vn[has]
+            same = np.sum(v0 * vnh, -1) > SAME_VIEW_COS      # the layer's own camera
+            entry = {"c": c, "has": has, "share": share[c][has, None], "same": same,
+                     "rs": r[same], "qs": q[same], "other": None}
+            other = ~same
+            if np.any(other):
+                ro, qo = r[other], q[other]
+                v0o, vno, no = v0[other], vnh[other], normal[has][other]
+                entry["other"] = (ro, qo, layer.decode(ro, qo), v0o, vno, no, shift_factor(
+                    no, v0o, vno, fa.alpha0[ro, qo], fa.alpha1[ro, qo])[:, None])
+            plan.append(entry)
+        return plan, (wsum > 0).astype(np.float64)
+
+    def _texels(self, fa: FaceAsset, M, camera: Camera, rows, cols, components,
+                cache: dict | None = None):
+        """Relit values ``(m, 3)`` of texels seen from ``camera`` and whether any layer has
+        them ``(m,)``."""
+        cache = {} if cache is None else cache
+        if "texels" not in cache:
+            cache["texels"] = self._texel_view(fa, M, camera, rows, cols)
+        plan, has_any = cache["texels"]
+        total = np.zeros((len(rows), 3))
+        for entry in plan:
+            c, same = entry["c"], entry["same"]
+            value = np.zeros((len(same), 3))
+            if np.any(same):
+                for which in components:
+                    value[same] += fa.relit_source(c, which, entry["rs"], entry["qs"])
+            if entry["other"] is not None:
+                ro, qo, lt, v0o, vno, no, shift = entry["other"]
+                other = ~same
+                if "specular" in components:
+                    spec = np.zeros((1, len(ro), 3))
+                    specular_splat(np.ascontiguousarray(lt.specular, np.float32),
+                                   np.ascontiguousarray(lt.shadow, np.bool_), no, v0o, vno,
+                                   fa.basis.directions, fa.light_map[None],
+                                   fa.basis.solid_angles, fa.lut, fa.eta, _white(), spec)
+                    value[other] += spec[0]
+                if "diffuse" in components:
+                    slope = fa.slope(c, ro, qo, lt.diffuse)
+                    value[other] += fa.relit_source(c, "diffuse", ro, qo) + shift * slope
+            total[entry["has"]] += entry["share"] * value
+        return total, has_any
 
 
 def _key(light_map: np.ndarray) -> str:

@@ -209,7 +209,7 @@ class SceneReader:
                 continue
             if UsdGeom.Imageable(prim).ComputeVisibility(t) == UsdGeom.Tokens.invisible:
                 continue
-            world = M @ np.array(cache.GetLocalToWorldTransform(prim), np.float64).T
+            world = M @ _local_to_world(prim, cache, self.stage)
             if binding in prim.GetAppliedSchemas():
                 targets = prim.GetRelationship("lightStage:field").GetForwardedTargets()
                 if not targets:
@@ -223,6 +223,46 @@ class SceneReader:
             meshes.append(MeshItem(str(prim.GetPath()), _mesh(prim, t, world),
                                    _diffuse_color(prim, t)))
         return faces, meshes
+
+
+def _layer_frame(layer) -> tuple[float, str]:
+    """A layer's own ``metersPerUnit`` and ``upAxis`` (USD's fallbacks: 0.01 and Y)."""
+    root = layer.pseudoRoot
+    m = root.GetInfo("metersPerUnit") if root.HasInfo("metersPerUnit") else 0.01
+    up = root.GetInfo("upAxis") if root.HasInfo("upAxis") else "Y"
+    return float(m), str(up)
+
+
+def _local_to_world(prim, cache, stage) -> np.ndarray:
+    """``prim``'s local-to-world (column vectors), corrected for a referenced asset authored in
+    other units or with another up axis than the stage: USD composes the asset's numbers as
+    they are, so the correction (scale ``m_asset / m_stage``, and the turn between up axes) is
+    applied at the prim that brings the asset in (the reference's root)."""
+    from pxr import UsdGeom
+    l2w = np.array(cache.GetLocalToWorldTransform(prim), np.float64).T
+    stack = prim.GetPrimStack()
+    if not stack:
+        return l2w
+    asset_layer = stack[-1].layer                 # the weakest opinion: where it was authored
+    if asset_layer in stage.GetLayerStack(includeSessionLayers=True):
+        return l2w
+    m_stage = UsdGeom.GetStageMetersPerUnit(stage)
+    up_stage = str(UsdGeom.GetStageUpAxis(stage))
+    m_asset, up_asset = _layer_frame(asset_layer)
+    if abs(m_asset - m_stage) < 1e-12 and up_asset == up_stage:
+        return l2w
+    # the topmost ancestor whose opinions still come from the asset's layer
+    top = prim
+    parent = prim.GetParent()
+    while parent and not parent.IsPseudoRoot() and any(s.layer == asset_layer for s in parent.GetPrimStack()):
+        top, parent = parent, parent.GetParent()
+    C = np.eye(4) * (m_asset / m_stage)
+    C[3, 3] = 1.0
+    z_to_y = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float64)
+    if up_asset != up_stage:
+        C[:3, :3] = (z_to_y if up_asset == "Z" else z_to_y.T) @ C[:3, :3]
+    root_l2w = np.array(cache.GetLocalToWorldTransform(top), np.float64).T
+    return root_l2w @ C @ np.linalg.inv(root_l2w) @ l2w
 
 
 def _defining_layer(prim) -> str:

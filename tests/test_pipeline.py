@@ -1,0 +1,140 @@
+"""The distributed pipeline on a real dask.distributed cluster on loopback: identical results
+whatever the workers, a worker killed mid-run, a whole run interrupted and resumed."""
+
+from __future__ import annotations
+
+import filecmp
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from lightstage.simulate.stage import SimulationOptions, simulate
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    return simulate(SimulationOptions(out=tmp_path_factory.mktemp("pipe") / "cap", grid=(32, 16),
+                                      size=(96, 64), seed=3))
+
+
+def options(**kw):
+    from lightstage_pipeline import PipelineOptions
+    base = dict(tile=16, batch=64, tiles_per_task=1)
+    base.update(kw)
+    return PipelineOptions(**base)
+
+
+def same_tree(a: Path, b: Path) -> list[str]:
+    """Files that differ (or exist on one side only) between two asset folders."""
+    diff = []
+    cmp = filecmp.dircmp(a, b)
+
+    def walk(c, prefix=""):
+        diff.extend(prefix + n for n in c.left_only + c.right_only + c.funny_files)
+        _, mismatch, errors = filecmp.cmpfiles(c.left, c.right, c.common_files, shallow=False)
+        diff.extend(prefix + n for n in mismatch + errors)
+        for name, sub in c.subdirs.items():
+            walk(sub, prefix + name + "/")
+    walk(cmp)
+    return diff
+
+
+@pytest.fixture(scope="module")
+def reference(capture, tmp_path_factory):
+    """The single-process path (the same tasks, run in this process)."""
+    from lightstage_pipeline import run_pipeline
+    out = tmp_path_factory.mktemp("ref") / "face.usd"
+    report = run_pipeline(capture, out, options(workers=0))
+    return report
+
+
+def test_two_workers_identical_to_single_process(capture, reference, tmp_path):
+    from distributed import LocalCluster
+    from lightstage_pipeline import run_pipeline
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        report = run_pipeline(capture, tmp_path / "face.usd",
+                              options(scheduler=cluster.scheduler_address))
+    assert report.counts["ingest"]["done"] > 0
+    assert same_tree(reference.asset.parent, report.asset.parent) == []
+
+
+def test_killed_worker_still_gives_the_identical_asset(capture, reference, tmp_path):
+    from distributed import Client, LocalCluster
+    from lightstage_pipeline import run_pipeline
+    killed = []
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        client = Client(cluster)
+        work = tmp_path / "face.work"
+
+        def kill_one():
+            # wait until the run is under way (some pixel tiles assembled), then kill a worker
+            deadline = time.time() + 120
+            while time.time() < deadline:
+                if len(list((work / "field").glob("*/done/ingest/*"))) >= 3:
+                    pids = client.run(os.getpid)
+                    pid = sorted(pids.values())[0]
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+                    return
+                time.sleep(0.02)
+
+        t = threading.Thread(target=kill_one)
+        t.start()
+        report = run_pipeline(capture, tmp_path / "face.usd",
+                              options(scheduler=cluster.scheduler_address, work=work))
+        t.join()
+        client.close()
+    assert killed, "the run finished before a worker could be killed"
+    assert same_tree(reference.asset.parent, report.asset.parent) == []
+
+
+def test_interrupted_run_resumes_with_only_the_remaining_tiles(capture, reference, tmp_path):
+    out, work = tmp_path / "face.usd", tmp_path / "face.work"
+    code = ("import sys; from lightstage_pipeline import PipelineOptions, run_pipeline; "
+            "run_pipeline(sys.argv[1], sys.argv[2], PipelineOptions(work=sys.argv[3], "
+            "workers=0, tile=16, batch=64, tiles_per_task=1))")
+    env = dict(os.environ, LIGHTSTAGE_PROGRESS="0")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(capture), str(out), str(work)],
+                            env=env, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        if len(list((work / "field").glob("*/done/ingest/*"))) >= 5:
+            os.killpg(proc.pid, signal.SIGKILL)
+            break
+        time.sleep(0.01)
+    proc.wait()
+    assert proc.returncode != 0, "the run finished before it could be interrupted"
+    assert not (out.parent / "face").exists()            # nothing published
+    done_before = len(list((work / "field").glob("*/done/ingest/*")))
+    from lightstage.field import tile_grid
+    total = 2 * len(tile_grid(64, 96, 16))
+    from lightstage_pipeline import run_pipeline
+    report = run_pipeline(capture, out, options(workers=0, work=work))
+    print(f"interrupted after {done_before} of {total} tiles; the rerun assembled "
+          f"{report.counts['ingest']['done']} and skipped {report.counts['ingest']['skipped']}")
+    assert report.counts["ingest"]["skipped"] == done_before
+    assert report.counts["ingest"]["done"] == total - done_before
+    assert report.counts["decode"]["done"] == 0              # every frame was already decoded
+    assert same_tree(reference.asset.parent, report.asset.parent) == []
+
+
+def test_work_of_another_capture_is_refused(capture, reference, tmp_path):
+    import json
+    from lightstage.errors import LightstageError
+    from lightstage_pipeline import run_pipeline
+    work = tmp_path / "w"
+    work.mkdir()
+    (work / "pipeline.json").write_text(json.dumps({"capture": "elsewhere"}))
+    with pytest.raises(LightstageError, match="another capture"):
+        run_pipeline(capture, tmp_path / "x.usd", options(workers=0, work=work))
