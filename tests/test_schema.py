@@ -88,6 +88,7 @@ def test_plug_info_is_a_codeless_plugin_with_real_paths():
     assert plugin["Root"] == "."
     assert plugin["Type"] == "resource"
     assert set(plugin["Info"]["Types"]) == {"LightStageReflectanceField",
+                                            "LightStageFieldLayer",
                                             "LightStageFieldBindingAPI"}
     # the copy shipped inside the package is the same
     shipped = REPO / "lib" / "lightstage" / "plugin" / "lightStage"
@@ -101,6 +102,7 @@ REGISTRY_DUMP = """
     r = Usd.SchemaRegistry()
     out = {}
     for name, find in (("LightStageReflectanceField", r.FindConcretePrimDefinition),
+                       ("LightStageFieldLayer", r.FindConcretePrimDefinition),
                        ("LightStageFieldBindingAPI", r.FindAppliedAPIPrimDefinition)):
         d = find(name)
         if d is None:
@@ -159,7 +161,8 @@ def test_a_plain_usd_process_sees_the_types(registry):
 
 def test_the_registry_holds_every_property_with_fallback_and_doc(registry):
     expected = schema_classes()
-    assert set(expected) == {"LightStageReflectanceField", "LightStageFieldBindingAPI"}
+    assert set(expected) == {"LightStageReflectanceField", "LightStageFieldLayer",
+                             "LightStageFieldBindingAPI"}
     for name, cls in expected.items():
         got = registry[name]
         assert squash(cls["doc"]), f"{name} has no doc string in schema.usda"

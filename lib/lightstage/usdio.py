@@ -14,6 +14,9 @@ An asset is a folder named for the asset, written by :func:`publish` from an
       field/diffuse_coefficients.exr k-channel tiled half EXR (and specular_coefficients.exr)
       field/diffuse_bases.npy        the bases (.npy, or .npz with a mean; and specular_...)
       field/specular_view_directions.exr, field/shadow_maps.exr
+      field/<layer>/...              or, for a layered field (one LightStageFieldLayer prim per
+                                     source camera, /head/field/<layer>), the same files per
+                                     layer plus coverage.exr (the camera's blend weight)
       maps/normal.exr, albedo.exr, roughness.exr, specular_energy.exr, alpha0.exr, ...
       preview/normal_tangent.exr     what the preview material reads: tangent-space normals,
       preview/roughness.exr          UsdPreviewSurface roughness (sqrt of the Beckmann slope)
@@ -58,6 +61,7 @@ log = get_logger(__name__)
 
 #: the schema's names, as registered by the plugin
 FIELD_TYPE = "LightStageReflectanceField"
+LAYER_TYPE = "LightStageFieldLayer"
 BINDING_API = "LightStageFieldBindingAPI"
 #: the version of the layout this module writes and reads (lightStage:schemaVersion)
 SCHEMA_VERSION = 1
@@ -106,6 +110,26 @@ MAP_KEYS = ("normal", "albedo", "specular_intensity", "specular_energy", "roughn
             "alpha1", "coverage")
 #: what every asset must have
 REQUIRED = ("diffuse_coefficients", "normal", "albedo", "coverage")
+#: the files of a layer (a LightStageFieldLayer prim), by the key LayerData and LayerView use;
+#: stems relative to the layer's folder ``field/<layer>/``
+LAYER_FILES: dict[str, FileRole] = {
+    "coverage": FileRole("lightStage:layer:coverage", "coverage", "half"),
+    "diffuse_coefficients": FileRole("lightStage:diffuse:coefficients", "diffuse_coefficients",
+                                     "half", tiled=True),
+    "diffuse_bases": FileRole("lightStage:diffuse:bases", "diffuse_bases", kind="bases"),
+    "specular_coefficients": FileRole("lightStage:specular:coefficients",
+                                      "specular_coefficients", "half", tiled=True),
+    "specular_bases": FileRole("lightStage:specular:bases", "specular_bases", kind="bases"),
+    "specular_view_directions": FileRole("lightStage:specular:viewDirections",
+                                         "specular_view_directions", "float"),
+    "shadow_maps": FileRole("lightStage:shadowMaps", "shadow_maps", "uint32"),
+}
+#: what every layer must have
+LAYER_REQUIRED = ("coverage", "diffuse_coefficients")
+#: the field prim's files that a layered field keeps in its layers instead (a layered asset
+#: needs no field-level diffuse coefficients)
+PER_LAYER = ("diffuse_coefficients", "diffuse_bases", "specular_coefficients", "specular_bases",
+             "specular_view_directions", "shadow_maps")
 PREVIEW_FILES = {"normal": "preview/normal_tangent.exr", "roughness": "preview/roughness.exr"}
 
 
@@ -114,15 +138,24 @@ def shadow_channels(n_lights: int) -> int:
     return -(-int(n_lights) // 32)
 
 
-def expected_channels(key: str, n_lights: int, k: int) -> int | None:
-    """Channel count the file ``key`` must have (None: not an image)."""
-    if FILES[key].kind != "image":
+def expected_channels(key: str, n_lights: int, k: int, bases: int | None = None
+                      ) -> int | None:
+    """Channel count the file ``key`` (of the field or of a layer) must have (None: not an
+    image); a coefficient image has one channel per basis (``bases``, when known), else k."""
+    role = FILES.get(key) or LAYER_FILES[key]
+    if role.kind != "image":
         return None
     if key.endswith("_coefficients"):
-        return k
+        return k if bases is None else int(bases)
     if key == "shadow_maps":
         return shadow_channels(n_lights)
     return 3 if key in ("normal", "albedo", "specular_view_directions") else 1
+
+
+def bases_counts(method: str, k: int, channels: int) -> tuple[int, ...]:
+    """How many bases a bases file of ``channels`` colour channels may hold: k, or for
+    ``dct`` also C k (k frequencies per colour channel)."""
+    return (k, channels * k) if method == "dct" else (k,)
 
 
 def pack_shadow_bits(visible: np.ndarray) -> np.ndarray:
@@ -207,6 +240,52 @@ def _bases(value) -> BasesData | None:
     return BasesData(bases=np.asarray(value))
 
 
+def layer_prim_name(camera_name: str) -> str:
+    """A valid USD prim name for a camera's layer: the camera's name with every character
+    that is not a letter, digit or underscore replaced by ``_`` (``_`` first if it starts
+    with a digit)."""
+    import re
+    name = re.sub(r"[^A-Za-z0-9_]", "_", camera_name) or "camera"
+    return f"_{name}" if name[0].isdigit() else name
+
+
+@dataclass
+class LayerData:
+    """One source camera's layer of a layered field (a LightStageFieldLayer prim).
+
+    camera:       the source camera (also listed in AssetData.cameras)
+    coverage:     ``(H, W)`` the camera's blend weight in 0..1 (0: no data)
+    diffuse_coefficients, diffuse_bases, specular_coefficients, specular_bases,
+    specular_view_directions, shadow_maps:
+                  as AssetData's, for this camera alone
+    name:         the prim's name (default :func:`layer_prim_name` of the camera's)
+    """
+
+    camera: Camera
+    coverage: "TextureLike"
+    diffuse_coefficients: "TextureLike"
+    diffuse_bases: "BasesLike | None" = None
+    specular_coefficients: "TextureLike | None" = None
+    specular_bases: "BasesLike | None" = None
+    specular_view_directions: "TextureLike | None" = None
+    shadow_maps: "TextureLike | None" = None
+    name: str | None = None
+
+    @property
+    def prim_name(self) -> str:
+        return self.name or layer_prim_name(self.camera.name)
+
+    def files(self) -> dict[str, TextureData | BasesData]:
+        """Every file to write, by :data:`LAYER_FILES` key (absent ones left out)."""
+        out = {}
+        for key, role in LAYER_FILES.items():
+            value = getattr(self, key)
+            value = _bases(value) if role.kind == "bases" else _texture(value)
+            if value is not None:
+                out[key] = value
+        return out
+
+
 @dataclass
 class AssetData:
     """Everything an asset holds, in memory or as files already written.
@@ -239,6 +318,9 @@ class AssetData:
                         JSON-serialisable dict; publish adds ``tool`` and ``version``)
     version:            the asset's version, for assetInfo
     uv_primvar:         name of the UV primvar written on the mesh
+    layers:             per-camera :class:`LayerData` (a layered field); the field-level
+                        coefficient, bases, view-direction and shadow-map files are then
+                        left unset (:data:`PER_LAYER`)
     """
 
     mesh: Mesh
@@ -261,6 +343,7 @@ class AssetData:
     capture: dict = field(default_factory=dict)
     version: str = "1"
     uv_primvar: str = "st"
+    layers: list[LayerData] = field(default_factory=list)
 
     def files(self) -> dict[str, TextureData | BasesData]:
         """Every file to write, by :data:`FILES` key (absent ones left out)."""
@@ -301,7 +384,9 @@ def publish(out, asset: AssetData) -> Path:
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.publish-{os.getpid()}-", dir=out.parent))
     try:
         written = _write_files(tmp, asset, files)
-        _write_layers(tmp, name, asset, written)
+        layer_files = _write_layer_files(tmp, asset)
+        _write_layers(tmp, name, asset, written, layer_files)
+        _share(tmp)
         from .validate import errors_of, validate
         errors = errors_of(validate(tmp / f"{name}.usd"))
         if errors:
@@ -314,8 +399,10 @@ def publish(out, asset: AssetData) -> Path:
     _discard(tmp)                   # after the exchange it holds the previous version
     _reload_cached_layers(out, name)
     root = out / f"{name}.usd"
-    log.info("published %s: %d x %d texels, %d lights, %s k=%d, %d file(s)", root,
-             *asset.texel_resolution, len(asset.basis), asset.compression, asset.k, len(written))
+    log.info("published %s: %d x %d texels, %d lights, %s k=%d, %d file(s)%s", root,
+             *asset.texel_resolution, len(asset.basis), asset.compression, asset.k,
+             len(written) + sum(map(len, layer_files.values())),
+             f" in {len(layer_files)} layer(s)" if layer_files else "")
     return root
 
 
@@ -353,36 +440,75 @@ def _check_asset_data(out: Path, asset: AssetData, files: dict) -> None:
     if unknown:
         bad(f"unknown map(s) {sorted(unknown)}; known: {', '.join(MAP_KEYS)}")
     for key in REQUIRED:
-        if key not in files:
+        if key not in files and not (asset.layers and key in PER_LAYER):
             bad(f"the asset needs {key.replace('_', ' ')} ({FILES[key].attribute})")
-    for component in ("diffuse", "specular"):
-        has_bases = f"{component}_bases" in files
-        if f"{component}_coefficients" in files:
-            if asset.compression == "none" and has_bases:
-                bad(f"compression 'none' has no bases, but {component} bases were given")
-            if asset.compression != "none" and not has_bases:
-                bad(f"compression {asset.compression!r} needs the {component} bases")
-    for key, data in files.items():
-        if isinstance(data, TextureData) and data.pixels is not None:
-            h, w, c = data.pixels.shape
-            if (w, h) != (width, height):
-                bad(f"{key} is {w} x {h}, the texel resolution is {width} x {height}")
-            want = expected_channels(key, n, int(asset.k))
-            if c != want:
-                hint = (" (pack the per-light visibility with pack_shadow_bits)"
-                        if key == "shadow_maps" and c == n else "")
-                bad(f"{key} has {c} channel(s), expected {want}{hint}")
-        elif isinstance(data, BasesData) and data.bases is not None:
-            shape = np.shape(data.bases)
-            if len(shape) not in (3, 4) or shape[-3] != asset.k or shape[-2] != n:
-                bad(f"{key} has shape {shape}, expected (k={asset.k}, n={n}, C) or "
-                    f"(tiles, {asset.k}, {n}, C)")
-        elif data.file is not None and not data.file.is_file():
-            bad(f"{key}: file {data.file} not found")
+    if asset.layers:
+        from pxr import Sdf
+        mixed = sorted(set(files) & set(PER_LAYER))
+        if mixed:
+            bad(f"a layered asset keeps {', '.join(mixed)} in its layers, not on the field")
+        if not all(isinstance(l, LayerData) and isinstance(l.camera, Camera)
+                   for l in asset.layers):
+            bad("AssetData.layers must hold LayerData with a lightstage.camera.Camera")
+        names = [layer.prim_name for layer in asset.layers]
+        if len(set(names)) != len(names):
+            bad(f"layer names {names} are not unique")
+        cameras = {c.name for c in asset.cameras if isinstance(c, Camera)}
+        for layer in asset.layers:
+            if not Sdf.Path.IsValidIdentifier(layer.prim_name):
+                bad(f"layer name {layer.prim_name!r} is not a valid USD prim name")
+            if layer.camera.name not in cameras:
+                bad(f"layer {layer.prim_name}: camera {layer.camera.name!r} is not among "
+                    f"AssetData.cameras ({', '.join(sorted(cameras))})")
+            layer_files = layer.files()
+            for key in LAYER_REQUIRED:
+                if key not in layer_files:
+                    bad(f"layer {layer.prim_name} needs {key.replace('_', ' ')} "
+                        f"({LAYER_FILES[key].attribute})")
+            _check_file_data(bad, layer_files, asset, width, height, n,
+                             f"layer {layer.prim_name}: ")
+    _check_file_data(bad, files, asset, width, height, n, "")
     if len(np.ravel(asset.light_color)) != 3 or not np.all(np.isfinite(asset.light_color)):
         bad(f"light_color {asset.light_color!r} is not three finite numbers")
     if not all(isinstance(c, Camera) for c in asset.cameras):
         bad("AssetData.cameras must hold lightstage.camera.Camera objects")
+
+
+def _check_file_data(bad, files: dict, asset: AssetData, width: int, height: int, n: int,
+                     where: str) -> None:
+    """In-memory images and bases of the field or a layer (``where`` names which): sizes,
+    channel counts (a coefficient image has one channel per basis), bases as the compression
+    needs them, files present."""
+    method = asset.compression
+    for component in ("diffuse", "specular"):
+        has_bases = f"{component}_bases" in files
+        if f"{component}_coefficients" in files:
+            if method == "none" and has_bases:
+                bad(f"{where}compression 'none' has no bases, but {component} bases were given")
+            if method != "none" and not has_bases:
+                bad(f"{where}compression {method!r} needs the {component} bases")
+    bases_count = {}
+    for key, data in files.items():
+        if isinstance(data, BasesData) and data.bases is not None:
+            shape = np.shape(data.bases)
+            allowed = bases_counts(method, int(asset.k), shape[-1] if shape else 0)
+            if len(shape) not in (3, 4) or shape[-3] not in allowed or shape[-2] != n:
+                bad(f"{where}{key} has shape {shape}, expected (k={asset.k}, n={n}, C) or "
+                    f"(tiles, {asset.k}, {n}, C)"
+                    + (" (or C k bases for dct)" if method == "dct" else ""))
+            bases_count[key.replace("_bases", "_coefficients")] = shape[-3]
+    for key, data in files.items():
+        if isinstance(data, TextureData) and data.pixels is not None:
+            h, w, c = data.pixels.shape
+            if (w, h) != (width, height):
+                bad(f"{where}{key} is {w} x {h}, the texel resolution is {width} x {height}")
+            want = expected_channels(key, n, int(asset.k), bases_count.get(key))
+            if c != want:
+                hint = (" (pack the per-light visibility with pack_shadow_bits)"
+                        if key == "shadow_maps" and c == n else "")
+                bad(f"{where}{key} has {c} channel(s), expected {want}{hint}")
+        elif data.file is not None and not data.file.is_file():
+            bad(f"{where}{key}: file {data.file} not found")
 
 
 def _write_files(tmp: Path, asset: AssetData, files: dict) -> dict[str, str]:
@@ -408,6 +534,33 @@ def _write_files(tmp: Path, asset: AssetData, files: dict) -> dict[str, str]:
     return written
 
 
+def _write_layer_files(tmp: Path, asset: AssetData) -> dict[str, dict[str, str]]:
+    """Each layer's files under ``field/<layer>/``; returns layer name -> key -> path."""
+    out = {}
+    for layer in asset.layers:
+        folder = f"field/{layer.prim_name}"
+        written = {}
+        for key, data in layer.files().items():
+            base = LAYER_FILES[key]
+            role = FileRole(base.attribute, f"{folder}/{base.stem}", base.dtype, base.kind,
+                            base.tiled)
+            if role.kind == "bases":
+                rel = _write_bases(tmp, role, data)
+            elif data.pixels is not None:
+                rel = role.stem + ".exr"
+                tile = (int(asset.tile_size) or DEFAULT_EXR_TILE) if role.tiled else None
+                imageio.write_image(tmp / rel, data.pixels, dtype=data.dtype or role.dtype,
+                                    tile=tile,
+                                    channel_names=_channel_names(key, data.pixels.shape[2]))
+            else:
+                rel = role.stem + data.file.suffix.lower()
+                _take_in(data.file, tmp / rel, data.move)
+            written[key] = rel
+            log.debug("wrote %s", rel)
+        out[layer.prim_name] = written
+    return out
+
+
 def _channel_names(key: str, channels: int) -> list[str] | None:
     """EXR channel names: RGB for colour and vector maps, ordered ``c000, c001, ...``
     otherwise (EXR sorts channels by name, so zero-padded names keep the order)."""
@@ -426,13 +579,20 @@ def _write_bases(tmp: Path, role: FileRole, data: BasesData) -> str:
         _take_in(data.file, tmp / rel, data.move)
         return rel
     (tmp / role.stem).parent.mkdir(parents=True, exist_ok=True)
-    bases = np.asarray(data.bases, dtype=np.float32)
-    if data.mean is None:
+    # half floats stay half (compressed bases are stored so); anything else as float32
+    half = np.asarray(data.bases).dtype == np.float16
+    dtype = np.float16 if half else np.float32
+    bases = np.asarray(data.bases, dtype=dtype)
+    if data.mean is None and not half:
         rel = role.stem + ".npy"
         np.save(tmp / rel, bases)
     else:
+        # deflated .npz (compressed bases): tiles a layer does not reach hold zeros
         rel = role.stem + ".npz"
-        np.savez(tmp / rel, bases=bases, mean=np.asarray(data.mean, dtype=np.float32))
+        arrays = {"bases": bases}
+        if data.mean is not None:
+            arrays["mean"] = np.asarray(data.mean, dtype=dtype)
+        np.savez_compressed(tmp / rel, **arrays)
     return rel
 
 
@@ -471,7 +631,8 @@ def _pixels(data: TextureData, channels: int) -> np.ndarray:
     return imageio.read_image(data.file, AssetError, channels=channels)[0].astype(np.float64)
 
 
-def _write_layers(tmp: Path, name: str, asset: AssetData, written: dict[str, str]) -> None:
+def _write_layers(tmp: Path, name: str, asset: AssetData, written: dict[str, str],
+                  layer_files: dict[str, dict[str, str]] | None = None) -> None:
     """The payload layer (mesh, field, material), then the root layer."""
     from pxr import Gf, Kind, Sdf, Usd, UsdGeom, Vt
     root_path = Sdf.Path(f"/{name}")
@@ -482,7 +643,8 @@ def _write_layers(tmp: Path, name: str, asset: AssetData, written: dict[str, str
     _stage_metadata(stage, root_path)
     UsdGeom.Xform.Define(stage, root_path)
     mesh_prim = _write_mesh(stage, root_path.AppendPath("Geom/face"), asset)
-    field_prim = _write_field(stage, root_path.AppendChild("field"), asset, written)
+    field_prim = _write_field(stage, root_path.AppendChild("field"), asset, written,
+                              layer_files)
     material = _write_preview_material(stage, root_path.AppendPath("Looks/preview"), asset,
                                        written)
     mesh_prim.ApplyAPI(BINDING_API)
@@ -565,7 +727,8 @@ def _write_mesh(stage, path, asset: AssetData):
     return mesh.GetPrim()
 
 
-def _write_field(stage, path, asset: AssetData, written: dict[str, str]):
+def _write_field(stage, path, asset: AssetData, written: dict[str, str],
+                 layer_files: dict[str, dict[str, str]] | None = None):
     from pxr import Gf, Sdf, Vt
     prim = stage.DefinePrim(path, FIELD_TYPE)
     basis = asset.basis
@@ -592,6 +755,15 @@ def _write_field(stage, path, asset: AssetData, written: dict[str, str]):
                "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                **asset.capture}
     _set(prim, "lightStage:provenance:capture", json.dumps(capture, sort_keys=True))
+    targets = []
+    for layer in asset.layers:
+        layer_prim = stage.DefinePrim(path.AppendChild(layer.prim_name), LAYER_TYPE)
+        _set(layer_prim, "lightStage:layer:camera", layer.camera.name)
+        for key, rel in (layer_files or {}).get(layer.prim_name, {}).items():
+            _set(layer_prim, LAYER_FILES[key].attribute, Sdf.AssetPath(f"./{rel}"))
+        targets.append(layer_prim.GetPath())
+    if targets:
+        prim.CreateRelationship("lightStage:layers", custom=False).SetTargets(targets)
     return prim
 
 
@@ -701,6 +873,16 @@ def _swap_into_place(tmp: Path, out: Path) -> None:
     os.rename(aside, tmp)
 
 
+def _share(folder: Path) -> None:
+    """Give the asset the permissions of files made normally (the umask's), not the private
+    ones of the temporary folder and files it was written through (mkdtemp, mkstemp)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    for p in [folder, *folder.rglob("*")]:
+        if not p.is_symlink():
+            os.chmod(p, (0o777 if p.is_dir() else 0o666) & ~umask)
+
+
 def _discard(tmp: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
 
@@ -766,6 +948,8 @@ class AssetView:
     preview:       the preview material's textures (``normal``, ``roughness``) -> path
     cameras:       the source cameras; ``capture`` the provenance dict
     stage:         the open ``Usd.Stage`` (payload loaded)
+    layers:        the per-camera layers of a layered field (:class:`LayerView`, in the
+                   order of the field's ``lightStage:layers``); empty otherwise
     """
 
     root: Path
@@ -790,6 +974,7 @@ class AssetView:
     cameras: list[Camera]
     capture: dict
     stage: object = field(repr=False, default=None)
+    layers: list["LayerView"] = field(default_factory=list)
 
     @property
     def n_lights(self) -> int:
@@ -802,19 +987,7 @@ class AssetView:
     def shadow_bits(self) -> np.ndarray:
         """The packed shadow map, ``uint32 (H, W, ceil(n / 32))`` (see
         :func:`unpack_shadow_bits`)."""
-        import OpenImageIO as oiio
-        path = os.fspath(self._file("shadow_maps"))
-        inp = oiio.ImageInput.open(path)
-        if inp is None:
-            raise AssetError(path, f"cannot read image: {oiio.geterror()}")
-        try:
-            spec = inp.spec()
-            pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.UINT32)
-        finally:
-            inp.close()
-        if pixels is None:
-            raise AssetError(path, "cannot read pixels")
-        return np.asarray(pixels, dtype=np.uint32).reshape(spec.height, spec.width, -1)
+        return read_uint32_image(self._file("shadow_maps"))
 
     def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
         """``(bases, mean or None)`` of the ``diffuse`` or ``specular`` component."""
@@ -844,6 +1017,86 @@ class AssetView:
         return p
 
 
+@dataclass
+class LayerView:
+    """One layer (a LightStageFieldLayer prim) of a published layered field.
+
+    name, prim_path:  the prim's name and path
+    camera_name:      ``lightStage:layer:camera``; ``camera`` its model from the field's
+                      provenance (None if the field has none of that name)
+    files:            every :data:`LAYER_FILES` key -> the resolved absolute path (None: not
+                      set or not found; ``asset_paths`` has what the layer says)
+    """
+
+    root: Path
+    name: str
+    prim_path: str
+    camera_name: str
+    camera: Camera | None
+    files: dict[str, Path | None]
+    asset_paths: dict[str, str]
+
+    def image(self, key: str) -> np.ndarray:
+        """Pixels ``float32 (H, W, C)`` of the layer's image ``key`` (e.g. ``coverage``)."""
+        return imageio.read_image(self._file(key), AssetError)[0]
+
+    def shadow_bits(self) -> np.ndarray:
+        """The layer's packed shadow map, ``uint32 (H, W, ceil(n / 32))``."""
+        return read_uint32_image(self._file("shadow_maps"))
+
+    def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(bases, mean or None)`` of the layer's ``diffuse`` or ``specular`` component."""
+        return read_bases(self._file(f"{component}_bases"))
+
+    def _file(self, key: str) -> Path:
+        p = self.files.get(key)
+        if p is None:
+            raise AssetError(self.root, f"layer {self.prim_path} has no "
+                             f"{LAYER_FILES[key].attribute} file"
+                             + (f" ({self.asset_paths[key]} not found)"
+                                if key in self.asset_paths else ""))
+        return p
+
+
+def read_uint32_image(path) -> np.ndarray:
+    """An integer image as stored, ``uint32 (H, W, C)`` (packed bits survive)."""
+    import OpenImageIO as oiio
+    path = os.fspath(path)
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise AssetError(path, f"cannot read image: {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.UINT32)
+    finally:
+        inp.close()
+    if pixels is None:
+        raise AssetError(path, "cannot read pixels")
+    return np.asarray(pixels, dtype=np.uint32).reshape(spec.height, spec.width, -1)
+
+
+def _asset_files(prim, roles: dict[str, FileRole]) -> tuple[dict, dict]:
+    """``(key -> resolved path or None, key -> authored asset path)`` of a prim's files."""
+    files, asset_paths = {}, {}
+    for key, role in roles.items():
+        value = prim.GetAttribute(role.attribute).Get()
+        if value is None or not value.path:
+            files[key] = None
+            continue
+        asset_paths[key] = value.path
+        files[key] = Path(value.resolvedPath) if value.resolvedPath else None
+    return files, asset_paths
+
+
+def layer_prims(field_prim) -> list:
+    """The field's layer prims, in the order of its ``lightStage:layers`` targets."""
+    rel = field_prim.GetRelationship("lightStage:layers")
+    if not rel:
+        return []
+    stage = field_prim.GetStage()
+    return [stage.GetPrimAtPath(t) for t in rel.GetTargets()]
+
+
 def read_bases(path) -> tuple[np.ndarray, np.ndarray | None]:
     """``(bases, mean or None)`` from a ``.npy`` or ``.npz`` bases file."""
     path = Path(path)
@@ -866,10 +1119,14 @@ def find_field(stage):
 
 
 def asset_root(path) -> Path:
-    """The root layer of an asset given as its folder or its ``.usd``."""
+    """The root layer of an asset given as its folder or its ``.usd`` (also as the
+    ``NAME.usd`` beside the folder that ``lightstage publish --out NAME.usd`` made)."""
     path = Path(path)
     if path.is_dir():
         return path / f"{path.name}.usd"
+    inside = path.with_suffix("") / path.name
+    if not path.exists() and path.suffix and inside.is_file():
+        return inside
     return path
 
 
@@ -907,14 +1164,7 @@ def open_asset(path) -> AssetView:
              if prim.GetPath() in m.GetRelationship("lightStage:field").GetTargets()]
     mesh = bound[0] if bound else None
     get = lambda name: prim.GetAttribute(name).Get()  # noqa: E731
-    files, asset_paths = {}, {}
-    for key, role in FILES.items():
-        value = get(role.attribute)
-        if value is None or not value.path:
-            files[key] = None
-            continue
-        asset_paths[key] = value.path
-        files[key] = Path(value.resolvedPath) if value.resolvedPath else None
+    files, asset_paths = _asset_files(prim, FILES)
     preview = {}
     for name, rel in PREVIEW_FILES.items():
         p = root.parent / rel
@@ -943,6 +1193,17 @@ def open_asset(path) -> AssetView:
         capture = json.loads(get("lightStage:provenance:capture") or "{}")
     except ValueError:
         capture = {}
+    by_name = {c.name: c for c in cameras}
+    layers = []
+    for layer in layer_prims(prim):
+        if not layer or layer.GetTypeName() != LAYER_TYPE:
+            raise AssetError(root, f"{prim.GetPath()}: lightStage:layers targets "
+                             f"{layer.GetPath() if layer else 'a missing prim'}, which is not "
+                             f"a {LAYER_TYPE}")
+        camera_name = layer.GetAttribute("lightStage:layer:camera").Get() or ""
+        layer_files, layer_paths = _asset_files(layer, LAYER_FILES)
+        layers.append(LayerView(root, layer.GetName(), str(layer.GetPath()), camera_name,
+                                by_name.get(camera_name), layer_files, layer_paths))
     info = Usd.ModelAPI(stage.GetDefaultPrim()) if stage.GetDefaultPrim() else None
     return AssetView(
         root=root, directory=root.parent,
@@ -958,4 +1219,4 @@ def open_asset(path) -> AssetView:
         k=int(get("lightStage:compression:k")),
         tile_size=int(get("lightStage:compression:tileSize")),
         files=files, asset_paths=asset_paths, preview=preview, cameras=cameras, capture=capture,
-        stage=stage)
+        stage=stage, layers=layers)

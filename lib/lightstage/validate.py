@@ -7,7 +7,9 @@
   metersPerUnit), unresolvable asset paths, material bindings, shader input types, normal-map
   texture settings, attribute types against the schemas, composition errors. (usd-core 26.11
   ships no ``UsdUtils.ComplianceChecker``; its rules live on as these validators.)
-- **The schema's**: one LightStageReflectanceField; a mesh with LightStageFieldBindingAPI whose
+- **The schema's**: one LightStageReflectanceField (and, for a layered field, each
+  LightStageFieldLayer its ``lightStage:layers`` lists, with the same file checks, a source
+  camera from the provenance and a 1-channel coverage); a mesh with LightStageFieldBindingAPI whose
   ``lightStage:field`` targets it, with matching texel resolution and UVs under the declared
   primvar; a consistent light basis (as many solid angles as directions, grid shape, unit
   directions); every file present, readable by OpenImageIO (NumPy for bases), of the texel
@@ -144,10 +146,37 @@ def schema_findings(stage, root: Path) -> list[Finding]:
     eta = float(get("lightStage:eta"))
     if not 1.0 < eta < 3.0:
         c.warning(f"{at}: lightStage:eta = {eta} is not a plausible index of refraction")
+    layers = usdio.layer_prims(field)
     if min(texels) >= 1 and k >= 1:
-        _check_files(c, field, root, texels, n, k, tile, method)
+        _check_files(c, field, root, texels, n, k, tile, method, layered=bool(layers))
+        _check_layers(c, field, layers, root, texels, n, k, tile, method)
     _check_provenance(c, field)
     return c.findings
+
+
+def _check_layers(c: _Collector, field, layers, root: Path, texels, n: int, k: int, tile: int,
+                  method: str) -> None:
+    """Each layer of a layered field: its type and place, its camera, its files."""
+    at = field.GetPath()
+    cameras = list(field.GetAttribute("lightStage:provenance:cameras").Get() or [])
+    seen = set()
+    for layer in layers:
+        if not layer or layer.GetTypeName() != usdio.LAYER_TYPE:
+            c.error(f"{at}: lightStage:layers targets "
+                    f"{layer.GetPath() if layer else 'a missing prim'}, which is not a "
+                    f"{usdio.LAYER_TYPE}")
+            continue
+        if layer.GetPath().GetParentPath() != at:
+            c.warning(f"{layer.GetPath()}: a layer should be a child of its field {at}")
+        camera = layer.GetAttribute("lightStage:layer:camera").Get() or ""
+        if camera not in cameras:
+            c.error(f"{layer.GetPath()}: lightStage:layer:camera {camera!r} is not one of the "
+                    f"field's lightStage:provenance:cameras ({', '.join(cameras) or 'none'})")
+        if camera in seen:
+            c.warning(f"{layer.GetPath()}: camera {camera!r} has more than one layer")
+        seen.add(camera)
+        _check_files(c, layer, root, texels, n, k, tile, method, roles=usdio.LAYER_FILES,
+                     required=usdio.LAYER_REQUIRED, coverage_threshold=0.0)
 
 
 def _check_basis(c: _Collector, field) -> int:
@@ -238,16 +267,29 @@ def _check_uvs(c: _Collector, prim) -> None:
 
 
 def _check_files(c: _Collector, field, root: Path, texels, n: int, k: int, tile: int,
-                 method: str) -> None:
+                 method: str, roles=None, required=None, layered: bool = False,
+                 coverage_threshold: float = 0.5) -> None:
+    """The files of the field prim (or, with ``roles=usdio.LAYER_FILES``, of a layer):
+    present, readable, of the texel resolution and channel count they must have; bases
+    consistent with k, n and the tiles. ``layered``: the field's per-camera files are in its
+    layers (they must not be set on the field). Unit vectors are checked where the
+    coverage exceeds ``coverage_threshold``."""
+    roles = usdio.FILES if roles is None else roles
+    required = usdio.REQUIRED if required is None else required
     at = field.GetPath()
     width, height = texels
     present = {}
-    for key, role in usdio.FILES.items():
+    channels = {}
+    for key, role in roles.items():
         value = field.GetAttribute(role.attribute).Get()
         if value is None or not value.path:
-            if key in usdio.REQUIRED:
-                c.error(f"{at}: {role.attribute} is not set (every asset needs it)")
+            if key in required and not (layered and key in usdio.PER_LAYER):
+                c.error(f"{at}: {role.attribute} is not set (every "
+                        f"{'layer' if roles is usdio.LAYER_FILES else 'asset'} needs it)")
             continue
+        if layered and key in usdio.PER_LAYER:
+            c.error(f"{at}: {role.attribute} is set on a layered field; each layer carries "
+                    "its own")
         if not value.resolvedPath:
             c.error(f"{at}: {role.attribute}: file {value.path} not found "
                     f"(beside {root.name})")
@@ -262,12 +304,15 @@ def _check_files(c: _Collector, field, root: Path, texels, n: int, k: int, tile:
             c.error(f"{role.attribute}: {e}")
             continue
         present[key] = path
+        channels[key] = info.channels
         rel = _relative(path, root)
         if (info.width, info.height) != (width, height):
             c.error(f"{rel}: is {info.width} x {info.height}, the texel resolution is "
                     f"{width} x {height}")
         want = usdio.expected_channels(key, n, k)
-        if info.channels != want:
+        if key.endswith("_coefficients") and method == "dct" and info.channels in (k, 3 * k):
+            pass  # k frequencies per colour channel; checked against the bases below
+        elif info.channels != want:
             if key.endswith("_coefficients"):
                 c.error(f"{rel}: has {info.channels} channel(s) but lightStage:compression:k "
                         f"is {k}")
@@ -282,20 +327,26 @@ def _check_files(c: _Collector, field, root: Path, texels, n: int, k: int, tile:
         coefficients = f"{component}_coefficients" in present
         bases_key = f"{component}_bases"
         if method in ("pca", "dct") and coefficients and bases_key not in present:
-            if field.GetAttribute(usdio.FILES[bases_key].attribute).Get() is None:
-                c.error(f"{at}: compression {method!r} needs {usdio.FILES[bases_key].attribute}")
+            if field.GetAttribute(roles[bases_key].attribute).Get() is None:
+                c.error(f"{at}: compression {method!r} needs {roles[bases_key].attribute}")
         if bases_key in present:
             if method == "none":
-                c.warning(f"{at}: compression 'none' ignores {usdio.FILES[bases_key].attribute}")
+                c.warning(f"{at}: compression 'none' ignores {roles[bases_key].attribute}")
             else:
-                _check_bases(c, present[bases_key], root, n, k, tile, texels)
+                count = _check_bases(c, present[bases_key], root, n, k, tile, texels, method)
+                key = f"{component}_coefficients"
+                if count is not None and key in present and channels[key] != count:
+                    c.error(f"{_relative(present[key], root)}: has {channels[key]} channel(s) "
+                            f"but {_relative(present[bases_key], root)} holds {count} bases")
     if "specular_coefficients" in present and "specular_view_directions" not in present:
         c.warning(f"{at}: the specular component has no lightStage:specular:viewDirections")
-    _check_unit_maps(c, present, root)
+    _check_unit_maps(c, present, root, coverage_threshold)
 
 
 def _check_bases(c: _Collector, path: Path, root: Path, n: int, k: int, tile: int,
-                 texels) -> None:
+                 texels, method: str = "pca") -> int | None:
+    """Shapes of a bases file against k, n and the tiles; returns its basis count (None if
+    it cannot be read)."""
     rel = _relative(path, root)
     ext = path.suffix.lower()
     if ext not in (".npy", ".npz"):
@@ -309,8 +360,9 @@ def _check_bases(c: _Collector, path: Path, root: Path, n: int, k: int, tile: in
     if len(bases) not in (3, 4):
         c.error(f"{rel}: bases have shape {bases}, expected (k, n, C) or (tiles, k, n, C)")
         return
-    if bases[-3] != k:
-        c.error(f"{rel}: holds {bases[-3]} bases but lightStage:compression:k is {k}")
+    if bases[-3] not in usdio.bases_counts(method, k, bases[-1]):
+        c.error(f"{rel}: holds {bases[-3]} bases but lightStage:compression:k is {k}"
+                + (f" (dct: k or {bases[-1]} k)" if method == "dct" else ""))
     if bases[-2] != n:
         c.error(f"{rel}: bases are over {bases[-2]} lights, the light basis has {n}")
     if bases[-1] not in (1, 3):
@@ -324,6 +376,7 @@ def _check_bases(c: _Collector, path: Path, root: Path, n: int, k: int, tile: in
     if mean is not None and (tuple(mean[-2:]) != (n, bases[-1]) or
                              (mean[0] if len(mean) == 3 else 1) != got_tiles):
         c.error(f"{rel}: mean has shape {mean}, expected ({n}, {bases[-1]}) per tile")
+    return int(bases[-3])
 
 
 def _bases_shapes(path: Path):
@@ -346,8 +399,10 @@ def _bases_shapes(path: Path):
     return shapes["bases"], shapes.get("mean")
 
 
-def _check_unit_maps(c: _Collector, present: dict, root: Path) -> None:
-    """Normals and view directions are unit vectors wherever the coverage has data."""
+def _check_unit_maps(c: _Collector, present: dict, root: Path,
+                     coverage_threshold: float = 0.5) -> None:
+    """Normals and view directions are unit vectors wherever the coverage has data (above
+    ``coverage_threshold``)."""
     if "coverage" not in present:
         return
     try:
@@ -355,7 +410,7 @@ def _check_unit_maps(c: _Collector, present: dict, root: Path) -> None:
     except AssetError as e:
         c.error(str(e))
         return
-    covered = coverage > 0.5
+    covered = coverage > coverage_threshold
     if not covered.any():
         c.warning(f"{_relative(present['coverage'], root)}: no texel is covered")
         return
