@@ -7,7 +7,7 @@ OUT    := out
 # the test suite runs on both cores; set JOBS=1 to run it serially
 JOBS   ?= 2
 
-.PHONY: venv demo test bench schema clean
+.PHONY: venv browser demo test bench schema clean
 
 venv: $(STAMP)
 
@@ -20,7 +20,11 @@ $(STAMP): pyproject.toml
 demo: venv
 	$(PY) -m lightstage_tools.demo --out $(OUT)/demo
 
-test: venv
+# Debian's Chromium, for the relight tool's browser tests (tests/test_view.py)
+browser:
+	command -v chromium >/dev/null || (apt-get update && apt-get install -y chromium)
+
+test: venv browser
 	$(PY) -m pytest -n $(JOBS) --durations=15 tests
 
 bench: venv

@@ -48,6 +48,30 @@ def relight_sheet(relit_dir: Path, out: Path, cameras=("left", "right")) -> None
     imageio.write_png(out, np.concatenate(rows, axis=0))
 
 
+def new_view_stage(out: Path, asset: Path, env: Path) -> Path:
+    """A shot: the asset referenced, a camera between the capture cameras, a dome light."""
+    from lightstage import plugin_path
+    plugin_path.register()
+    from pxr import Sdf, Usd, UsdGeom, UsdLux
+    from lightstage.render.usdcamera import define_camera
+    from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
+    w, h = 240, 160
+    path = out / "shot.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.DefinePrim("/shot", "Xform")
+    stage.DefinePrim("/shot/face").GetReferences().AddReference(
+        str(Path(asset).relative_to(out).with_suffix("") / Path(asset).name))
+    cam = make_camera(CameraPlacement("front", 0.0, 5.0), SimulationOptions(out=None, size=(w, h)))
+    define_camera(stage, "/shot/camera", cam)
+    dome = UsdLux.DomeLight.Define(stage, "/shot/dome")
+    dome.CreateTextureFileAttr(Sdf.AssetPath(str(env)))
+    dome.CreateTextureFormatAttr("latlong")
+    stage.GetRootLayer().Save()
+    return path
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--out", type=Path, default=Path("out/demo"))
@@ -60,11 +84,17 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     capture, field, relit = out / "capture", out / "field", out / "relit"
     env_args = [a for e in ENVS for a in ("--env", env_path(e))]
+    asset = out / "asset" / "face.usd"
     steps = [
         ["simulate", capture, "--size", args.size, "--seed", "1"],
         ["ingest", capture, "--out", field],
         ["relight", field, *env_args, "--out", relit / "relit.exr", "--display",
          relit / "relit.png"],
+        ["analyze", field, "--maps", out / "maps"],
+        ["publish", field, "--out", asset],
+        ["validate", asset],
+        ["relight", asset, "--env", env_path(ENVS[1]), "--out", out / "texture" / "relit.exr",
+         "--display", out / "texture" / "relit.png"],
     ]
     for step in steps:
         print(f"\n$ lightstage {' '.join(map(str, step))}", flush=True)
@@ -72,10 +102,22 @@ def main(argv=None) -> int:
         if rc:
             return rc
     relight_sheet(relit, out / "relight_sheet.png")
+    shot = new_view_stage(out, asset, env_path(ENVS[0]))
+    step = ["render", shot, "--camera", "/shot/camera", "--res", args.size, "--out",
+            out / "render" / "front.exr", "--display", out / "render" / "front.png"]
+    print(f"\n$ lightstage {' '.join(map(str, step))}", flush=True)
+    rc = cli([str(s) for s in step])
+    if rc:
+        return rc
     print(f"\ndemo done, in {out}/:\n"
           f"  capture/contact_sheet.png, capture/mosaic_left.png   the capture (figs. 5, 3)\n"
           f"  relight_sheet.png                                    relit under two environments\n"
-          f"  relit/                                               scene-linear EXRs, PNGs, light maps")
+          f"  relit/                                               scene-linear EXRs, PNGs, light maps\n"
+          f"  maps/<camera>/*.png                                  normals, albedo, specular (fig. 14)\n"
+          f"  asset/face/face.usd                                  the published USD asset\n"
+          f"  texture/relit.png                                    the asset relit in texture space\n"
+          f"  render/front.png                                     a new view between the cameras\n"
+          f"  shot.usda                                            the stage it was rendered from")
     return 0
 
 

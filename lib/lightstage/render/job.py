@@ -54,17 +54,14 @@ class RenderJob:
         self.renderer = Renderer()
         self.camera_path = camera
         self.resolution = resolution
-
-    @property
-    def color_space(self) -> str:
+        # the faces' colour space is the working space: lights are read into it
         items = self.reader.items()
-        if items.faces:
-            return self.renderer.face(items.faces[0]).asset.color_space
-        return colour.LINEAR_REC709
+        self.color_space = (self.renderer.face(items.faces[0]).asset.color_space if items.faces
+                            else colour.LINEAR_REC709)
+        self.reader.set_working_space(self.color_space)
 
     def render(self, time=None):
         items = self.reader.items(time)
-        self.reader.working_space = self.color_space
         camera = self.reader.camera(self.camera_path, time, self.resolution)
         return self.renderer.render(items, camera)
 

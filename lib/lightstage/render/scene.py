@@ -131,6 +131,12 @@ class SceneReader:
                 elif q.IsA(UsdShade.Shader) or q.IsA(UsdShade.Material):
                     self._dirty.add("geometry")   # the fallback draws preview colours
 
+    def set_working_space(self, space: str) -> None:
+        """The scene-linear colour space lights are read into (re-reads them if it changes)."""
+        if space != self.working_space:
+            self.working_space = space
+            self._dirty.add("lights")
+
     def dirty(self) -> set[str]:
         return set(self._dirty)
 

@@ -6,7 +6,10 @@ is taken as seen from the subject's origin:
 * **DomeLight / DomeLight_1**: ``inputs:texture:file`` (format ``automatic``, ``latlong``,
   ``angular``, ``mirroredBall``), radiance ``texture x color x intensity x 2^exposure``, the
   prim's rotation (and DomeLight_1's ``poleAxis``); a rotation about +Y stays exact, any other
-  is resampled. No texture: a constant dome.
+  is resampled. No texture: a constant dome. The texture is projected as read and the light
+  map scaled by ``color x intensity x 2^exposure`` (projection is linear), and the last
+  :data:`TEXTURE_CACHE` textures read are kept (per file, modification time, layout and colour
+  spaces), so turning or exposing a dome never re-reads its file.
 * **DistantLight**: a cone of angular diameter ``inputs:angle`` around the light's +Z axis (it
   emits along -Z), radiance ``color x intensity x 2^exposure``; with ``inputs:normalize`` the
   intensity is the illuminance instead (radiance divided by the cone's solid angle).
@@ -21,6 +24,9 @@ sample's share ``L dOmega_cone / samples`` lands in the nearest light's cell, so
 
 from __future__ import annotations
 
+import os
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,15 +42,23 @@ log = get_logger(__name__)
 LAYOUTS = {"automatic": "auto", "latlong": "latlong", "angular": "angular",
            "mirroredBall": "mirrorball"}
 CONE_SAMPLES = 4096
+#: Dome textures kept in memory, read and converted (see the module doc).
+TEXTURE_CACHE = 4
+_textures: OrderedDict = OrderedDict()
+_textures_lock = threading.Lock()
 
 
 @dataclass
 class DomeItem:
     path: str
-    env: Environment                     # radiance already scaled by colour and intensity
+    env: Environment                     # the texture's radiance, as read
     world_from_dome: np.ndarray          # 3x3 rotation, stage frame from the dome's frame
+    scale: np.ndarray = field(default_factory=lambda: np.ones(3))  # colour x intensity x 2^EV
 
     def light_map(self, basis: LightBasis) -> np.ndarray:
+        return self._texture_light_map(basis) * self.scale
+
+    def _texture_light_map(self, basis: LightBasis) -> np.ndarray:
         R = self.world_from_dome
         yaw = np.degrees(np.arctan2(R[0, 2], R[2, 2]))
         if np.allclose(R, sphere.rotation_y(yaw), atol=1e-9):
@@ -104,6 +118,30 @@ def cone_directions(axis: np.ndarray, half_angle: float, n: int) -> np.ndarray:
         + cos_t[:, None] * np.asarray(axis)
 
 
+def load_texture(path: str, layout: str, colorspace: str | None, working_space: str,
+                 config=None) -> Environment:
+    """:func:`lightstage.environment.load` of a dome's texture, cached per file (its real path,
+    modification time and size), layout and colour spaces: the last :data:`TEXTURE_CACHE`."""
+    from .. import colour
+    st = os.stat(path) if os.path.isfile(path) else None
+    key = None if st is None else (os.path.realpath(path), st.st_mtime_ns, st.st_size, layout,
+                                   colorspace, working_space,
+                                   colour.as_config(config).getCacheID())
+    with _textures_lock:
+        env = _textures.get(key) if key else None
+        if env is not None:
+            _textures.move_to_end(key)
+            return env
+    env = environment.load(path, layout=layout, colorspace=colorspace,
+                           working_space=working_space, config=config)
+    if key:
+        with _textures_lock:
+            _textures[key] = env
+            while len(_textures) > TEXTURE_CACHE:
+                _textures.popitem(last=False)
+    return env
+
+
 def _emission(light, time) -> np.ndarray:
     intensity = light.GetIntensityAttr().Get(time)
     exposure = light.GetExposureAttr().Get(time)
@@ -137,19 +175,16 @@ def read_lights(stage, time, stage_from_usd: np.ndarray, working_space: str,
             if asset and (asset.resolvedPath or asset.path):
                 path = asset.resolvedPath or asset.path
                 cs = light.GetTextureFileAttr().GetColorSpace() or None
-                env = environment.load(path, layout=LAYOUTS.get(fmt, "auto"), colorspace=cs,
-                                       working_space=working_space, config=config)
+                env = load_texture(path, LAYOUTS.get(fmt, "auto"), cs, working_space, config)
             else:
                 env = environment.constant(1.0, color_space=working_space)
-            env = environment.from_array(env.radiance * scale.astype(np.float32), env.color_space,
-                                         source=env.source)
             pole = np.eye(3)
             if prim.IsA(getattr(UsdLux, "DomeLight_1", type(None))):
                 axis = str(prim.GetAttribute("poleAxis").Get(time) or "scene")
                 usd_up = UsdGeom.GetStageUpAxis(stage)
                 if axis == "Z" or (axis == "scene" and usd_up == UsdGeom.Tokens.z):
                     pole = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # +Y -> +Z
-            rig.domes.append(DomeItem(str(prim.GetPath()), env, R @ pole))
+            rig.domes.append(DomeItem(str(prim.GetPath()), env, R @ pole, scale))
             continue
         if prim.IsA(UsdLux.DistantLight):
             light = UsdLux.DistantLight(prim)

@@ -1,0 +1,59 @@
+"""Relight a published asset interactively in the browser (a local web app).
+
+Serves a page (on the loopback address unless --host says otherwise; the URL is printed) that
+shows the asset through the same stage, scene reader and renderer as 'lightstage render': an
+environment (the shipped maps, a path, or a dropped .hdr/.exr) turned by dragging on the
+image, exposure and intensity, the filtered light map, the OCIO display, view and looks, the
+capture cameras and a free orbit (view synthesis), diffuse / specular / both, the normal,
+albedo and specular-energy maps, an A/B wipe against a light's captured frame, and export of
+the view (EXR, PNG) and of the lighting as a USD layer that 'lightstage render' reproduces.
+"""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+from lightstage.errors import LightstageError
+
+
+def add_arguments(p):
+    p.add_argument("asset", type=Path, help="published asset (ASSET/ASSET.usd or its folder)")
+    p.add_argument("--port", type=int, default=8765,
+                   help="TCP port (default 8765; 0 picks a free one)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1: this machine only)")
+    p.add_argument("--res", default="720x480", help="rendered view WxH (default 720x480)")
+    p.add_argument("--env", type=Path, help="initial environment map (default: a shipped one)")
+    p.add_argument("--ocio", help="OCIO config (default $OCIO, else ocio://default)")
+
+
+def run(args):
+    from lightstage.log import get_logger
+    from lightstage_tools.viewer import ViewSession, serve
+    try:
+        res = tuple(int(x) for x in args.res.lower().split("x"))
+        assert len(res) == 2 and min(res) > 0
+    except (ValueError, AssertionError):
+        raise LightstageError(None, f"--res {args.res!r} is not WxH") from None
+    if not 0 <= args.port <= 65535:
+        raise LightstageError(None, f"--port {args.port}: not a TCP port")
+    session = ViewSession(args.asset, res, args.ocio, args.env)
+
+    def stop(signum, frame):            # SIGTERM as Ctrl-C: the session cleans up
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, stop)
+
+    def ready(server):
+        if server.server_address[0] not in ("127.0.0.1", "::1", "localhost"):
+            get_logger("lightstage.view").warning(
+                "listening on %s: anyone who can reach it can read and write files as you",
+                server.server_address[0])
+        print(f"lightstage view: {server.url}  (Ctrl-C to stop)", flush=True)
+
+    try:
+        serve(session, args.host, args.port, ready)
+    except OSError as e:
+        raise LightstageError(None, f"cannot listen on {args.host}:{args.port}: "
+                                    f"{e.strerror or e}") from None
+    return 0
