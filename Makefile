@@ -22,12 +22,12 @@ demo: venv
 
 # Debian's Chromium, for the relight tool's browser tests (tests/test_view.py)
 browser:
-	command -v chromium >/dev/null || (apt-get update && apt-get install -y chromium)
+	command -v chromium >/dev/null || (apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y chromium)
 
 test: venv browser
 	$(PY) -m pytest -n $(JOBS) --durations=15 tests
 
-bench: venv
+bench: venv browser
 	$(PY) -m lightstage_tools.bench --out $(OUT)/bench
 
 # regenerate the USD plugin (plugins/lightStage/) from schemas/schema.usda
