@@ -117,6 +117,7 @@ def test_interrupted_run_resumes_with_only_the_remaining_tiles(capture, referenc
     assert proc.returncode != 0, "the run finished before it could be interrupted"
     assert not (out.parent / "face").exists()            # nothing published
     done_before = len(list((work / "field").glob("*/done/ingest/*")))
+    batches_before = len(list((work / "done" / "decode").glob("*/*")))
     from lightstage.field import tile_grid
     total = 2 * len(tile_grid(64, 96, 16))
     from lightstage_pipeline import run_pipeline
@@ -125,7 +126,9 @@ def test_interrupted_run_resumes_with_only_the_remaining_tiles(capture, referenc
           f"{report.counts['ingest']['done']} and skipped {report.counts['ingest']['skipped']}")
     assert report.counts["ingest"]["skipped"] == done_before
     assert report.counts["ingest"]["done"] == total - done_before
-    assert report.counts["decode"]["done"] == 0              # every frame was already decoded
+    # frames decoded before the interruption are not decoded again (batches of 64 lights)
+    assert report.counts["decode"]["skipped"] == 64 * batches_before
+    assert report.counts["decode"]["done"] + report.counts["decode"]["skipped"] == 2 * 512
     assert same_tree(reference.asset.parent, report.asset.parent) == []
 
 

@@ -44,6 +44,7 @@ class PublishOptions:
     """
 
     mesh: Path | None = None
+    provenance: dict | None = None       # entries added to (None: removed from) the provenance
     compression: str = compress.DEFAULT_METHOD
     k: int = compress.DEFAULT_K
     resolution: int | None = None
@@ -118,6 +119,11 @@ def asset_data(field: ReflectanceField, baker: Baker, layers: list[compress.Comp
                            "resolution": int(baker.resolution),
                            "mesh": str(options.mesh) if options.mesh else "field geometry",
                            "analysed": [c for c in field.cameras if baker.analysed[c]]}}
+    for key, value in (options.provenance or {}).items():
+        if value is None:
+            capture.pop(key, None)
+        else:
+            capture[key] = value
     return usdio.AssetData(
         mesh=baker.mesh, texel_resolution=baker.texel_resolution, basis=field.basis,
         maps={k: v for k, v in maps.items() if k in usdio.MAP_KEYS},

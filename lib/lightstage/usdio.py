@@ -752,7 +752,7 @@ def _write_field(stage, path, asset: AssetData, written: dict[str, str],
     _set(prim, "lightStage:provenance:cameraModels",
          [json.dumps(camera_model(c)) for c in asset.cameras])
     capture = {"tool": "lightstage", "version": __version__,
-               "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+               "date": _publish_date(),
                **asset.capture}
     _set(prim, "lightStage:provenance:capture", json.dumps(capture, sort_keys=True))
     targets = []
@@ -1116,6 +1116,14 @@ def find_field(stage):
     fields = [p for p in stage.Traverse() if p.GetTypeName() == FIELD_TYPE]
     meshes = [p for p in stage.Traverse() if p.HasAPI(BINDING_API)]
     return fields, meshes
+
+
+def _publish_date() -> str:
+    """When the asset was published: now, or ``$SOURCE_DATE_EPOCH`` (reproducible assets)."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    when = (datetime.datetime.fromtimestamp(int(epoch), datetime.timezone.utc) if epoch
+            else datetime.datetime.now(datetime.timezone.utc))
+    return when.isoformat(timespec="seconds")
 
 
 def asset_root(path) -> Path:

@@ -149,4 +149,7 @@ def analyze(field_path: str, camera: str, tiles, *_after) -> dict:
 def publish(field_path: str, out: str, options: dict) -> str:
     """Bake, compress and publish the (complete) work field as the asset ``out``."""
     from lightstage.publish import PublishOptions, publish_field
-    return str(publish_field(field_path, out, PublishOptions(**options)))
+    # the work field is temporary: the asset records the capture, not where the work ran
+    opts = PublishOptions(**{"provenance": {"field": None, "pipeline": "lightstage pipeline"},
+                             **options})
+    return str(publish_field(field_path, out, opts))
