@@ -119,14 +119,18 @@ def test_fig12_left_resynthesised_for_right(tmp_path):
     ys, xs, u, v, pts = ys[keep], xs[keep], u[keep], v[keep], pts[keep]
     assert len(ys) > 30
 
+    full = {}
+    for cam in ("left", "right"):
+        c = field.camera(cam)
+        arr = np.zeros((c.height, c.width, len(field.basis), 3), np.float32)
+        for t in field.tiles(cam):
+            arr[t.y0:t.y1, t.x0:t.x1] = field.read_tile(cam, t)
+        full[cam] = arr
+
     def gather(cam, ry, rx, key=None):
-        out = []
-        for y, x in zip(ry, rx):
-            if key is None:
-                out.append(field.read_tile(cam, _tile(field, cam, y, x))[y % 32, x % 32])
-            else:
-                out.append(field.read_map(cam, key, _tile(field, cam, y, x))[y % 32, x % 32])
-        return np.asarray(out)
+        if key is None:
+            return full[cam][ry, rx]
+        return field.read_map(cam, key)[ry, rx]
 
     R_left = gather("left", ys, xs)
     fu, fv = u - np.floor(u), v - np.floor(v)
@@ -147,9 +151,3 @@ def test_fig12_left_resynthesised_for_right(tmp_path):
     print(f"fig. 12: left->right RMS error {err:.4e} resynthesised, {err_copy:.4e} copied "
           f"({len(ys)} points)")
     assert err < err_copy
-
-
-def _tile(field, cam, y, x):
-    for t in field.tiles(cam):
-        if t.y0 <= y < t.y1 and t.x0 <= x < t.x1:
-            return t
