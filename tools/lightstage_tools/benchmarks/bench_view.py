@@ -193,7 +193,7 @@ def screenshot(page, path: Path) -> None:
 
 def run(work: Path, report) -> None:
     import os
-    asset = prepared_asset(work)
+    asset = prepared_asset(work.parent / "compress")   # the compression bench's data
     load = os.getloadavg()[0]
     server_figures(asset, report)
     browser_figures(asset, work, report)
