@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ..brdf_jit import fresnel
+
 _JIT = dict(cache=True, fastmath=True, nogil=True, error_model="numpy")
 
 
@@ -273,15 +275,6 @@ def lobe_fit(y, w, L, normal, steps, iterations):
 
 
 @njit(**_JIT)
-def _fresnel(c, eta):
-    c = min(max(c, 1e-9), 1.0)
-    g = math.sqrt(eta * eta - 1.0 + c * c)
-    a = (g - c) / (g + c)
-    b = (c * (g + c) - 1.0) / (c * (g - c) + 1.0)
-    return 0.5 * a * a * (1.0 + b * b)
-
-
-@njit(**_JIT)
 def _specular(nx, ny, nz, vx, vy, vz, lx, ly, lz, m, rho, eta):
     """:func:`lightstage.brdf.specular_radiance` for one light."""
     nl = nx * lx + ny * ly + nz * lz
@@ -299,7 +292,7 @@ def _specular(nx, ny, nz, vx, vy, vz, lx, ly, lz, m, rho, eta):
     vh = vx * hx + vy * hy + vz * hz
     inv = 2.0 * nh / max(vh, 1e-9)
     G = min(max(min(inv * nv, inv * nl), 0.0), 1.0)
-    F = _fresnel(vh, eta)
+    F = fresnel(vh, eta)
     c2 = min(max(nh, 1e-6), 1.0) ** 2
     m2 = m * m
     D = math.exp(-((1.0 - c2) / c2) / m2) / (math.pi * m2 * c2 * c2)
@@ -325,7 +318,7 @@ def _specular_geometry(nx, ny, nz, vx, vy, vz, lx, ly, lz, eta):
     vh = vx * hx + vy * hy + vz * hz
     inv = 2.0 * nh / max(vh, 1e-9)
     G = min(max(min(inv * nv, inv * nl), 0.0), 1.0)
-    F = _fresnel(vh, eta)
+    F = fresnel(vh, eta)
     c2 = min(max(nh, 1e-6), 1.0) ** 2
     return G * F / (4.0 * max(nv, 1e-4)), (1.0 - c2) / c2, c2
 
@@ -378,7 +371,7 @@ def fit_lobe(S, L, solid_angles, normal, views, eta, lobe_fraction, max_half_ang
             G = min(max(min(inv * nv, inv * nl), 0.0), 1.0)
             if G <= 1e-3:
                 continue
-            F = _fresnel(vh, eta)
+            F = fresnel(vh, eta)
             ch = min(max(nh, 1e-3), 1.0)
             x = (1.0 - ch * ch) / (ch * ch)
             yv = math.log(Si * 4.0 * nv * ch ** 4 / (G * F))

@@ -28,6 +28,7 @@ import numba
 import numpy as np
 
 from ..basis import LightBasis
+from ..brdf_jit import fresnel, vgroove_g
 from ..sphere import latlong_directions
 
 LUT_WIDTH = 1024
@@ -38,23 +39,6 @@ def light_lookup(basis: LightBasis, width: int = LUT_WIDTH) -> np.ndarray:
     kernel's direction -> cell lookups."""
     d = latlong_directions(width, width // 2)
     return basis.nearest(d).astype(np.int32)
-
-
-@numba.njit(fastmath=False, cache=True, inline="always")
-def _fresnel(c, eta):
-    c = max(c, 1e-9)
-    c = min(c, 1.0)
-    g = np.sqrt(eta * eta - 1.0 + c * c)
-    a = (g - c) / (g + c)
-    b = (c * (g + c) - 1.0) / (c * (g - c) + 1.0)
-    return 0.5 * a * a * (1.0 + b * b)
-
-
-@numba.njit(cache=True, inline="always")
-def _vgroove(nh, nv, nl, vh):
-    inv = 2.0 * nh / max(vh, 1e-9)
-    g = min(inv * nv, inv * nl)
-    return min(max(g, 0.0), 1.0)
 
 
 @numba.njit(cache=True, inline="always")
@@ -165,11 +149,11 @@ def specular_splat(S, lit, normal, v0, vn, L, Lbar, solid, lut, eta, s_rgb, out)
             if not lit[t, p]:
                 continue
             nh = nx * hx + ny * hy + nz * hz
-            g_old = _vgroove(nh, nv0, n_lq, h_v0)
+            g_old = vgroove_g(nh, nv0, n_lq, h_v0)
             if g_old <= 1e-6:
                 continue
-            g_new = _vgroove(nh, nvn, n_lp, h_vn)
-            ratio = (g_new * _fresnel(h_vn, eta) * nv0) / (g_old * _fresnel(h_v0, eta) * nvn)
+            g_new = vgroove_g(nh, nvn, n_lp, h_vn)
+            ratio = (g_new * fresnel(h_vn, eta) * nv0) / (g_old * fresnel(h_v0, eta) * nvn)
             e = sq * ratio * (h_vn / h_v0) * solid[l]                 # eq. 9 x J x dOmega_q
             for k in range(K):
                 acc[k, 0] += e * s0 * Lbar[k, p, 0]
