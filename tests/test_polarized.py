@@ -43,7 +43,7 @@ def pol(tmp_path_factory):
     d_true, s_true = shade(scene, s, field.basis.directions)
     y, x = np.divmod(s.pixel, cam.width)
     return {"cap": cap, "field": field, "R": R[y, x], "D": parts[0][y, x], "S": parts[1][y, x],
-            "D_true": d_true, "S_true": s_true, "views": s.views}
+            "D_true": d_true, "S_true": s_true, "views": s.views, "yx": (y, x)}
 
 
 def test_passes_are_declared_and_follow_the_model(pol):
@@ -136,3 +136,34 @@ def test_cli_simulate_options(tmp_path):
                                   *bad], capture_output=True, text=True)
         assert r.returncode == 2 and "error" in r.stderr, bad
     assert not (tmp_path / "bad").exists()
+
+
+def test_analyze_uses_the_polarised_separation(pol, tmp_path):
+    """`lightstage analyze` on a field with polarised passes takes their separation: every
+    subject pixel is marked so, the per-light specular part is the passes' own, and the
+    specular energy follows the truth closely."""
+    import shutil
+    from lightstage.analysis.field_analysis import analyze_field
+    from lightstage.analysis.functions import METHOD_POLARIZED
+    from lightstage import imageio
+    path = tmp_path / "field"
+    shutil.copytree(pol["field"].path, path)
+    analyze_field(path, workers=1)
+    field = ReflectanceField.open(path)
+    mask = field.mask("left")
+    method = field.read_map("left", "method")
+    assert np.all(method[mask] == METHOD_POLARIZED)
+    y, x = pol["yx"]
+    # the truth under the same light basis: the simulator's specular part summed with dOmega
+    truth = (pol["S_true"][..., 1] * field.basis.solid_angles).sum(axis=1)
+    inside = mask[y, x]
+    energy = field.read_map("left", "specular_energy")[y, x]
+    r = np.corrcoef(energy[inside], truth[inside])[0, 1]
+    rel = np.median(np.abs(energy[inside] - truth[inside]) / np.maximum(truth[inside], 1e-9))
+    normal = field.read_map("left", "normal")[y, x]
+    n_true = imageio.read_image(pol["cap"] / "truth" / "left" / "normal.exr")[0][y, x]
+    from lightstage.metrics import angular_error_deg
+    err = angular_error_deg(normal[inside], n_true[inside]).mean()
+    print(f"analysis with polarised passes: specular energy r = {r:.4f} (median error "
+          f"{100 * rel:.2f}%), normals {err:.2f} deg")
+    assert r > 0.99 and rel < 0.02 and err < 3

@@ -29,7 +29,8 @@ from ..camera import Camera
 from ..field import ReflectanceField, Tile
 from ..log import get_logger, progress
 from .functions import METHOD_NAMES, AnalysisOptions
-from .tile import MAPS, analyze_tile
+from .. import polarized
+from .tile import MAPS, analyze_polarized_tile, analyze_tile
 
 log = get_logger(__name__)
 
@@ -142,8 +143,14 @@ def analyze_field_tile(field: ReflectanceField, camera: str, tile: Tile,
         per_field[camera] = (field.camera(camera), field.mask(camera), field.valid(camera))
     cam, full_mask, valid = per_field[camera]
     mask = full_mask[tile.y0:tile.y1, tile.x0:tile.x1]
-    data = field.tile_view(camera, tile)
-    maps = analyze_tile(data, mask, tile_views(cam, tile), field.basis, valid, eta, None, opts)
+    if polarized.has_polarized(field, camera):
+        D, S = polarized.separation(field, camera, tile)
+        maps = analyze_polarized_tile(D, S, mask, tile_views(cam, tile), field.basis, valid, eta,
+                                      opts)
+    else:
+        data = field.tile_view(camera, tile)
+        maps = analyze_tile(data, mask, tile_views(cam, tile), field.basis, valid, eta, None,
+                            opts)
     for key, value in maps.items():
         field.write_map(camera, key, tile, value)
     field.mark_done(camera, tile, STEP)

@@ -55,7 +55,9 @@ log = get_logger(__name__)
 METHOD_COLOUR = 0   #: colour-space separation with the fitted chromaticity ramp
 METHOD_GREY = 1     #: grey fallback: robust brightness-based fit (diffuse colour ~ light colour)
 METHOD_UNLIT = 2    #: fewer than ``min_lit`` lit lights: normal and albedo are guesses
-METHOD_NAMES = {METHOD_COLOUR: "colour", METHOD_GREY: "grey", METHOD_UNLIT: "unlit"}
+METHOD_POLARIZED = 3  #: separated by polarised passes (cross / parallel), not by colour
+METHOD_NAMES = {METHOD_COLOUR: "colour", METHOD_GREY: "grey", METHOD_UNLIT: "unlit",
+                METHOD_POLARIZED: "polarized"}
 
 
 @dataclass

@@ -7,7 +7,8 @@ import numpy as np
 
 from .. import brdf
 from ..basis import LightBasis
-from .functions import AnalysisOptions, analyze_functions
+from . import shadow, specular
+from .functions import METHOD_POLARIZED, AnalysisOptions, analyze_functions
 
 #: Map name -> (channels, dtype) of what :func:`analyze_tile` returns; ``None`` channels
 #: means one per light.
@@ -63,3 +64,41 @@ def analyze_tile(tile: np.ndarray, mask: np.ndarray, views: np.ndarray, basis: L
         for key in MAPS:
             maps[key][idx] = getattr(res, key)
     return {key: value.reshape((h, w) + value.shape[1:]) for key, value in maps.items()}
+
+
+def analyze_polarized_tile(diffuse: np.ndarray, specular_rgb: np.ndarray, mask: np.ndarray,
+                           views: np.ndarray, basis: LightBasis, valid=None,
+                           eta: float = brdf.SKIN_ETA, options: AnalysisOptions | None = None
+                           ) -> dict[str, np.ndarray]:
+    """The analysis of a tile whose parts the polarised passes separated (fig. 9): the
+    cross-polarised diffuse part ``D (h, w, n, 3)`` is analysed for the shadow map, the normal,
+    the albedo and the chromaticity ramp (it holds no highlight to separate); the specular part
+    ``S s`` is the parallel minus the cross pass, whose coefficient along the white ``s`` gives
+    the specular energy, the specular normal and the roughness directly.
+
+    Returns the maps of :func:`analyze_tile`, ``method`` :data:`METHOD_POLARIZED`."""
+    from ..skin import WHITE
+    maps = analyze_tile(diffuse, mask, views, basis, valid, eta, None, options)
+    h, w, n = diffuse.shape[:3]
+    valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)
+    S = np.clip(np.asarray(specular_rgb, np.float64) @ WHITE, 0.0, None)        # (h, w, n)
+    S = S * maps["shadow"] * valid
+    m = np.asarray(mask, bool)
+    Sm = S[m]
+    L, dOmega = basis.directions[valid], basis.solid_angles[valid]
+    flat_views = np.broadcast_to(views, (h, w, 3))[m] if np.ndim(views) == 3 else \
+        np.broadcast_to(np.asarray(views).reshape(3), (int(m.sum()), 3))
+    normal = maps["normal"][m].astype(np.float64)
+    s_lum = float(shadow.LUMINANCE @ WHITE)
+    energy = np.zeros((h, w), np.float32)
+    energy[m] = s_lum * specular.specular_energy(Sm[:, valid], dOmega)
+    rough, rho, _ = specular.fit_lobe(Sm[:, valid], L, dOmega, normal, flat_views, eta)
+    l_peak, has = specular.peak_direction(Sm[:, valid], L, dOmega)
+    n_spec = np.where(has[:, None], specular.specular_normal(l_peak, flat_views), normal)
+    maps["specular"] = S.astype(np.float32)
+    maps["specular_energy"] = energy
+    maps["roughness"][m] = rough
+    maps["specular_intensity"][m] = s_lum * rho
+    maps["specular_normal"][m] = n_spec
+    maps["method"][m] = METHOD_POLARIZED
+    return maps
