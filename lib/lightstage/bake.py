@@ -250,9 +250,11 @@ class Baker:
         return LayerTile(camera, tile, rows, cols, w[lr, lc].astype(np.float32), D, S,
                          view.view_directions[rows, cols].astype(np.float32), shadow)
 
-    def layer_tiles(self, camera: str, desc: str | None = None):
-        """Every non-empty :class:`LayerTile` of a camera's layer, in row-major tile order."""
-        for tile in progress(self.tiles(), desc=desc or f"bake {camera}", unit="tile"):
+    def layer_tiles(self, camera: str, desc: str | None = None, tiles=None):
+        """Every non-empty :class:`LayerTile` of a camera's layer, in row-major tile order
+        (or of the texel ``tiles`` given: a share of the work, as the pipeline splits it)."""
+        for tile in progress(self.tiles() if tiles is None else tiles,
+                             desc=desc or f"bake {camera}", unit="tile"):
             lt = self.layer_tile(camera, tile)
             if lt is not None:
                 yield lt

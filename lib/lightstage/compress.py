@@ -491,6 +491,57 @@ class CompressedLayer:
         mask = self.weight > 0
         return self.diffuse.relight(weights, mask) + self.specular.relight(weights, mask)
 
+    @classmethod
+    def merge(cls, parts: list["CompressedLayer"]) -> "CompressedLayer":
+        """The layer from pieces compressed over disjoint texel tiles (``compress_layer(...,
+        tiles=...)``): every array is the sum of the pieces' (exact: each value comes from
+        one piece, the others hold zeros there)."""
+        first = parts[0]
+
+        def total(get):
+            out = get(first).copy()
+            for p in parts[1:]:
+                out += get(p)
+            return out
+
+        def component(get):
+            c = get(first)
+            return Component(total(lambda p: get(p).coefficients), total(lambda p: get(p).bases),
+                             None if c.mean is None else total(lambda p: get(p).mean), c.tile,
+                             c.colour)
+
+        return cls(first.camera, first.weight.copy(), component(lambda p: p.diffuse),
+                   component(lambda p: p.specular), total(lambda p: p.view_directions),
+                   total(lambda p: p.shadow_bits))
+
+    def save(self, path) -> None:
+        """Write the layer (or a piece of it) to an ``.npz``, atomically."""
+        arrays = {"weight": self.weight, "views": self.view_directions, "bits": self.shadow_bits}
+        for name, c in (("diffuse", self.diffuse), ("specular", self.specular)):
+            arrays[f"{name}_coefficients"] = c.coefficients
+            arrays[f"{name}_bases"] = c.bases
+            if c.mean is not None:
+                arrays[f"{name}_mean"] = c.mean
+            arrays[f"{name}_tile"] = np.array(c.tile)
+            if c.colour is not None:
+                arrays[f"{name}_colour"] = c.colour
+        from .imageio import atomic_path
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, camera=np.array(self.camera), **arrays)
+
+    @classmethod
+    def load(cls, path) -> "CompressedLayer":
+        z = np.load(path)
+
+        def component(name):
+            get = lambda key: z[key] if key in z.files else None  # noqa: E731
+            return Component(z[f"{name}_coefficients"], z[f"{name}_bases"], get(f"{name}_mean"),
+                             int(z[f"{name}_tile"]), get(f"{name}_colour"))
+
+        return cls(str(z["camera"]), z["weight"], component("diffuse"), component("specular"),
+                   z["views"], z["bits"])
+
 
 def pack_bits(visible: np.ndarray) -> np.ndarray:
     """``bool (m, n)`` -> ``uint32 (m, ceil(n / 32))``, light ``i`` in bit ``i mod 32`` of word
@@ -509,9 +560,13 @@ def unpack_bits(bits: np.ndarray, n: int) -> np.ndarray:
     return np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")[..., :n].astype(bool)
 
 
-def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DEFAULT_K
-                   ) -> CompressedLayer:
-    """Bake and compress one camera's layer tile by tile (memory: one tile's functions)."""
+def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DEFAULT_K,
+                   tiles=None) -> CompressedLayer:
+    """Bake and compress one camera's layer tile by tile (memory: one tile's functions).
+
+    tiles: only these texel tiles (the others stay empty): a share of the work, the pieces
+    added up by :meth:`CompressedLayer.merge` (their texels and tiles are disjoint, so the sum
+    is exactly the whole layer's)."""
     from .bake import WHITE
     codec = make_codec(method, baker.basis, k)
     if codec.tile and codec.tile != baker.tile:
@@ -523,7 +578,7 @@ def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DE
     views = np.zeros((H, W, 3), np.float32)
     n = len(baker.basis)
     bits = np.zeros((H, W, -(-n // 32)), np.uint32)
-    for lt in baker.layer_tiles(camera, desc=f"bake+{method} {camera}"):
+    for lt in baker.layer_tiles(camera, desc=f"bake+{method} {camera}", tiles=tiles):
         diffuse.add(lt.rows, lt.cols, lt.diffuse)
         specular.add(lt.rows, lt.cols, lt.specular[..., None])
         views[lt.rows, lt.cols] = lt.view_directions

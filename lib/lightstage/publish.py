@@ -56,13 +56,6 @@ def publish_field(field_path, out, options: PublishOptions | None = None) -> Pat
     (``out`` may also name its ``.usd``); returns the root layer."""
     options = options or PublishOptions()
     t0 = time.perf_counter()
-    out = Path(out)
-    if out.suffix.lower() in (".usd", ".usda", ".usdc"):
-        if out.parent.name != out.stem:
-            # ASSET.usd names the asset; its folder is created beside it
-            out = out.parent / out.stem
-        else:
-            out = out.parent
     field = ReflectanceField.open(field_path)
     log.info("read field %s: %d camera(s), %d lights", field.path, len(field.cameras),
              len(field.basis))
@@ -79,7 +72,7 @@ def publish_field(field_path, out, options: PublishOptions | None = None) -> Pat
     if len(spaces) != 1:
         raise LightstageError(field.path, f"the cameras are in different colour spaces "
                                           f"{sorted(spaces)}; one asset needs one")
-    baker = Baker(field, options.mesh, options.resolution, tile=compress.PCA_TILE)
+    baker = make_baker(field, options)
     layers = []
     for camera in field.cameras:
         t = time.perf_counter()
@@ -88,12 +81,31 @@ def publish_field(field_path, out, options: PublishOptions | None = None) -> Pat
                  int((layer.weight > 0).sum()), options.compression, options.k,
                  time.perf_counter() - t)
         layers.append(layer)
-    maps = baker.maps()
-    asset = asset_data(field, baker, layers, maps, options)
-    root = usdio.publish(out, asset)
+    root = publish_layers(field, baker, layers, out, options)
     log.info("wrote %s in %.1f s (%d x %d texels, %d layer(s))", root,
              time.perf_counter() - t0, *baker.texel_resolution, len(layers))
     return root
+
+
+def make_baker(field: ReflectanceField, options: PublishOptions) -> Baker:
+    """The bake of ``field`` for ``options`` (texture size, mesh, the compression's tile)."""
+    return Baker(field, options.mesh, options.resolution, tile=compress.PCA_TILE)
+
+
+def asset_folder(out) -> Path:
+    """The asset folder ``--out`` names (``NAME.usd`` names the folder ``NAME/`` beside it,
+    unless it already sits in a folder called ``NAME``)."""
+    out = Path(out)
+    if out.suffix.lower() in (".usd", ".usda", ".usdc"):
+        return out.parent if out.parent.name == out.stem else out.parent / out.stem
+    return out
+
+
+def publish_layers(field: ReflectanceField, baker: Baker, layers: list[compress.CompressedLayer],
+                   out, options: PublishOptions) -> Path:
+    """Publish compressed layers (with the bake's maps) as the asset folder ``out``."""
+    return usdio.publish(asset_folder(out), asset_data(field, baker, layers, baker.maps(),
+                                                       options))
 
 
 def asset_data(field: ReflectanceField, baker: Baker, layers: list[compress.CompressedLayer],

@@ -1,7 +1,8 @@
 """Capture to published asset on Dask: ``lightstage pipeline``.
 
 The graph, per camera: decode batches of lights (pass 1 of ingest) -> find the unusable lights
--> assemble pixel tiles (pass 2) -> analyse pixel tiles; then bake, compress and publish. Every
+-> assemble pixel tiles (pass 2) -> analyse pixel tiles; then, per camera and group of texel
+tiles, bake and compress; then assemble the layers and publish. Every
 task is a thin wrapper of the library's own step (:mod:`.tasks`), so there is no second
 implementation. Work lives in the work directory (default ``ASSET.work/`` beside the output,
 never inside the asset)::
@@ -10,7 +11,8 @@ never inside the asset)::
     WORK/field/            the reflectance field, written in place, tile by tile
     WORK/scratch/          light-major frames between the two ingest passes
     WORK/thumbs/           frame thumbnails (for flare and bar detection)
-    WORK/done/             completion markers of light batches
+    WORK/bake/             compressed pieces of each camera's layer
+    WORK/done/             completion markers of light batches and bake pieces
 
 Completed tiles are marked in the field (``<camera>/done/<step>/``), so a rerun after a crash
 does only what is missing; a worker that dies has its tasks rerun by Dask; tasks write the
@@ -30,6 +32,7 @@ from dataclasses import asdict, dataclass, field as dc_field
 from pathlib import Path
 
 from lightstage.errors import LightstageError
+from lightstage.publish import asset_folder
 from lightstage.log import get_logger
 
 from . import tasks
@@ -46,6 +49,7 @@ class PipelineOptions:
     tile: int = 32                      # pixel tile of the field
     batch: int = 64                     # lights decoded per task
     tiles_per_task: int = 4             # pixel tiles per assemble / analyse task
+    texel_tiles_per_task: int = 4       # texel tiles (64 x 64) per bake task
     detect_artifacts: bool = True
     publish: dict = dc_field(default_factory=dict)   # lightstage.publish.PublishOptions
     keep_work: bool = False
@@ -58,15 +62,6 @@ class PipelineReport:
     counts: dict                        # step -> {"done": n, "skipped": n}
     seconds: float
     dashboard: str | None = None
-
-
-def asset_folder(out: Path) -> Path:
-    """The asset folder ``publish`` writes for ``--out`` (``NAME.usd`` names the folder
-    ``NAME/`` beside it, unless it is already inside a folder called ``NAME``)."""
-    out = Path(out)
-    if out.suffix.lower() in (".usd", ".usda", ".usdc"):
-        return out.parent if out.parent.name == out.stem else out.parent / out.stem
-    return out
 
 
 def work_dir_for(out: Path) -> Path:
@@ -151,7 +146,7 @@ def run_pipeline(capture_path, out, opts: PipelineOptions | None = None) -> Pipe
         counts = _run_graph(client, work, field_path, plans, cap, opts)
         # the field is complete once every camera's tiles are assembled and analysed
         tasks.work_field(field_path).commit()
-        asset = _publish(client, field_path, out, opts)
+        asset = _publish(client, work, field_path, out, opts, counts)
         counts["publish"] = {"done": 1, "skipped": 0}
     finally:
         if client is not None:
@@ -223,9 +218,31 @@ def _prepare(field_path, camera, *_after):
     return True
 
 
-def _publish(client, field_path, out, opts):
-    """Bake, compress and publish (one task: it assembles the whole asset)."""
+def _publish(client, work, field_path, out, opts, counts) -> str:
+    """Bake and compress texel tiles per camera (tasks), then assemble and publish."""
+    field, baker = tasks.baker_for(str(field_path), opts.publish)
+    keys = [(t.ty, t.tx) for t in baker.tiles()]
+    groups = [keys[i:i + opts.texel_tiles_per_task]
+              for i in range(0, len(keys), opts.texel_tiles_per_task)]
+    parts = {cam: len(groups) for cam in field.cameras}
+    jobs = [(str(work), str(field_path), cam, g, i, opts.publish)
+            for cam in field.cameras for i, g in enumerate(groups)]
+    c = counts.setdefault("bake", {"done": 0, "skipped": 0})
     if client is None:
-        return tasks.publish(str(field_path), str(out), opts.publish)
-    return client.submit(tasks.publish, str(field_path), str(out), opts.publish,
-                         key="publish", pure=False).result()
+        reports = [tasks.bake(*job) for job in jobs]
+        root = tasks.publish(str(work), str(field_path), str(out), opts.publish, parts)
+    else:
+        from distributed import progress, wait
+        baked = [client.submit(tasks.bake, *job, key=f"bake-{job[2]}-{job[4]}", pure=False)
+                 for job in jobs]
+        published = client.submit(tasks.publish, str(work), str(field_path), str(out),
+                                  opts.publish, parts, *baked, key="publish", pure=False)
+        if os.environ.get("LIGHTSTAGE_PROGRESS", "1") not in ("0", ""):
+            progress(baked + [published])
+        wait(baked + [published])
+        reports = [b.result() for b in baked]
+        root = published.result()
+    for r in reports:
+        c["done"] += r["done"]
+        c["skipped"] += r["skipped"]
+    return root

@@ -143,13 +143,49 @@ def analyze(field_path: str, camera: str, tiles, *_after) -> dict:
     return {"step": "analyze", "done": done, "skipped": skipped}
 
 
-# --- publish ---------------------------------------------------------------------------------
+# --- bake, compress, publish ------------------------------------------------------------------
+
+_BAKERS: dict = {}
+
+
+def baker_for(field_path: str, options: dict):
+    """This process's bake of the (complete) work field, made once per process."""
+    from lightstage.field import ReflectanceField
+    from lightstage.publish import PublishOptions, make_baker
+    key = (str(field_path), json.dumps(options, sort_keys=True, default=str))
+    if key not in _BAKERS:
+        field = ReflectanceField.open(field_path)
+        _BAKERS[key] = (field, make_baker(field, PublishOptions(**options)))
+    return _BAKERS[key]
+
 
 @deterministic
-def publish(field_path: str, out: str, options: dict) -> str:
-    """Bake, compress and publish the (complete) work field as the asset ``out``."""
-    from lightstage.publish import PublishOptions, publish_field
+def bake(work: str, field_path: str, camera: str, tiles: list[tuple[int, int]], part: int,
+         options: dict) -> dict:
+    """Bake and compress some texel tiles of a camera's layer into ``work/bake/<camera>/``."""
+    from lightstage.compress import DEFAULT_K, DEFAULT_METHOD, compress_layer
+    work = Path(work)
+    if is_done(work, "bake", camera, str(part)):
+        return {"step": "bake", "done": 0, "skipped": len(tiles)}
+    _, baker = baker_for(field_path, options)
+    wanted = {tuple(t) for t in tiles}
+    share = [t for t in baker.tiles() if (t.ty, t.tx) in wanted]
+    layer = compress_layer(baker, camera, options.get("compression", DEFAULT_METHOD),
+                           options.get("k", DEFAULT_K), tiles=share)
+    layer.save(work / "bake" / camera / f"{part}.npz")
+    mark_done(work, "bake", camera, str(part))
+    return {"step": "bake", "done": len(tiles), "skipped": 0}
+
+
+@deterministic
+def publish(work: str, field_path: str, out: str, options: dict, parts: dict, *_after) -> str:
+    """Assemble the layers from their pieces and publish the asset ``out``."""
+    from lightstage.compress import CompressedLayer
+    from lightstage.publish import PublishOptions, publish_layers
+    field, baker = baker_for(field_path, options)
+    layers = [CompressedLayer.merge([CompressedLayer.load(Path(work) / "bake" / cam / f"{i}.npz")
+                                     for i in range(parts[cam])]) for cam in field.cameras]
     # the work field is temporary: the asset records the capture, not where the work ran
     opts = PublishOptions(**{"provenance": {"field": None, "pipeline": "lightstage pipeline"},
                              **options})
-    return str(publish_field(field_path, out, opts))
+    return str(publish_layers(field, baker, layers, out, opts))

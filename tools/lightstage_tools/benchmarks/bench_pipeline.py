@@ -3,7 +3,6 @@ the peak memory per worker for a capture whose field is larger than that peak.""
 
 from __future__ import annotations
 
-import resource
 import shutil
 import time
 from pathlib import Path
@@ -12,7 +11,8 @@ from .common import capture
 
 
 def _peak_mib():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    from lightstage_tools.benchmarks.common import peak_rss_mib
+    return peak_rss_mib()
 
 
 def run(work: Path, report):

@@ -19,20 +19,40 @@ def timed(fn, *args, repeat: int = 1, **kwargs):
     return best, result
 
 
+def peak_rss_mib() -> float:
+    """This process's peak resident memory (MiB): ``VmHWM``, which starts afresh with the
+    process image (``ru_maxrss`` would carry the parent's peak over fork and exec)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def run_measured(argv: list[str]) -> tuple[float, float]:
-    """Run ``python -m lightstage_tools.cli ARGV`` in a child process; returns
-    ``(seconds, peak resident memory in MiB)`` of that process (wait4's ru_maxrss)."""
+    """Run ``lightstage ARGV`` in a child process; returns ``(seconds, peak resident memory
+    in MiB)`` of that process (its own VmHWM, reported as it exits)."""
     import os
+    import tempfile
+    fd, report = tempfile.mkstemp(suffix=".peak")
+    os.close(fd)
+    code = ("import atexit, sys, runpy; from lightstage_tools.benchmarks.common import "
+            "peak_rss_mib; path = sys.argv.pop(1); "
+            "atexit.register(lambda: open(path, 'w').write(str(peak_rss_mib()))); "
+            "sys.argv[0] = 'lightstage'; runpy.run_module('lightstage_tools.cli', "
+            "run_name='__main__')")
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "lightstage_tools.cli", *map(str, argv)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
+    proc = subprocess.run([sys.executable, "-c", code, report, *map(str, argv)],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     seconds = time.perf_counter() - t0
-    stderr = proc.stderr.read().decode()
-    proc.returncode = os.waitstatus_to_exitcode(status)
+    try:
+        peak = float(Path(report).read_text() or "nan")
+    finally:
+        os.unlink(report)
     if proc.returncode:
-        raise RuntimeError(f"lightstage {' '.join(map(str, argv))} failed:\n{stderr}")
-    return seconds, usage.ru_maxrss / 1024.0
+        raise RuntimeError(f"lightstage {' '.join(map(str, argv))} failed:\n{proc.stderr}")
+    return seconds, peak
 
 
 def capture(work: Path, name: str, *args) -> Path:
