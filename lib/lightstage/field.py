@@ -237,13 +237,32 @@ class ReflectanceField:
         """Like :meth:`read_tile`, without a copy where possible: an uncompressed chunk is
         memory-mapped straight from its file (the Zarr v3 ``bytes`` codec stores a chunk as
         raw little-endian values, edge chunks padded to the full chunk shape)."""
-        arr = self._array(name, "reflectance")
-        chunk = self.path / name / "reflectance" / "c" / str(tile.ty) / str(tile.tx) / "0" / "0"
-        if _is_raw(arr) and chunk.is_file():
-            full = _map_chunk(chunk, arr.chunks)
+        arr, raw = self._reflectance(name)
+        if raw:
+            chunk = self._chunk_path(name, tile)
             h, w = tile.shape
-            return full[:h, :w]
+            if chunk.is_file():
+                return _map_chunk(chunk, arr.chunks)[:h, :w]
+            # Zarr writes no chunk that holds only the fill value (0): an empty tile
+            return np.zeros((h, w) + tuple(arr.shape[2:]), np.float32)
         return self.read_tile(name, tile)
+
+    def tile_is_empty(self, name: str, tile: Tile) -> bool:
+        """Whether a tile holds only zeros (no chunk was written for it), when the store says
+        so cheaply (uncompressed chunks); False when it cannot tell."""
+        _, raw = self._reflectance(name)
+        return raw and not self._chunk_path(name, tile).is_file()
+
+    def _chunk_path(self, name: str, tile: Tile) -> Path:
+        return self.path / name / "reflectance" / "c" / str(tile.ty) / str(tile.tx) / "0" / "0"
+
+    def _reflectance(self, name: str):
+        """The camera's reflectance array and whether its chunks are raw bytes (cached)."""
+        cache = self.__dict__.setdefault("_reflectance_cache", {})
+        if name not in cache:
+            arr = self._array(name, "reflectance")
+            cache[name] = (arr, _is_raw(arr))
+        return cache[name]
 
     def write_tile(self, name: str, tile: Tile, data: np.ndarray) -> None:
         arr = self._array(name, "reflectance")

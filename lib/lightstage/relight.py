@@ -66,6 +66,8 @@ def relight_field(field: ReflectanceField, camera: str, weights: np.ndarray,
     out = np.zeros((K, cam.height, cam.width, 3), np.float32)
     W = channel_matrix(weights)
     for tile in progress(field.tiles(camera), desc=desc or f"relight {camera}", unit="tile"):
+        if field.tile_is_empty(camera, tile):
+            continue                                   # background: stays 0
         R = field.tile_view(camera, tile)
         h, w = tile.shape
         flat = R.reshape(h * w, -1)

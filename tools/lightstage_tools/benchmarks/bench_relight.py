@@ -59,8 +59,10 @@ def run(work: Path, report):
     relight_field(field, "left", w1)                     # warm the page cache
     t1 = min(_time(lambda: relight_field(field, "left", w1)) for _ in range(3))
     t8 = min(_time(lambda: relight_field(field, "left", w8)) for _ in range(2))
-    cam = field.camera("left")
-    nbytes = cam.width * cam.height * len(field.basis) * 3 * 4
+    # what a pass reads: the tiles that hold data (Zarr stores no chunk for an empty tile)
+    tiles = [t for t in field.tiles("left") if not field.tile_is_empty("left", t)]
+    nbytes = sum(h * w for h, w in (t.shape for t in tiles)) * len(field.basis) * 3 * 4
+    report.add("relight: tiles with data / all tiles", len(tiles) / len(field.tiles("left")), "ratio")
     bw1, bw2 = streaming_bandwidth()
     ref = max(bw1, bw2)
     report.add("relight: seconds per frame (1 lighting per pass)", t1, "s")
