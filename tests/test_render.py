@@ -176,3 +176,32 @@ def test_stage_in_centimetres_with_z_up(chain):
     rb = Renderer().render(b.items(), b.camera("/World/cam", resolution=SIZE))
     assert ra.face.sum() > 100
     assert psnr(rb.rgb, ra.rgb, ra.face) > 50
+
+
+def test_turning_the_dome_at_a_kept_view(chain, monkeypatch):
+    """A dome rotation at an unchanged new view relights through the view's kept operator
+    (lightstage.render.shading) and gives what a fresh renderer that builds nothing to keep
+    (chunked, OPERATOR_BYTES = 0) renders of the rotated stage."""
+    from lightstage.render import renderer as rmod
+    root, cap = chain
+    cam = make_camera(CameraPlacement("new", 15.0, 5.0), SimulationOptions(out=None, size=SIZE))
+    stage = Usd.Stage.Open(str(shot(root, cam, "turn.usda")))
+    reader, kept = SceneReader(stage), Renderer()
+    before = kept.render(reader.items(), reader.camera("/World/cam", resolution=SIZE)).rgb
+    entries = [e for v in kept._views.values() for c in v["items"].values()
+               for e in c.get("texels", ([],))[0] if e.get("operator")]
+    assert entries, "no resynthesis operator was kept for the view"
+    UsdGeom.Xformable(stage.GetPrimAtPath("/World/dome")).AddRotateYOp().Set(40.0)
+    after = kept.render(reader.items(), reader.camera("/World/cam", resolution=SIZE)).rgb
+    monkeypatch.setattr(rmod, "OPERATOR_BYTES", 0)
+    fresh = SceneReader(str(shot(root, cam, "turn_fresh.usda", rotate=40.0)))
+    renderer = Renderer()
+    want = renderer.render(fresh.items(), fresh.camera("/World/cam", resolution=SIZE)).rgb
+    assert not any(e.get("operator") for v in renderer._views.values()
+                   for c in v["items"].values() for e in c.get("texels", ([],))[0])
+    change = np.abs(after - before).max()
+    err = np.abs(after - want).max()
+    print(f"dome turned 40 degrees at a kept view: image changed by {change:.4f}, "
+          f"differs from a fresh chunked render by {err:.2e}")
+    assert change > 1e-2 * before.max()
+    np.testing.assert_allclose(after, want, rtol=1e-5, atol=1e-6 * want.max())

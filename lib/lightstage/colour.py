@@ -163,9 +163,26 @@ def _apply(proc: ocio.CPUProcessor, pixels) -> np.ndarray:
     if pixels.shape[-1:] != (3,):
         raise ValueError(f"pixels must have 3 channels in the last axis, got {pixels.shape}")
     flat = np.ascontiguousarray(pixels.reshape(-1, 3)).copy()
-    if flat.size:
+    parts = min(os.cpu_count() or 1, len(flat) // _MIN_PIXELS_PER_THREAD)
+    if parts > 1:      # OCIO releases the GIL: row blocks on threads, the same bits
+        list(_pool().map(proc.applyRGB, np.array_split(flat, parts)))
+    elif flat.size:
         proc.applyRGB(flat)  # in place
     return flat.reshape(pixels.shape)
+
+
+#: Below this many pixels a thread is not worth starting (:func:`_apply`).
+_MIN_PIXELS_PER_THREAD = 16384
+_threads = None
+
+
+def _pool():
+    global _threads
+    with _lock:
+        if _threads is None:
+            from concurrent.futures import ThreadPoolExecutor
+            _threads = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="ocio")
+        return _threads
 
 
 def convert(pixels, src: str, dst: str, config=None) -> np.ndarray:

@@ -12,12 +12,14 @@ colour under the lights' irradiance (a simple fallback, no shadows). Relit texel
 bilinearly at each hit.
 
 Caches (what "moving the camera does not reload the asset" means): the asset's data and texel
-geometry per asset; per layer and lighting, the relit diffuse base (straight from the
-compressed coefficients) and the chroma-shift slope of every texel computed so far; per camera
-view (the last :data:`VIEW_CACHE` views), the rays' hits, each hit's texel footprint, the
-layers' blend shares and the decoded functions of the texels to resynthesise. A camera move
-then costs the rays, the specular resynthesis of the visible texels and the slopes of newly
-visible ones; turning the dome at an unchanged view costs only the lighting-dependent sums.
+geometry per asset; per layer and lighting, the lighting projected onto the compressed bases;
+per camera view (the last :data:`VIEW_CACHE` views), the rays' hits, each hit's texel
+footprint, the layers' blend shares, the decoded functions of the texels to resynthesise and
+their resynthesis operator (:mod:`lightstage.render.shading`, kept up to
+:data:`OPERATOR_BYTES`). A camera move then costs the rays and one build of the operator of
+the visible texels; turning the dome or changing the exposure at an unchanged view costs the
+relighting alone: ``k`` multiply-adds per texel from the coefficients and one pass over the
+operator.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from ..log import get_logger
 from ..mesh import Mesh
 from ..raytrace import Tracer
 from .scene import FaceItem, RenderItems
-from .shading import diffuse_terms, light_lookup, shift_factor, specular_splat
+from .shading import build_operator, light_lookup, relight_operator, relight_resynthesized
 from .usdlights import LightRig
 
 log = get_logger(__name__)
@@ -54,6 +56,10 @@ SAME_VIEW_COS = np.cos(1e-3)
 FALLBACK_GRID = (32, 16)
 #: Camera views whose lighting-independent work the renderer keeps (see the module doc).
 VIEW_CACHE = 2
+#: A layer's resynthesis operator for a view (``3 x texels x lights`` float32, see
+#: :mod:`.shading`) is kept for the next lighting when it is at most this size; a larger one
+#: is built and applied in chunks each time (the same bits).
+OPERATOR_BYTES = 512 << 20
 
 
 @dataclass
@@ -88,8 +94,6 @@ class FaceAsset:
         self.lut = light_lookup(self.basis)
         self._lighting_key = None
         self._projected: dict = {}
-        self._slope: dict[int, np.ndarray] = {}
-        self._slope_done: dict[int, np.ndarray] = {}
 
     def set_lighting(self, key, light_map: np.ndarray) -> None:
         """Invalidate the lighting caches when the light map changes."""
@@ -99,8 +103,6 @@ class FaceAsset:
         self.light_map = np.asarray(light_map, np.float64)
         self.weights = self.light_map * self.basis.solid_angles[:, None]
         self._projected: dict = {}
-        self._slope.clear()
-        self._slope_done.clear()
 
     def relit_source(self, c: int, which: str, rows, cols) -> np.ndarray:
         """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
@@ -126,24 +128,6 @@ class FaceAsset:
             sel = t == tile
             out[sel] = a[sel] @ P[tile, :, 0, :].astype(np.float64) + M[tile, 0, :]
         return out
-
-    def slope(self, c: int, rows: np.ndarray, cols: np.ndarray, D: np.ndarray) -> np.ndarray:
-        """The chroma-shift slopes of layer ``c`` at texels (computed once per lighting)."""
-        if c not in self._slope:
-            self._slope[c] = np.zeros(self.shape + (3,))
-            self._slope_done[c] = np.zeros(self.shape, bool)
-        todo = ~self._slope_done[c][rows, cols]
-        if np.any(todo):
-            r, q = rows[todo], cols[todo]
-            base = np.zeros((1, len(r), 3))
-            slope = np.zeros((1, len(r), 3))
-            layer_v0 = self.asset.layers[c].view_directions[r, q].astype(np.float64)
-            diffuse_terms(np.ascontiguousarray(D[todo], np.float32), self.normals[r, q],
-                          layer_v0, self.alpha0[r, q], self.alpha1[r, q],
-                          self.basis.directions, self.weights[None], _white(), base, slope)
-            self._slope[c][r, q] = slope[0]
-            self._slope_done[c][r, q] = True
-        return self._slope[c][rows, cols]
 
 
 def _white():
@@ -332,8 +316,7 @@ class Renderer:
             if np.any(other):
                 ro, qo = r[other], q[other]
                 v0o, vno, no = v0[other], vnh[other], normal[has][other]
-                entry["other"] = (ro, qo, layer.decode(ro, qo), v0o, vno, no, shift_factor(
-                    no, v0o, vno, fa.alpha0[ro, qo], fa.alpha1[ro, qo])[:, None])
+                entry["other"] = (ro, qo, layer.decode(ro, qo), v0o, vno, no)
             plan.append(entry)
         return plan, (wsum > 0).astype(np.float64)
 
@@ -353,20 +336,34 @@ class Renderer:
                 for which in components:
                     value[same] += fa.relit_source(c, which, entry["rs"], entry["qs"])
             if entry["other"] is not None:
-                ro, qo, lt, v0o, vno, no, shift = entry["other"]
+                ro, qo = entry["other"][:2]
                 other = ~same
-                if "specular" in components:
-                    spec = np.zeros((1, len(ro), 3))
-                    specular_splat(np.ascontiguousarray(lt.specular, np.float32),
-                                   np.ascontiguousarray(lt.shadow, np.bool_), no, v0o, vno,
-                                   fa.basis.directions, fa.light_map[None],
-                                   fa.basis.solid_angles, fa.lut, fa.eta, _white(), spec)
-                    value[other] += spec[0]
-                if "diffuse" in components:
-                    slope = fa.slope(c, ro, qo, lt.diffuse)
-                    value[other] += fa.relit_source(c, "diffuse", ro, qo) + shift * slope
+                value[other] += self._resynthesized(fa, entry, components)
+                if "diffuse" in components:          # the base, from the coefficients
+                    value[other] += fa.relit_source(c, "diffuse", ro, qo)
             total[entry["has"]] += entry["share"] * value
         return total, has_any
+
+
+    def _resynthesized(self, fa: FaceAsset, entry: dict, components) -> np.ndarray:
+        """A layer's texels seen from a view other than its camera's, relit under the
+        asset's lighting without the diffuse base (which comes from the coefficients): the
+        chroma shift (eqs. 6-7) and the moved specular lobe (eq. 9), by the view's operator
+        (:mod:`.shading`), kept in ``entry`` for the next lighting when it fits
+        :data:`OPERATOR_BYTES`, so that turning the dome or changing the exposure at a fixed
+        view costs one pass over it. ``(m, 3)`` float64."""
+        ro, qo, lt, v0o, vno, no = entry["other"]
+        args = dict(D=lt.diffuse, S=lt.specular, lit=lt.shadow, normal=no, v0=v0o, vn=vno,
+                    alpha0=fa.alpha0[ro, qo], alpha1=fa.alpha1[ro, qo], basis=fa.basis,
+                    eta=fa.eta, lut=fa.lut, s_rgb=_white(), with_base=False,
+                    components=components)
+        key = tuple(components)
+        kept = entry.get("operator")
+        if (kept is None or kept[0] != key) and 12 * len(ro) * len(fa.basis) <= OPERATOR_BYTES:
+            kept = entry["operator"] = (key, build_operator(**args))
+        if kept is not None and kept[0] == key:
+            return relight_operator(kept[1], fa.light_map[None])[0]
+        return relight_resynthesized(light_maps=fa.light_map[None], **args)[0]
 
 
 def _key(light_map: np.ndarray) -> str:

@@ -1,14 +1,17 @@
-"""Resynthesis and relighting fused, per texel (numba): the renderer's inner loop.
+"""Resynthesis for a new view as an operator on the lighting (numba): the renderer's inner loop.
 
-For each texel seen from a new view ``vn`` the relit value under lighting ``k`` is
+For a fixed view the relit value of a texel is linear in the light map ``Lbar``:
+``value(t, c) = sum_l B[c, t, l] Lbar[l, c]``. :func:`resynthesis_operator` builds ``B`` once
+per view (all the geometry, eqs. 6-7 and 9), :func:`relight_operator` relights with it (eq. 4):
+a dome rotation or an exposure change at a fixed view costs one pass over ``B``, a new view
+one build. For each texel seen from a new view ``vn`` the relit value under lighting ``k`` is
 
 * diffuse: ``sum_l W[k, l] D_vn(l)``, ``D_vn`` being each sample's chromaticity shifted from
   the ramp at ``theta_r0`` to the ramp at ``theta_rn`` (eqs. 6-7, magnitude kept), as
   :func:`lightstage.viewsynth.shift_diffuse` does, but to first order in the change of ``f``:
   ``D_vn(l) = D(l) + (f_n - f_0) dD/df``. Since ``f_n - f_0 = (alpha0 - alpha1) cos_i
   (cos_rn - cos_r0)``, the relit diffuse is ``base + (alpha0 - alpha1) (cos_rn - cos_r0)
-  slope`` with ``base`` and ``slope`` sums over the lights that depend on the lighting only:
-  after a camera move only that scalar changes. On the simulator's skin, a 60-degree move's
+  slope`` with ``base`` and ``slope`` sums over the lights. On the simulator's skin, a 60-degree move's
   shift (2.7% of the relit diffuse) is reproduced to 0.06% (L1; tests/test_render_shading.py);
 * specular: eq. 9 integrated over the sphere by the change of variables ``l_p -> l_q`` (the
   reflection of ``vn`` about ``H`` maps the new lights onto the original ones): each original
@@ -57,57 +60,17 @@ def _lookup(lut, x, y, z):
 
 
 @numba.njit(parallel=True, cache=True)
-def diffuse_terms(D, normal, v0, alpha0, alpha1, L, W, s_rgb, base, slope):
-    """Per texel and lighting: ``base = sum_l W D_l`` and ``slope = sum_l W dD_l/df * c_i``
-    (the first-order chroma shift, see :func:`relight_resynthesized`); both depend on the
-    lighting, not on the new view."""
-    T, n, _ = D.shape
-    K = W.shape[0]
-    s0, s1, s2 = s_rgb[0], s_rgb[1], s_rgb[2]
-    for t in numba.prange(T):
-        nx, ny, nz = normal[t, 0], normal[t, 1], normal[t, 2]
-        cr0 = min(max(nx * v0[t, 0] + ny * v0[t, 1] + nz * v0[t, 2], 0.0), 1.0)
-        a0 = alpha0[t]
-        a1 = alpha1[t]
-        acc = np.zeros((K, 3))
-        sl = np.zeros((K, 3))
-        for l in range(n):
-            d0, d1, d2 = D[t, l, 0], D[t, l, 1], D[t, l, 2]
-            for k in range(K):
-                acc[k, 0] += W[k, l, 0] * d0
-                acc[k, 1] += W[k, l, 1] * d1
-                acc[k, 2] += W[k, l, 2] * d2
-            m = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            if m <= 0.0:
-                continue
-            ci = min(max(nx * L[l, 0] + ny * L[l, 1] + nz * L[l, 2], 0.0), 1.0)
-            f0 = a0 * ci * cr0 + a1 * (1.0 - ci * cr0)              # eq. 7 at v0
-            c0, c1, c2 = d0 / m, d1 / m, d2 / m
-            cs = c0 * s0 + c1 * s1 + c2 * s2
-            # |u| of eq. 6 at f0, from the observed chromaticity (see undo_ramp)
-            r = -f0 * cs + np.sqrt(max(f0 * f0 * cs * cs + 1.0 + 2.0 * f0, 0.0))
-            q = r * (1.0 + f0)
-            if q <= 1e-12:
-                continue
-            # d(m c)/df = -m (s - c (c . s)) / (r (1 + f0)); times c_i = df/d(alpha-part)
-            g = -ci * m / q
-            g0, g1, g2 = g * (s0 - c0 * cs), g * (s1 - c1 * cs), g * (s2 - c2 * cs)
-            for k in range(K):
-                sl[k, 0] += W[k, l, 0] * g0
-                sl[k, 1] += W[k, l, 1] * g1
-                sl[k, 2] += W[k, l, 2] * g2
-        for k in range(K):
-            for c in range(3):
-                base[k, t, c] = acc[k, c]
-                slope[k, t, c] = sl[k, c]
-
-
-@numba.njit(parallel=True, cache=True)
-def specular_splat(S, lit, normal, v0, vn, L, Lbar, solid, lut, eta, s_rgb, out):
-    """Per texel and lighting, the specular part seen from ``vn`` (module docstring), added to
-    ``out (K, T, 3)``."""
+def resynthesis_operator(D, S, lit, normal, v0, vn, alpha0, alpha1, shift, L, solid, lut, eta,
+                         s_rgb, with_base, with_diffuse, with_specular, B):
+    """The relighting of texels seen from ``vn`` as weights on the lighting: adds to
+    ``B (3, T, n)`` (float32) so that ``value(t, c) = sum_l B[c, t, l] Lbar[l, c]`` for any
+    light map ``Lbar (n, 3)`` (module docstring): the first-order chroma shift
+    ``shift[t] dD/df c_i dOmega_l`` of the diffuse samples ``D (T, n, 3)`` (``shift``:
+    :func:`shift_factor`; ``f`` of eq. 7 at ``v0`` from ``alpha0``, ``alpha1``), the base
+    ``D dOmega_l`` when ``with_base``, and eq. 9's specular lobe of ``S (T, n)`` moved to
+    ``l_p`` times the light colour ``s_rgb``. ``lit (T, n)`` is the shadow map;
+    ``with_diffuse`` / ``with_specular`` leave a part out."""
     T, n = S.shape
-    K = Lbar.shape[0]
     s0, s1, s2 = s_rgb[0], s_rgb[1], s_rgb[2]
     for t in numba.prange(T):
         nx, ny, nz = normal[t, 0], normal[t, 1], normal[t, 2]
@@ -115,20 +78,39 @@ def specular_splat(S, lit, normal, v0, vn, L, Lbar, solid, lut, eta, s_rgb, out)
         bx, by, bz = vn[t, 0], vn[t, 1], vn[t, 2]
         nv0 = nx * ax + ny * ay + nz * az
         nvn = nx * bx + ny * by + nz * bz
-        if nv0 <= 0.0 or nvn <= 0.0:
-            continue
-        same = abs(ax - bx) + abs(ay - by) + abs(az - bz) < 1e-12
-        acc = np.zeros((K, 3))
+        cr0 = min(max(nv0, 0.0), 1.0)
+        a0, a1, dz = alpha0[t], alpha1[t], shift[t]
         for l in range(n):
+            # -- diffuse (eqs. 6-7): the base and the first-order shift of its chromaticity
+            d0, d1, d2 = D[t, l, 0], D[t, l, 1], D[t, l, 2]
+            if with_diffuse and with_base:
+                B[0, t, l] += d0 * solid[l]
+                B[1, t, l] += d1 * solid[l]
+                B[2, t, l] += d2 * solid[l]
+            m = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            ci = min(max(nx * L[l, 0] + ny * L[l, 1] + nz * L[l, 2], 0.0), 1.0)
+            if with_diffuse and m > 0.0 and dz != 0.0:
+                f0 = a0 * ci * cr0 + a1 * (1.0 - ci * cr0)              # eq. 7 at v0
+                c0, c1, c2 = d0 / m, d1 / m, d2 / m
+                cs = c0 * s0 + c1 * s1 + c2 * s2
+                # |u| of eq. 6 at f0, from the observed chromaticity (see undo_ramp)
+                r = -f0 * cs + np.sqrt(max(f0 * f0 * cs * cs + 1.0 + 2.0 * f0, 0.0))
+                q = r * (1.0 + f0)
+                if q > 1e-12:
+                    # d(m c)/df = -m (s - c (c . s)) / (r (1 + f0)); times c_i = df/d(alpha-part)
+                    g = -dz * ci * m / q * solid[l]
+                    B[0, t, l] += g * (s0 - c0 * cs)
+                    B[1, t, l] += g * (s1 - c1 * cs)
+                    B[2, t, l] += g * (s2 - c2 * cs)
+            # -- specular (eq. 9): sample q = l seen at l_p from vn
             sq = S[t, l]
-            if sq <= 0.0:
+            if not with_specular or sq <= 0.0 or nv0 <= 0.0 or nvn <= 0.0:
                 continue
-            if same:               # the source view: the sample itself (eq. 4)
-                e = sq * solid[l]
-                for k in range(K):
-                    acc[k, 0] += e * s0 * Lbar[k, l, 0]
-                    acc[k, 1] += e * s1 * Lbar[k, l, 1]
-                    acc[k, 2] += e * s2 * Lbar[k, l, 2]
+            if abs(ax - bx) + abs(ay - by) + abs(az - bz) < 1e-12:
+                e = sq * solid[l]                    # the source view: the sample itself (eq. 4)
+                B[0, t, l] += e * s0
+                B[1, t, l] += e * s1
+                B[2, t, l] += e * s2
                 continue
             lx, ly, lz = L[l, 0], L[l, 1], L[l, 2]
             hx, hy, hz = ax + lx, ay + ly, az + lz
@@ -155,14 +137,9 @@ def specular_splat(S, lit, normal, v0, vn, L, Lbar, solid, lut, eta, s_rgb, out)
             g_new = vgroove_g(nh, nvn, n_lp, h_vn)
             ratio = (g_new * fresnel(h_vn, eta) * nv0) / (g_old * fresnel(h_v0, eta) * nvn)
             e = sq * ratio * (h_vn / h_v0) * solid[l]                 # eq. 9 x J x dOmega_q
-            for k in range(K):
-                acc[k, 0] += e * s0 * Lbar[k, p, 0]
-                acc[k, 1] += e * s1 * Lbar[k, p, 1]
-                acc[k, 2] += e * s2 * Lbar[k, p, 2]
-        for k in range(K):
-            out[k, t, 0] += acc[k, 0]
-            out[k, t, 1] += acc[k, 1]
-            out[k, t, 2] += acc[k, 2]
+            B[0, t, p] += e * s0
+            B[1, t, p] += e * s1
+            B[2, t, p] += e * s2
 
 
 def shift_factor(normal, v0, vn, alpha0, alpha1) -> np.ndarray:
@@ -173,30 +150,67 @@ def shift_factor(normal, v0, vn, alpha0, alpha1) -> np.ndarray:
     return (alpha0 - alpha1) * (crn - cr0)
 
 
+#: :func:`relight_operator` builds ``B`` in texel chunks of at most this many bytes.
+CHUNK_BYTES = 64 << 20
+
+
+def operator_inputs(normal, v0, vn, alpha0, alpha1):
+    """The per-texel arrays :func:`resynthesis_operator` takes, contiguous float64, with the
+    chroma-shift factor (:func:`shift_factor`)."""
+    f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+    normal, v0, vn, alpha0, alpha1 = map(f64, (normal, v0, vn, alpha0, alpha1))
+    return normal, v0, vn, alpha0, alpha1, f64(shift_factor(normal, v0, vn, alpha0, alpha1))
+
+
+def build_operator(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: LightBasis, eta: float,
+                   lut: np.ndarray | None = None, s_rgb=None, with_base: bool = True,
+                   components=("diffuse", "specular")) -> np.ndarray:
+    """``B (3, T, n)`` float32 of :func:`resynthesis_operator` for texels seen from ``vn``;
+    ``components`` leaves out the diffuse (its base and shift) or the specular part."""
+    from ..skin import WHITE
+    T, n = len(S), len(basis)
+    B = np.zeros((3, T, n), np.float32)
+    if T == 0:
+        return B
+    s_rgb = np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
+    normal, v0, vn, alpha0, alpha1, shift = operator_inputs(normal, v0, vn, alpha0, alpha1)
+    resynthesis_operator(np.ascontiguousarray(D, np.float32), np.ascontiguousarray(S, np.float32),
+                         np.ascontiguousarray(lit, np.bool_), normal, v0, vn, alpha0, alpha1,
+                         shift, basis.directions, basis.solid_angles,
+                         light_lookup(basis) if lut is None else lut, float(eta), s_rgb,
+                         bool(with_base), "diffuse" in components, "specular" in components, B)
+    return B
+
+
+def relight_operator(B: np.ndarray, light_maps: np.ndarray) -> np.ndarray:
+    """``(K, T, 3)`` float64: eq. 4 of the operator ``B`` (:func:`build_operator`) under
+    light maps ``(K, n, 3)``: ``out[k, t, c] = sum_l B[c, t, l] Lbar[k, l, c]``, one float32
+    matrix product per channel (BLAS: a pass over ``B`` at memory speed)."""
+    n = B.shape[2]
+    lm = np.asarray(light_maps, dtype=np.float32).reshape(-1, n, 3)
+    out = np.empty((len(lm), B.shape[1], 3))
+    for c in range(3):
+        out[:, :, c] = (B[c] @ np.ascontiguousarray(lm[:, :, c].T)).T
+    return out
+
+
 def relight_resynthesized(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: LightBasis,
                           light_maps: np.ndarray, eta: float, lut: np.ndarray | None = None,
-                          s_rgb=None) -> np.ndarray:
-    """Relit values ``(K, T, 3)`` of texels seen from ``vn`` under light maps ``(K, n, 3)``
-    (mean radiance per cell): ``base + shift_factor * slope + specular`` (see
-    :func:`diffuse_terms`, :func:`specular_splat`)."""
-    from ..skin import WHITE
-    light_maps = np.asarray(light_maps, dtype=np.float64).reshape(-1, len(basis), 3)
-    K, T = len(light_maps), len(S)
-    W = light_maps * basis.solid_angles[None, :, None]
-    s_rgb = np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
-    base = np.zeros((K, T, 3))
-    slope = np.zeros((K, T, 3))
-    out = np.zeros((K, T, 3))
-    if T == 0:
-        return out.astype(np.float32)
-    normal = np.ascontiguousarray(normal, np.float64)
-    v0 = np.ascontiguousarray(v0, np.float64)
-    vn = np.ascontiguousarray(vn, np.float64)
-    diffuse_terms(np.ascontiguousarray(D, np.float32), normal, v0,
-                  np.ascontiguousarray(alpha0, np.float64), np.ascontiguousarray(alpha1, np.float64),
-                  basis.directions, W, s_rgb, base, slope)
-    specular_splat(np.ascontiguousarray(S, np.float32), np.ascontiguousarray(lit, np.bool_),
-                   normal, v0, vn, basis.directions, light_maps, basis.solid_angles,
-                   light_lookup(basis) if lut is None else lut, float(eta), s_rgb, out)
-    out += base + shift_factor(normal, v0, vn, alpha0, alpha1)[None, :, None] * slope
-    return out.astype(np.float32)
+                          s_rgb=None, with_base: bool = True,
+                          components=("diffuse", "specular")) -> np.ndarray:
+    """Relit values ``(K, T, 3)`` (float64) of texels seen from ``vn`` under light maps
+    ``(K, n, 3)`` (mean radiance per cell): ``base + shift_factor * slope + specular`` (the
+    module docstring), built and applied in texel chunks of :data:`CHUNK_BYTES` (the same
+    values as one :func:`build_operator` of all the texels and :func:`relight_operator`)."""
+    n = len(basis)
+    light_maps = np.asarray(light_maps, dtype=np.float64).reshape(-1, n, 3)
+    T = len(S)
+    out = np.zeros((len(light_maps), T, 3))
+    lut = light_lookup(basis) if lut is None else lut
+    step = max(1, CHUNK_BYTES // (12 * n))
+    for a in range(0, T, step):
+        sl = slice(a, a + step)
+        B = build_operator(D[sl], S[sl], lit[sl], normal[sl], v0[sl], vn[sl], alpha0[sl],
+                           alpha1[sl], basis, eta, lut, s_rgb, with_base, components)
+        out[:, sl] = relight_operator(B, light_maps)
+    return out

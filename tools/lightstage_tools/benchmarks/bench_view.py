@@ -95,8 +95,9 @@ def browser_figures(asset: Path, work: Path, report) -> None:
         report.add("browser figures", "skipped", "", f"no {CHROMIUM} (make browser)")
         return
     log = open(work / "view.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "lightstage_tools.cli", "view", str(asset),
-                             "--port", "0", "--res", f"{RES[0]}x{RES[1]}"], cwd=work,
+    proc = subprocess.Popen([sys.executable, "-m", "lightstage_tools.cli", "view",
+                             str(asset.resolve()), "--port", "0", "--res", f"{RES[0]}x{RES[1]}"],
+                            cwd=work,
                             stdout=subprocess.PIPE, stderr=log, text=True)
     try:
         line = proc.stdout.readline()
