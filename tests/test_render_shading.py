@@ -1,5 +1,5 @@
-"""The renderer's fused resynthesis + relighting kernel against the array-level view synthesis
-(lightstage.viewsynth) and eq. 4."""
+"""The renderer's resynthesis operator (lightstage.render.shading) against the array-level
+view synthesis (lightstage.viewsynth) and eq. 4."""
 
 from __future__ import annotations
 
@@ -66,3 +66,20 @@ def test_new_view_matches_viewsynth(texels):
     rel = np.abs(spec - gathered).sum() / np.abs(gathered).sum()
     print(f"specular relit: change of variables vs gather, relative L1 {rel:.4f}")
     assert rel < 0.05
+
+
+def test_operator_is_the_relighting_for_any_lighting(texels, monkeypatch):
+    """One operator built for a view relights every light map as the chunked path does, and
+    a sum of light maps as the sum of their relightings (eq. 4 is linear)."""
+    from lightstage.render import shading
+    s, D, S, lit, vn, basis, lm = texels
+    args = (D, S, lit, s.normals, s.views, vn, s.material.alpha0, s.material.alpha1, basis)
+    B = shading.build_operator(*args, 1.4)
+    assert B.shape == (3, len(S), len(basis))
+    whole = shading.relight_operator(B, lm)
+    monkeypatch.setattr(shading, "CHUNK_BYTES", 12 * len(basis) * 7)    # 7 texels a chunk
+    chunked = shading.relight_resynthesized(*args, lm, 1.4)
+    np.testing.assert_allclose(chunked, whole, rtol=1e-6, atol=1e-9 * whole.max())
+    summed = shading.relight_operator(B, lm[0] + 2 * lm[1])[0]
+    np.testing.assert_allclose(summed, whole[0] + 2 * whole[1], rtol=1e-5, atol=1e-7 * summed.max())
+    assert np.abs(whole[0] - whole[1]).max() > 1e-2 * whole.max()

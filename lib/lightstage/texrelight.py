@@ -151,8 +151,9 @@ class TexelLayer:
             tile = Tile(0, 0, 0, self.asset.texel_resolution[1], 0,
                         self.asset.texel_resolution[0])
         return LayerTile(self.camera_name, tile, rows, cols,
-                         self.weight[rows, cols].astype(np.float32), D.astype(np.float32),
-                         S.astype(np.float32), v0.astype(np.float32), shadow)
+                         self.weight[rows, cols].astype(np.float32),
+                         D.astype(np.float32, copy=False), S.astype(np.float32, copy=False),
+                         v0.astype(np.float32), shadow)
 
     def decode_tile(self, tile: Tile) -> LayerTile | None:
         """The layer over one texel tile (:meth:`TexelAsset.tiles`); None where it has no

@@ -14,8 +14,8 @@ bilinearly at each hit.
 Caches (what "moving the camera does not reload the asset" means): the asset's data and texel
 geometry per asset; per layer and lighting, the lighting projected onto the compressed bases;
 per camera view (the last :data:`VIEW_CACHE` views), the rays' hits, each hit's texel
-footprint, the layers' blend shares, the decoded functions of the texels to resynthesise and
-their resynthesis operator (:mod:`lightstage.render.shading`, kept up to
+footprint, the layers' blend shares and the resynthesis operator of the texels a layer
+fills in from another camera's view (:mod:`lightstage.render.shading`, kept up to
 :data:`OPERATOR_BYTES`). A camera move then costs the rays and one build of the operator of
 the visible texels; turning the dome or changing the exposure at an unchanged view costs the
 relighting alone: ``k`` multiply-adds per texel from the coefficients and one pass over the
@@ -38,7 +38,8 @@ from ..log import get_logger
 from ..mesh import Mesh
 from ..raytrace import Tracer
 from .scene import FaceItem, RenderItems
-from .shading import build_operator, light_lookup, relight_operator, relight_resynthesized
+from .shading import (CHUNK_BYTES, build_operator, light_lookup, relight_operator,
+                      relight_resynthesized)
 from .usdlights import LightRig
 
 log = get_logger(__name__)
@@ -316,7 +317,7 @@ class Renderer:
             if np.any(other):
                 ro, qo = r[other], q[other]
                 v0o, vno, no = v0[other], vnh[other], normal[has][other]
-                entry["other"] = (ro, qo, layer.decode(ro, qo), v0o, vno, no)
+                entry["other"] = (ro, qo, v0o, vno, no)
             plan.append(entry)
         return plan, (wsum > 0).astype(np.float64)
 
@@ -349,21 +350,32 @@ class Renderer:
         """A layer's texels seen from a view other than its camera's, relit under the
         asset's lighting without the diffuse base (which comes from the coefficients): the
         chroma shift (eqs. 6-7) and the moved specular lobe (eq. 9), by the view's operator
-        (:mod:`.shading`), kept in ``entry`` for the next lighting when it fits
-        :data:`OPERATOR_BYTES`, so that turning the dome or changing the exposure at a fixed
-        view costs one pass over it. ``(m, 3)`` float64."""
-        ro, qo, lt, v0o, vno, no = entry["other"]
-        args = dict(D=lt.diffuse, S=lt.specular, lit=lt.shadow, normal=no, v0=v0o, vn=vno,
-                    alpha0=fa.alpha0[ro, qo], alpha1=fa.alpha1[ro, qo], basis=fa.basis,
-                    eta=fa.eta, lut=fa.lut, s_rgb=_white(), with_base=False,
-                    components=components)
-        key = tuple(components)
+        (:mod:`.shading`). When the operator fits :data:`OPERATOR_BYTES` it is kept in
+        ``entry`` for the next lighting, so that turning the dome or changing the exposure at
+        a fixed view costs one pass over it; otherwise the texels are decoded, resynthesised
+        and relit in chunks of :data:`~.shading.CHUNK_BYTES` each time (memory bounded).
+        ``(m, 3)`` float64."""
+        ro, qo, v0o, vno, no = entry["other"]
+        layer, n, key = fa.asset.layers[entry["c"]], len(fa.basis), tuple(components)
+
+        def inputs(sl):
+            lt = layer.decode(ro[sl], qo[sl])
+            return dict(D=lt.diffuse, S=lt.specular, lit=lt.shadow, normal=no[sl], v0=v0o[sl],
+                        vn=vno[sl], alpha0=fa.alpha0[ro[sl], qo[sl]],
+                        alpha1=fa.alpha1[ro[sl], qo[sl]], basis=fa.basis, eta=fa.eta,
+                        lut=fa.lut, s_rgb=_white(), with_base=False, components=components)
+
         kept = entry.get("operator")
-        if (kept is None or kept[0] != key) and 12 * len(ro) * len(fa.basis) <= OPERATOR_BYTES:
-            kept = entry["operator"] = (key, build_operator(**args))
+        if (kept is None or kept[0] != key) and 12 * len(ro) * n <= OPERATOR_BYTES:
+            kept = entry["operator"] = (key, build_operator(**inputs(slice(None))))
         if kept is not None and kept[0] == key:
             return relight_operator(kept[1], fa.light_map[None])[0]
-        return relight_resynthesized(light_maps=fa.light_map[None], **args)[0]
+        out = np.empty((len(ro), 3))
+        step = max(1, CHUNK_BYTES // (32 * n))      # decoded functions and their operator
+        for a in range(0, len(ro), step):
+            sl = slice(a, a + step)
+            out[sl] = relight_resynthesized(light_maps=fa.light_map[None], **inputs(sl))[0]
+        return out
 
 
 def _key(light_map: np.ndarray) -> str:
