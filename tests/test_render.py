@@ -189,15 +189,15 @@ def test_turning_the_dome_at_a_kept_view(chain, monkeypatch):
     reader, kept = SceneReader(stage), Renderer()
     before = kept.render(reader.items(), reader.camera("/World/cam", resolution=SIZE)).rgb
     entries = [e for v in kept._views.values() for c in v["items"].values()
-               for e in c.get("texels", ([],))[0] if e.get("operator")]
-    assert entries, "no resynthesis operator was kept for the view"
+               for e in c.get("texels", ([],))[0] if "specular_op" in e and "slope_op" in e]
+    assert entries, "no operator was kept for the view"
     UsdGeom.Xformable(stage.GetPrimAtPath("/World/dome")).AddRotateYOp().Set(40.0)
     after = kept.render(reader.items(), reader.camera("/World/cam", resolution=SIZE)).rgb
     monkeypatch.setattr(rmod, "OPERATOR_BYTES", 0)
     fresh = SceneReader(str(shot(root, cam, "turn_fresh.usda", rotate=40.0)))
     renderer = Renderer()
     want = renderer.render(fresh.items(), fresh.camera("/World/cam", resolution=SIZE)).rgb
-    assert not any(e.get("operator") for v in renderer._views.values()
+    assert not any("specular_op" in e or "slope_op" in e for v in renderer._views.values()
                    for c in v["items"].values() for e in c.get("texels", ([],))[0])
     change = np.abs(after - before).max()
     err = np.abs(after - want).max()

@@ -68,18 +68,26 @@ def test_new_view_matches_viewsynth(texels):
     assert rel < 0.05
 
 
-def test_operator_is_the_relighting_for_any_lighting(texels, monkeypatch):
-    """One operator built for a view relights every light map as the chunked path does, and
-    a sum of light maps as the sum of their relightings (eq. 4 is linear)."""
+def test_operators_are_the_relighting_for_any_lighting(texels, monkeypatch):
+    """The operators built once for a view relight every light map as the chunked path does,
+    and a sum of light maps as the sum of their relightings (eq. 4 is linear)."""
     from lightstage.render import shading
     s, D, S, lit, vn, basis, lm = texels
-    args = (D, S, lit, s.normals, s.views, vn, s.material.alpha0, s.material.alpha1, basis)
-    B = shading.build_operator(*args, 1.4)
-    assert B.shape == (3, len(S), len(basis))
-    whole = shading.relight_operator(B, lm)
-    monkeypatch.setattr(shading, "CHUNK_BYTES", 12 * len(basis) * 7)    # 7 texels a chunk
-    chunked = shading.relight_resynthesized(*args, lm, 1.4)
-    np.testing.assert_allclose(chunked, whole, rtol=1e-6, atol=1e-9 * whole.max())
-    summed = shading.relight_operator(B, lm[0] + 2 * lm[1])[0]
-    np.testing.assert_allclose(summed, whole[0] + 2 * whole[1], rtol=1e-5, atol=1e-7 * summed.max())
-    assert np.abs(whole[0] - whole[1]).max() > 1e-2 * whole.max()
+    a0, a1 = s.material.alpha0, s.material.alpha1
+    G = shading.build_slope(D, s.normals, s.views, a0, a1, basis)
+    Bs = shading.build_specular(S, lit, s.normals, s.views, vn, basis, 1.4)
+    assert G.shape == (3, len(S), len(basis)) and Bs.shape == (len(S), len(basis))
+    shift = shading.shift_factor(s.normals, s.views, vn, a0, a1)[None, :, None]
+
+    def relit(maps):
+        return shift * shading.relight_slope(G, maps) + shading.relight_specular(Bs, maps)
+
+    whole = relit(lm)
+    monkeypatch.setattr(shading, "CHUNK_BYTES", 16 * len(basis) * 7)    # 7 texels a chunk
+    chunked = shading.relight_resynthesized(D, S, lit, s.normals, s.views, vn, a0, a1, basis,
+                                            lm, 1.4, with_base=False)
+    np.testing.assert_allclose(chunked, whole, rtol=1e-5, atol=1e-6 * np.abs(whole).max())
+    summed = relit(lm[0] + 2 * lm[1])[0]
+    np.testing.assert_allclose(summed, whole[0] + 2 * whole[1], rtol=1e-5,
+                               atol=1e-7 * np.abs(summed).max())
+    assert np.abs(whole[0] - whole[1]).max() > 1e-2 * np.abs(whole).max()

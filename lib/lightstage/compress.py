@@ -306,17 +306,29 @@ class Component:
         return (np.asarray(rows) // self.tile) * (-(-W // self.tile)) + np.asarray(cols) // self.tile
 
     def decode(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """The functions ``(m, n, C)`` of texels ``(rows, cols)``, reconstructed."""
+        """The functions ``(m, n, C)`` of texels ``(rows, cols)``, reconstructed: per tile one
+        ``(s, K) x (K, n C)`` product written in place (texels grouped by tile, any order)."""
         t = self.tile_index(rows, cols)
-        a = self.coefficients[rows, cols]                                   # (m, K)
-        out = np.empty((len(a),) + self.bases.shape[2:], np.float32)
-        for tile in np.unique(t):
-            sel = t == tile
-            f = np.tensordot(a[sel], self.bases[tile], axes=(1, 0))         # (s, n, C)
+        order = np.argsort(t, kind="stable")
+        grouped = not np.any(np.diff(t) < 0)            # already in tile order: no shuffle
+        a = self.coefficients[rows, cols] if grouped else self.coefficients[rows[order],
+                                                                             cols[order]]
+        ts = t if grouped else t[order]
+        K, n, C = self.bases.shape[1:]
+        out = np.empty((len(a), n * C), np.float32)
+        starts = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]]) if len(ts) else []
+        for i, a0 in enumerate(starts):
+            a1 = starts[i + 1] if i + 1 < len(starts) else len(ts)
+            tile = ts[a0]
+            np.matmul(a[a0:a1], self.bases[tile].reshape(K, n * C), out=out[a0:a1])
             if self.mean is not None:
-                f += self.mean[tile]
-            out[sel] = f
-        return out
+                out[a0:a1] += self.mean[tile].reshape(1, n * C)
+        out = out.reshape(len(a), n, C)
+        if grouped:
+            return out
+        result = np.empty_like(out)
+        result[order] = out
+        return result
 
     def project(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The eq. 4 weights ``(L, n, 3)`` projected onto every tile's bases and mean:

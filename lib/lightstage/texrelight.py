@@ -134,25 +134,38 @@ class TexelLayer:
         return comp
 
     # -- decoding and relighting --------------------------------------------------------------------
+    def decode_diffuse(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """The diffuse functions ``D (m, n, 3)`` float32 at texels ``(rows, cols)``."""
+        return self.component("diffuse").decode(np.asarray(rows), np.asarray(cols)).astype(
+            np.float32, copy=False)
+
+    def decode_specular(self, rows: np.ndarray, cols: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """The specular functions ``S (m, n)`` float32 and shadow maps ``(m, n)`` bool at
+        texels ``(rows, cols)`` (no specular: zeros; no shadow maps: all lit)."""
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        n = len(self.asset.basis)
+        spec = self.component("specular")
+        S = (np.zeros((len(rows), n), np.float32) if spec is None
+             else spec.decode(rows, cols)[..., 0].astype(np.float32, copy=False))
+        bits = self.shadow_bits
+        shadow = np.ones((len(rows), n), bool) if bits is None else unpack_bits(
+            bits[rows, cols], n)
+        return S, shadow
+
     def decode(self, rows: np.ndarray, cols: np.ndarray, tile: Tile | None = None) -> LayerTile:
         """The layer's functions at texels ``(rows, cols)`` (where its weight is positive)
         as a :class:`lightstage.bake.LayerTile`: ``D``, ``S``, ``v0``, shadows, weight."""
         rows, cols = np.asarray(rows), np.asarray(cols)
-        n = len(self.asset.basis)
-        D = self.component("diffuse").decode(rows, cols)
-        spec = self.component("specular")
-        S = np.zeros((len(rows), n), np.float32) if spec is None else spec.decode(rows, cols)[..., 0]
+        D = self.decode_diffuse(rows, cols)
+        S, shadow = self.decode_specular(rows, cols)
         views = self.view_directions
         v0 = np.zeros((len(rows), 3), np.float32) if views is None else views[rows, cols]
-        bits = self.shadow_bits
-        shadow = np.ones((len(rows), n), bool) if bits is None else unpack_bits(
-            bits[rows, cols], n)
         if tile is None:
             tile = Tile(0, 0, 0, self.asset.texel_resolution[1], 0,
                         self.asset.texel_resolution[0])
         return LayerTile(self.camera_name, tile, rows, cols,
-                         self.weight[rows, cols].astype(np.float32),
-                         D.astype(np.float32, copy=False), S.astype(np.float32, copy=False),
+                         self.weight[rows, cols].astype(np.float32), D, S,
                          v0.astype(np.float32), shadow)
 
     def decode_tile(self, tile: Tile) -> LayerTile | None:

@@ -12,14 +12,16 @@ colour under the lights' irradiance (a simple fallback, no shadows). Relit texel
 bilinearly at each hit.
 
 Caches (what "moving the camera does not reload the asset" means): the asset's data and texel
-geometry per asset; per layer and lighting, the lighting projected onto the compressed bases;
+geometry per asset; per layer and lighting, the lighting projected onto the compressed bases
+and the chroma-shift slopes of the texels computed so far (they do not depend on the view);
 per camera view (the last :data:`VIEW_CACHE` views), the rays' hits, each hit's texel
-footprint, the layers' blend shares and the resynthesis operator of the texels a layer
-fills in from another camera's view (:mod:`lightstage.render.shading`, kept up to
-:data:`OPERATOR_BYTES`). A camera move then costs the rays and one build of the operator of
-the visible texels; turning the dome or changing the exposure at an unchanged view costs the
-relighting alone: ``k`` multiply-adds per texel from the coefficients and one pass over the
-operator.
+footprint, the layers' blend shares and the operators on the lighting of the texels a layer
+fills in from another camera's view (:mod:`lightstage.render.shading`: the specular one, and
+the slope one once the lighting changes at that view; each kept up to
+:data:`OPERATOR_BYTES`). A camera move then costs the rays, the specular operator of the
+visible texels and the slopes of newly seen ones; a dome turn or an exposure change at an
+unchanged view costs the relighting alone: ``k`` multiply-adds per texel from the
+coefficients and a pass over the operators.
 """
 
 from __future__ import annotations
@@ -38,8 +40,8 @@ from ..log import get_logger
 from ..mesh import Mesh
 from ..raytrace import Tracer
 from .scene import FaceItem, RenderItems
-from .shading import (CHUNK_BYTES, build_operator, light_lookup, relight_operator,
-                      relight_resynthesized)
+from .shading import (CHUNK_BYTES, build_slope, build_specular, light_lookup, relight_slope,
+                      relight_specular, shift_factor)
 from .usdlights import LightRig
 
 log = get_logger(__name__)
@@ -57,9 +59,9 @@ SAME_VIEW_COS = np.cos(1e-3)
 FALLBACK_GRID = (32, 16)
 #: Camera views whose lighting-independent work the renderer keeps (see the module doc).
 VIEW_CACHE = 2
-#: A layer's resynthesis operator for a view (``3 x texels x lights`` float32, see
-#: :mod:`.shading`) is kept for the next lighting when it is at most this size; a larger one
-#: is built and applied in chunks each time (the same bits).
+#: A layer's operators on the lighting for a view (:mod:`.shading`: ``texels x lights`` and
+#: ``3 x texels x lights`` float32) are kept for the next lighting when each is at most this
+#: size; larger ones are built in chunks each time (memory bounded).
 OPERATOR_BYTES = 512 << 20
 
 
@@ -93,8 +95,12 @@ class FaceAsset:
         self.alpha1 = self.asset.image("alpha1")[..., 0].astype(np.float64)
         self.eta = float(getattr(self.asset.view, "eta", 1.4) or 1.4)
         self.lut = light_lookup(self.basis)
+        #: the compression tile edge of the layers' diffuse parts (0: one basis, or raw)
+        self.tile = max([getattr(layer.component("diffuse"), "tile", 0) or 0
+                         for layer in self.asset.layers] + [0])
         self._lighting_key = None
         self._projected: dict = {}
+        self._slopes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def set_lighting(self, key, light_map: np.ndarray) -> None:
         """Invalidate the lighting caches when the light map changes."""
@@ -104,6 +110,15 @@ class FaceAsset:
         self.light_map = np.asarray(light_map, np.float64)
         self.weights = self.light_map * self.basis.solid_angles[:, None]
         self._projected: dict = {}
+        self._slopes.clear()
+
+    def slopes(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """Layer ``c``'s chroma-shift slopes under this lighting (:mod:`.shading`: they do
+        not depend on the view, so a camera move reuses them): ``(H, W, 3)`` and the mask of
+        the texels computed so far."""
+        if c not in self._slopes:
+            self._slopes[c] = (np.zeros(self.shape + (3,)), np.zeros(self.shape, bool))
+        return self._slopes[c]
 
     def relit_source(self, c: int, which: str, rows, cols) -> np.ndarray:
         """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
@@ -254,6 +269,11 @@ class Renderer:
             flat = taps_r * Wt + taps_c
             need, inverse = np.unique(flat.ravel(), return_inverse=True)
             rows, cols = np.divmod(need, Wt)
+            if fa.tile:                  # grouped by compression tile, for the decoding
+                order = np.argsort((rows // fa.tile) * (-(-Wt // fa.tile)) + cols // fa.tile,
+                                   kind="stable")
+                rows, cols = rows[order], cols[order]
+                inverse = np.argsort(order)[inverse]
             cache["footprint"] = (taps_w, inverse.reshape(flat.shape), rows, cols)
         taps_w, inverse, rows, cols = cache["footprint"]
         relit, weight = self._texels(fa, M, camera, rows, cols, components, cache)
@@ -318,6 +338,8 @@ class Renderer:
                 ro, qo = r[other], q[other]
                 v0o, vno, no = v0[other], vnh[other], normal[has][other]
                 entry["other"] = (ro, qo, v0o, vno, no)
+                entry["shift"] = shift_factor(no, v0o, vno, fa.alpha0[ro, qo],
+                                              fa.alpha1[ro, qo])[:, None]
             plan.append(entry)
         return plan, (wsum > 0).astype(np.float64)
 
@@ -349,33 +371,70 @@ class Renderer:
     def _resynthesized(self, fa: FaceAsset, entry: dict, components) -> np.ndarray:
         """A layer's texels seen from a view other than its camera's, relit under the
         asset's lighting without the diffuse base (which comes from the coefficients): the
-        chroma shift (eqs. 6-7) and the moved specular lobe (eq. 9), by the view's operator
-        (:mod:`.shading`). When the operator fits :data:`OPERATOR_BYTES` it is kept in
-        ``entry`` for the next lighting, so that turning the dome or changing the exposure at
-        a fixed view costs one pass over it; otherwise the texels are decoded, resynthesised
-        and relit in chunks of :data:`~.shading.CHUNK_BYTES` each time (memory bounded).
-        ``(m, 3)`` float64."""
-        ro, qo, v0o, vno, no = entry["other"]
-        layer, n, key = fa.asset.layers[entry["c"]], len(fa.basis), tuple(components)
-
-        def inputs(sl):
-            lt = layer.decode(ro[sl], qo[sl])
-            return dict(D=lt.diffuse, S=lt.specular, lit=lt.shadow, normal=no[sl], v0=v0o[sl],
-                        vn=vno[sl], alpha0=fa.alpha0[ro[sl], qo[sl]],
-                        alpha1=fa.alpha1[ro[sl], qo[sl]], basis=fa.basis, eta=fa.eta,
-                        lut=fa.lut, s_rgb=_white(), with_base=False, components=components)
-
-        kept = entry.get("operator")
-        if (kept is None or kept[0] != key) and 12 * len(ro) * n <= OPERATOR_BYTES:
-            kept = entry["operator"] = (key, build_operator(**inputs(slice(None))))
-        if kept is not None and kept[0] == key:
-            return relight_operator(kept[1], fa.light_map[None])[0]
-        out = np.empty((len(ro), 3))
-        step = max(1, CHUNK_BYTES // (32 * n))      # decoded functions and their operator
-        for a in range(0, len(ro), step):
-            sl = slice(a, a + step)
-            out[sl] = relight_resynthesized(light_maps=fa.light_map[None], **inputs(sl))[0]
+        moved specular lobe (eq. 9) and the chroma shift (eqs. 6-7), ``(m, 3)`` float64."""
+        out = np.zeros((len(entry["other"][0]), 3))
+        if "specular" in components:
+            out += self._specular(fa, entry)
+        if "diffuse" in components:
+            out += entry["shift"] * self._slope(fa, entry)
         return out
+
+    def _specular(self, fa: FaceAsset, entry: dict) -> np.ndarray:
+        """The specular part by the view's operator (:func:`.shading.specular_operator`),
+        kept in ``entry`` for the next lighting when it fits :data:`OPERATOR_BYTES` (a dome
+        turn then costs one pass over it), else built in chunks each time."""
+        ro, qo, v0o, vno, no = entry["other"]
+        layer, n = fa.asset.layers[entry["c"]], len(fa.basis)
+
+        def build(sl):
+            S, lit = layer.decode_specular(ro[sl], qo[sl])
+            return build_specular(S, lit, no[sl], v0o[sl], vno[sl], fa.basis, fa.eta, fa.lut)
+
+        if "specular_op" not in entry and 4 * len(ro) * n <= OPERATOR_BYTES:
+            entry["specular_op"] = build(slice(None))
+        if "specular_op" in entry:
+            return relight_specular(entry["specular_op"], fa.light_map[None], _white())[0]
+        out = np.empty((len(ro), 3))
+        for sl in _chunks(len(ro), CHUNK_BYTES // (8 * n)):
+            out[sl] = relight_specular(build(sl), fa.light_map[None], _white())[0]
+        return out
+
+    def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
+        """The chroma-shift slopes of the entry's texels under the asset's lighting, from the
+        layer's per-lighting cache (a camera move computes only newly seen texels); when
+        none is known (the lighting changed) the view's slope operator
+        (:func:`.shading.chroma_slope_operator`) is built and kept in ``entry`` if it fits
+        :data:`OPERATOR_BYTES`, so the next lighting costs one pass over it."""
+        ro, qo, v0o, vno, no = entry["other"]
+        layer, n = fa.asset.layers[entry["c"]], len(fa.basis)
+        cache, done = fa.slopes(entry["c"])
+        todo = np.flatnonzero(~done[ro, qo])
+        if not len(todo):
+            return cache[ro, qo]
+
+        def build(idx):
+            return build_slope(layer.decode_diffuse(ro[idx], qo[idx]), no[idx], v0o[idx],
+                               fa.alpha0[ro[idx], qo[idx]], fa.alpha1[ro[idx], qo[idx]],
+                               fa.basis, _white())
+
+        if ("slope_op" not in entry and len(todo) == len(ro)
+                and 12 * len(ro) * n <= OPERATOR_BYTES):
+            entry["slope_op"] = build(slice(None))
+        if "slope_op" in entry:
+            cache[ro, qo] = relight_slope(entry["slope_op"], fa.light_map[None])[0]
+            done[ro, qo] = True
+            return cache[ro, qo]
+        for sl in _chunks(len(todo), CHUNK_BYTES // (24 * n)):
+            idx = todo[sl]
+            cache[ro[idx], qo[idx]] = relight_slope(build(idx), fa.light_map[None])[0]
+        done[ro[todo], qo[todo]] = True
+        return cache[ro, qo]
+
+
+def _chunks(m: int, step: int):
+    """Slices of ``range(m)`` of ``step`` (at least 1) items."""
+    step = max(1, int(step))
+    return [slice(a, a + step) for a in range(0, m, step)]
 
 
 def _key(light_map: np.ndarray) -> str:

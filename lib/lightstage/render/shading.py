@@ -1,28 +1,32 @@
-"""Resynthesis for a new view as an operator on the lighting (numba): the renderer's inner loop.
+"""Resynthesis for a new view as operators on the lighting (numba): the renderer's inner loop.
 
-For a fixed view the relit value of a texel is linear in the light map ``Lbar``:
-``value(t, c) = sum_l B[c, t, l] Lbar[l, c]``. :func:`resynthesis_operator` builds ``B`` once
-per view (all the geometry, eqs. 6-7 and 9), :func:`relight_operator` relights with it (eq. 4):
-a dome rotation or an exposure change at a fixed view costs one pass over ``B``, a new view
-one build. For each texel seen from a new view ``vn`` the relit value under lighting ``k`` is
+For a fixed view the relit value of a texel is linear in the light map ``Lbar (n, 3)`` (mean
+radiance per cell, eq. 4's weights ``W = Lbar dOmega``). For each texel seen from a new view
+``vn`` it is
 
-* diffuse: ``sum_l W[k, l] D_vn(l)``, ``D_vn`` being each sample's chromaticity shifted from
+* diffuse: ``sum_l W[l] D_vn(l)``, ``D_vn`` being each sample's chromaticity shifted from
   the ramp at ``theta_r0`` to the ramp at ``theta_rn`` (eqs. 6-7, magnitude kept), as
   :func:`lightstage.viewsynth.shift_diffuse` does, but to first order in the change of ``f``:
   ``D_vn(l) = D(l) + (f_n - f_0) dD/df``. Since ``f_n - f_0 = (alpha0 - alpha1) cos_i
-  (cos_rn - cos_r0)``, the relit diffuse is ``base + (alpha0 - alpha1) (cos_rn - cos_r0)
-  slope`` with ``base`` and ``slope`` sums over the lights. On the simulator's skin, a 60-degree move's
-  shift (2.7% of the relit diffuse) is reproduced to 0.06% (L1; tests/test_render_shading.py);
+  (cos_rn - cos_r0)``, the relit diffuse is ``base + shift * slope`` with
+  ``shift = (alpha0 - alpha1) (cos_rn - cos_r0)`` (:func:`shift_factor`, the only
+  view-dependent factor) and ``slope = sum_l G[:, l] Lbar[l]``, ``G = dD/df c_i dOmega``
+  (:func:`chroma_slope_operator`: per texel and light, independent of the view). On the
+  simulator's skin, a 60-degree move's shift (2.7% of the relit diffuse) is reproduced to
+  0.06% (L1; tests/test_render_shading.py);
 * specular: eq. 9 integrated over the sphere by the change of variables ``l_p -> l_q`` (the
   reflection of ``vn`` about ``H`` maps the new lights onto the original ones): each original
   sample ``q`` with a specular part is visited once, its light ``l_p = 2 (H . vn) H - vn`` for
-  ``H = normalize(v0 + l_q)`` found, and it adds
-  ``S_q * ratio(eq. 9) * J * Lbar(l_p) * dOmega_q`` where ``J = dOmega_p / dOmega_q =
-  (vn . H) / (v0 . H)`` and ``Lbar(l_p)`` is the lighting's mean radiance in the cell of
-  ``l_p`` (a lookup table); the shadow map at ``l_p`` keeps the lobe out of shadowed directions
-  (4.4). Only samples with a specular part are visited, so the cost follows the lobe's size.
+  ``H = normalize(v0 + l_q)`` found, and it adds ``S_q * ratio(eq. 9) * J * dOmega_q`` to
+  the weight of ``Lbar(l_p)`` (times the light's colour), where ``J = dOmega_p / dOmega_q =
+  (vn . H) / (v0 . H)`` and the cell of ``l_p`` comes from a lookup table; the shadow map at
+  ``l_p`` keeps the lobe out of shadowed directions (4.4) (:func:`specular_operator`: per
+  texel and view).
 
-At ``vn = v0`` both reduce to ``sum_l W[k, l] R(l)``: a source view is reproduced exactly.
+Both are matrices on the light map, so the renderer builds them once (the specular one per
+view, the slope one per texel) and a dome turn or an exposure change costs a pass over them
+(:func:`relight_specular`, :func:`relight_slope`). At ``vn = v0`` everything reduces to
+``sum_l W[l] R(l)``: a source view is reproduced exactly.
 """
 
 from __future__ import annotations
@@ -32,87 +36,106 @@ import numpy as np
 
 from ..basis import LightBasis
 from ..brdf_jit import fresnel, vgroove_g
-from ..sphere import latlong_directions
 
+#: Cells per side of the octahedral direction -> light table (about 1.2e-5 sr a cell).
 LUT_WIDTH = 1024
 
 
+def octahedral_directions(width: int) -> np.ndarray:
+    """Unit directions ``(width, width, 3)`` of the cell centres of an octahedral map (the
+    inverse of :func:`_lookup`'s mapping: ``u = x / |d|_1``, ``v = z / |d|_1`` on the upper
+    half, the lower half folded over the diagonals)."""
+    c = (np.arange(width) + 0.5) / width * 2.0 - 1.0
+    v, u = np.meshgrid(c, c, indexing="ij")
+    y = 1.0 - np.abs(u) - np.abs(v)
+    lower = y < 0
+    fu = np.where(lower, (1.0 - np.abs(v)) * np.where(u >= 0, 1.0, -1.0), u)
+    fv = np.where(lower, (1.0 - np.abs(u)) * np.where(v >= 0, 1.0, -1.0), v)
+    d = np.stack([fu, y, fv], -1)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
 def light_lookup(basis: LightBasis, width: int = LUT_WIDTH) -> np.ndarray:
-    """Nearest light of every pixel of a ``width x width/2`` lat-long (``int32``), for the
-    kernel's direction -> cell lookups."""
-    d = latlong_directions(width, width // 2)
-    return basis.nearest(d).astype(np.int32)
+    """Nearest light of every cell of a ``width x width`` octahedral map (``int32``), for the
+    kernel's direction -> cell lookups (no trigonometry per look-up)."""
+    d = octahedral_directions(width).reshape(-1, 3)
+    return basis.nearest(d).astype(np.int32).reshape(width, width)
 
 
 @numba.njit(cache=True, inline="always")
 def _lookup(lut, x, y, z):
-    W = lut.shape[1]
-    H = lut.shape[0]
-    theta = np.arctan2(x, z)
-    if theta < 0:
-        theta += 2 * np.pi
-    u = 0.5 - theta / (2 * np.pi)
-    u = u - np.floor(u)
-    phi = np.arccos(min(max(y, -1.0), 1.0))
-    col = min(int(u * W), W - 1)
-    row = min(int(phi / np.pi * H), H - 1)
+    N = lut.shape[0]
+    s = abs(x) + abs(y) + abs(z)
+    u, v = x / s, z / s
+    if y < 0.0:
+        u, v = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0), (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
+    col = min(max(int((u + 1.0) * 0.5 * N), 0), N - 1)
+    row = min(max(int((v + 1.0) * 0.5 * N), 0), N - 1)
     return lut[row, col]
 
 
 @numba.njit(parallel=True, cache=True)
-def resynthesis_operator(D, S, lit, normal, v0, vn, alpha0, alpha1, shift, L, solid, lut, eta,
-                         s_rgb, with_base, with_diffuse, with_specular, B):
-    """The relighting of texels seen from ``vn`` as weights on the lighting: adds to
-    ``B (3, T, n)`` (float32) so that ``value(t, c) = sum_l B[c, t, l] Lbar[l, c]`` for any
-    light map ``Lbar (n, 3)`` (module docstring): the first-order chroma shift
-    ``shift[t] dD/df c_i dOmega_l`` of the diffuse samples ``D (T, n, 3)`` (``shift``:
-    :func:`shift_factor`; ``f`` of eq. 7 at ``v0`` from ``alpha0``, ``alpha1``), the base
-    ``D dOmega_l`` when ``with_base``, and eq. 9's specular lobe of ``S (T, n)`` moved to
-    ``l_p`` times the light colour ``s_rgb``. ``lit (T, n)`` is the shadow map;
-    ``with_diffuse`` / ``with_specular`` leave a part out."""
-    T, n = S.shape
+def chroma_slope_operator(D, normal, v0, alpha0, alpha1, L, solid, s_rgb, G):
+    """``G (3, T, n)`` (float32): per texel and light the first-order change of the diffuse
+    sample ``D (T, n, 3)`` with eq. 7's ``f``, ``dD/df c_i dOmega_l`` (``f`` at the texel's
+    own view ``v0`` from ``alpha0``, ``alpha1``; ``s_rgb`` the light's colour). Independent
+    of the new view, which only scales it (:func:`shift_factor`)."""
+    T, n, _ = D.shape
     s0, s1, s2 = s_rgb[0], s_rgb[1], s_rgb[2]
+    for t in numba.prange(T):
+        nx, ny, nz = normal[t, 0], normal[t, 1], normal[t, 2]
+        cr0 = min(max(nx * v0[t, 0] + ny * v0[t, 1] + nz * v0[t, 2], 0.0), 1.0)
+        a0, a1 = alpha0[t], alpha1[t]
+        for l in range(n):
+            ci = min(nx * L[l, 0] + ny * L[l, 1] + nz * L[l, 2], 1.0)
+            if ci <= 0.0:
+                continue                                   # below the horizon: c_i = 0
+            d0, d1, d2 = D[t, l, 0], D[t, l, 1], D[t, l, 2]
+            m = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if m <= 0.0:
+                continue
+            f0 = a0 * ci * cr0 + a1 * (1.0 - ci * cr0)              # eq. 7 at v0
+            c0, c1, c2 = d0 / m, d1 / m, d2 / m
+            cs = c0 * s0 + c1 * s1 + c2 * s2
+            # |u| of eq. 6 at f0, from the observed chromaticity (see undo_ramp)
+            r = -f0 * cs + np.sqrt(max(f0 * f0 * cs * cs + 1.0 + 2.0 * f0, 0.0))
+            q = r * (1.0 + f0)
+            if q <= 1e-12:
+                continue
+            # d(m c)/df = -m (s - c (c . s)) / (r (1 + f0)); times c_i = df/d(alpha-part)
+            g = -ci * m / q * solid[l]
+            G[0, t, l] = g * (s0 - c0 * cs)
+            G[1, t, l] = g * (s1 - c1 * cs)
+            G[2, t, l] = g * (s2 - c2 * cs)
+
+
+@numba.njit(parallel=True, cache=True)
+def specular_operator(S, lit, normal, v0, vn, L, solid, lut, eta, Bs):
+    """``Bs (T, n)`` (float32): per texel the weight of each light's ``Lbar`` in the specular
+    part seen from ``vn`` (eq. 9 by the change of variables of the module docstring), for a
+    white light (the light's colour multiplies it in :func:`relight_specular`). ``S (T, n)``
+    the specular samples seen from ``v0``, ``lit (T, n)`` the shadow map."""
+    T, n = S.shape
     for t in numba.prange(T):
         nx, ny, nz = normal[t, 0], normal[t, 1], normal[t, 2]
         ax, ay, az = v0[t, 0], v0[t, 1], v0[t, 2]
         bx, by, bz = vn[t, 0], vn[t, 1], vn[t, 2]
         nv0 = nx * ax + ny * ay + nz * az
         nvn = nx * bx + ny * by + nz * bz
-        cr0 = min(max(nv0, 0.0), 1.0)
-        a0, a1, dz = alpha0[t], alpha1[t], shift[t]
+        if nv0 <= 0.0 or nvn <= 0.0:
+            continue
+        same = abs(ax - bx) + abs(ay - by) + abs(az - bz) < 1e-12
         for l in range(n):
-            # -- diffuse (eqs. 6-7): the base and the first-order shift of its chromaticity
-            d0, d1, d2 = D[t, l, 0], D[t, l, 1], D[t, l, 2]
-            if with_diffuse and with_base:
-                B[0, t, l] += d0 * solid[l]
-                B[1, t, l] += d1 * solid[l]
-                B[2, t, l] += d2 * solid[l]
-            m = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            ci = min(max(nx * L[l, 0] + ny * L[l, 1] + nz * L[l, 2], 0.0), 1.0)
-            if with_diffuse and m > 0.0 and dz != 0.0:
-                f0 = a0 * ci * cr0 + a1 * (1.0 - ci * cr0)              # eq. 7 at v0
-                c0, c1, c2 = d0 / m, d1 / m, d2 / m
-                cs = c0 * s0 + c1 * s1 + c2 * s2
-                # |u| of eq. 6 at f0, from the observed chromaticity (see undo_ramp)
-                r = -f0 * cs + np.sqrt(max(f0 * f0 * cs * cs + 1.0 + 2.0 * f0, 0.0))
-                q = r * (1.0 + f0)
-                if q > 1e-12:
-                    # d(m c)/df = -m (s - c (c . s)) / (r (1 + f0)); times c_i = df/d(alpha-part)
-                    g = -dz * ci * m / q * solid[l]
-                    B[0, t, l] += g * (s0 - c0 * cs)
-                    B[1, t, l] += g * (s1 - c1 * cs)
-                    B[2, t, l] += g * (s2 - c2 * cs)
-            # -- specular (eq. 9): sample q = l seen at l_p from vn
             sq = S[t, l]
-            if not with_specular or sq <= 0.0 or nv0 <= 0.0 or nvn <= 0.0:
+            if sq <= 0.0:
                 continue
-            if abs(ax - bx) + abs(ay - by) + abs(az - bz) < 1e-12:
-                e = sq * solid[l]                    # the source view: the sample itself (eq. 4)
-                B[0, t, l] += e * s0
-                B[1, t, l] += e * s1
-                B[2, t, l] += e * s2
+            if same:                  # the source view: the sample itself (eq. 4)
+                Bs[t, l] += sq * solid[l]
                 continue
             lx, ly, lz = L[l, 0], L[l, 1], L[l, 2]
+            n_lq = nx * lx + ny * ly + nz * lz
+            if n_lq <= 0.0:
+                continue
             hx, hy, hz = ax + lx, ay + ly, az + lz
             hn = np.sqrt(hx * hx + hy * hy + hz * hz)
             if hn < 1e-9:
@@ -124,8 +147,7 @@ def resynthesis_operator(D, S, lit, normal, v0, vn, alpha0, alpha1, shift, L, so
                 continue
             px, py, pz = 2 * h_vn * hx - bx, 2 * h_vn * hy - by, 2 * h_vn * hz - bz
             n_lp = nx * px + ny * py + nz * pz
-            n_lq = nx * lx + ny * ly + nz * lz
-            if n_lp <= 0.0 or n_lq <= 0.0:
+            if n_lp <= 0.0:
                 continue
             p = _lookup(lut, px, py, pz)
             if not lit[t, p]:
@@ -136,10 +158,7 @@ def resynthesis_operator(D, S, lit, normal, v0, vn, alpha0, alpha1, shift, L, so
                 continue
             g_new = vgroove_g(nh, nvn, n_lp, h_vn)
             ratio = (g_new * fresnel(h_vn, eta) * nv0) / (g_old * fresnel(h_v0, eta) * nvn)
-            e = sq * ratio * (h_vn / h_v0) * solid[l]                 # eq. 9 x J x dOmega_q
-            B[0, t, p] += e * s0
-            B[1, t, p] += e * s1
-            B[2, t, p] += e * s2
+            Bs[t, p] += sq * ratio * (h_vn / h_v0) * solid[l]       # eq. 9 x J x dOmega_q
 
 
 def shift_factor(normal, v0, vn, alpha0, alpha1) -> np.ndarray:
@@ -150,48 +169,63 @@ def shift_factor(normal, v0, vn, alpha0, alpha1) -> np.ndarray:
     return (alpha0 - alpha1) * (crn - cr0)
 
 
-#: :func:`relight_operator` builds ``B`` in texel chunks of at most this many bytes.
+#: :func:`relight_resynthesized` builds the operators in texel chunks of at most this many
+#: bytes.
 CHUNK_BYTES = 64 << 20
 
 
-def operator_inputs(normal, v0, vn, alpha0, alpha1):
-    """The per-texel arrays :func:`resynthesis_operator` takes, contiguous float64, with the
-    chroma-shift factor (:func:`shift_factor`)."""
-    f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
-    normal, v0, vn, alpha0, alpha1 = map(f64, (normal, v0, vn, alpha0, alpha1))
-    return normal, v0, vn, alpha0, alpha1, f64(shift_factor(normal, v0, vn, alpha0, alpha1))
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, np.float64)
 
 
-def build_operator(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: LightBasis, eta: float,
-                   lut: np.ndarray | None = None, s_rgb=None, with_base: bool = True,
-                   components=("diffuse", "specular")) -> np.ndarray:
-    """``B (3, T, n)`` float32 of :func:`resynthesis_operator` for texels seen from ``vn``;
-    ``components`` leaves out the diffuse (its base and shift) or the specular part."""
+def build_slope(D, normal, v0, alpha0, alpha1, basis: LightBasis, s_rgb=None) -> np.ndarray:
+    """``G (3, T, n)`` float32 of :func:`chroma_slope_operator` for diffuse samples
+    ``D (T, n, 3)``."""
     from ..skin import WHITE
-    T, n = len(S), len(basis)
-    B = np.zeros((3, T, n), np.float32)
-    if T == 0:
-        return B
-    s_rgb = np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
-    normal, v0, vn, alpha0, alpha1, shift = operator_inputs(normal, v0, vn, alpha0, alpha1)
-    resynthesis_operator(np.ascontiguousarray(D, np.float32), np.ascontiguousarray(S, np.float32),
-                         np.ascontiguousarray(lit, np.bool_), normal, v0, vn, alpha0, alpha1,
-                         shift, basis.directions, basis.solid_angles,
-                         light_lookup(basis) if lut is None else lut, float(eta), s_rgb,
-                         bool(with_base), "diffuse" in components, "specular" in components, B)
-    return B
+    G = np.zeros((3, len(D), len(basis)), np.float32)
+    if len(D):
+        chroma_slope_operator(np.ascontiguousarray(D, np.float32), _f64(normal), _f64(v0),
+                              _f64(alpha0), _f64(alpha1), basis.directions, basis.solid_angles,
+                              _f64(WHITE if s_rgb is None else s_rgb), G)
+    return G
 
 
-def relight_operator(B: np.ndarray, light_maps: np.ndarray) -> np.ndarray:
-    """``(K, T, 3)`` float64: eq. 4 of the operator ``B`` (:func:`build_operator`) under
-    light maps ``(K, n, 3)``: ``out[k, t, c] = sum_l B[c, t, l] Lbar[k, l, c]``, one float32
-    matrix product per channel (BLAS: a pass over ``B`` at memory speed)."""
-    n = B.shape[2]
-    lm = np.asarray(light_maps, dtype=np.float32).reshape(-1, n, 3)
-    out = np.empty((len(lm), B.shape[1], 3))
+def build_specular(S, lit, normal, v0, vn, basis: LightBasis, eta: float,
+                   lut: np.ndarray | None = None) -> np.ndarray:
+    """``Bs (T, n)`` float32 of :func:`specular_operator` for specular samples ``S (T, n)``
+    seen from ``v0``, moved to ``vn``."""
+    Bs = np.zeros((len(S), len(basis)), np.float32)
+    if len(S):
+        specular_operator(np.ascontiguousarray(S, np.float32), np.ascontiguousarray(lit, np.bool_),
+                          _f64(normal), _f64(v0), _f64(vn), basis.directions,
+                          basis.solid_angles, light_lookup(basis) if lut is None else lut,
+                          float(eta), Bs)
+    return Bs
+
+
+def _maps(light_maps, n) -> np.ndarray:
+    return np.asarray(light_maps, dtype=np.float32).reshape(-1, n, 3)
+
+
+def relight_slope(G: np.ndarray, light_maps: np.ndarray) -> np.ndarray:
+    """``slope (K, T, 3)`` float64 = ``sum_l G[c, t, l] Lbar[k, l, c]`` under light maps
+    ``(K, n, 3)``: one float32 matrix product per channel (a pass over ``G``)."""
+    lm = _maps(light_maps, G.shape[2])
+    out = np.empty((len(lm), G.shape[1], 3))
     for c in range(3):
-        out[:, :, c] = (B[c] @ np.ascontiguousarray(lm[:, :, c].T)).T
+        out[:, :, c] = (G[c] @ np.ascontiguousarray(lm[:, :, c].T)).T
     return out
+
+
+def relight_specular(Bs: np.ndarray, light_maps: np.ndarray, s_rgb=None) -> np.ndarray:
+    """``(K, T, 3)`` float64: the specular part ``s_c sum_p Bs[t, p] Lbar[k, p, c]`` under
+    light maps ``(K, n, 3)`` (one matrix product)."""
+    from ..skin import WHITE
+    lm = _maps(light_maps, Bs.shape[1])
+    s_rgb = np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
+    K, n = lm.shape[:2]
+    out = (Bs @ lm.transpose(1, 0, 2).reshape(n, K * 3)).reshape(len(Bs), K, 3)
+    return out.transpose(1, 0, 2).astype(np.float64) * s_rgb
 
 
 def relight_resynthesized(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: LightBasis,
@@ -199,18 +233,26 @@ def relight_resynthesized(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: Ligh
                           s_rgb=None, with_base: bool = True,
                           components=("diffuse", "specular")) -> np.ndarray:
     """Relit values ``(K, T, 3)`` (float64) of texels seen from ``vn`` under light maps
-    ``(K, n, 3)`` (mean radiance per cell): ``base + shift_factor * slope + specular`` (the
-    module docstring), built and applied in texel chunks of :data:`CHUNK_BYTES` (the same
-    values as one :func:`build_operator` of all the texels and :func:`relight_operator`)."""
+    ``(K, n, 3)`` (mean radiance per cell): ``base + shift * slope + specular`` (the module
+    docstring; ``with_base=False`` leaves the base out, ``components`` the diffuse or the
+    specular part), with the operators built and applied in texel chunks of
+    :data:`CHUNK_BYTES`."""
     n = len(basis)
     light_maps = np.asarray(light_maps, dtype=np.float64).reshape(-1, n, 3)
     T = len(S)
     out = np.zeros((len(light_maps), T, 3))
     lut = light_lookup(basis) if lut is None else lut
-    step = max(1, CHUNK_BYTES // (12 * n))
+    step = max(1, CHUNK_BYTES // (16 * n))
+    shift = shift_factor(_f64(normal), _f64(v0), _f64(vn), _f64(alpha0), _f64(alpha1))
+    W = light_maps * basis.solid_angles[None, :, None]
     for a in range(0, T, step):
         sl = slice(a, a + step)
-        B = build_operator(D[sl], S[sl], lit[sl], normal[sl], v0[sl], vn[sl], alpha0[sl],
-                           alpha1[sl], basis, eta, lut, s_rgb, with_base, components)
-        out[:, sl] = relight_operator(B, light_maps)
+        if "diffuse" in components:
+            G = build_slope(D[sl], normal[sl], v0[sl], alpha0[sl], alpha1[sl], basis, s_rgb)
+            out[:, sl] += shift[sl, None] * relight_slope(G, light_maps)
+            if with_base:
+                out[:, sl] += np.einsum("tlc,klc->ktc", np.asarray(D[sl], np.float64), W)
+        if "specular" in components:
+            Bs = build_specular(S[sl], lit[sl], normal[sl], v0[sl], vn[sl], basis, eta, lut)
+            out[:, sl] += relight_specular(Bs, light_maps, s_rgb)
     return out
