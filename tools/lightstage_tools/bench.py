@@ -16,6 +16,8 @@ import sys
 import time
 from pathlib import Path
 
+import lightstage  # noqa: F401  (first: its thread settings, as the command has them)
+
 
 class Report:
     """Collects ``(topic, name, value, unit)`` figures and prints them as they come."""
