@@ -91,3 +91,25 @@ def test_operators_are_the_relighting_for_any_lighting(texels, monkeypatch):
     np.testing.assert_allclose(summed, whole[0] + 2 * whole[1], rtol=1e-5,
                                atol=1e-7 * np.abs(summed).max())
     assert np.abs(whole[0] - whole[1]).max() > 1e-2 * np.abs(whole).max()
+
+
+def test_octahedral_light_lookup():
+    """The kernel's direction -> light table: every cell centre maps back to its own cell, and
+    a looked-up light is the nearest one or a neighbour within a table cell of it."""
+    from lightstage import sphere
+    from lightstage.render import shading
+    ident = np.arange(64 * 64, dtype=np.int32).reshape(64, 64)
+    centres = shading.octahedral_directions(64).reshape(-1, 3)
+    assert [shading._lookup(ident, *d) for d in centres] == list(range(64 * 64))
+    basis = LightBasis.from_grid(64, 32)
+    lut = shading.light_lookup(basis)
+    d = sphere.normalize(np.random.default_rng(3).normal(size=(5000, 3)))
+    got = np.array([shading._lookup(lut, *x) for x in d])
+    nearest = basis.nearest(d)
+    def angle(i):
+        return np.degrees(np.arccos(np.clip(np.sum(basis.directions[i] * d, -1), -1, 1)))
+
+    extra = angle(got) - angle(nearest)
+    print(f"octahedral lookup: {np.mean(got == nearest):.4f} the nearest light, at most "
+          f"{extra.max():.3f} degrees farther")
+    assert np.mean(got == nearest) > 0.95 and extra.max() < 0.5

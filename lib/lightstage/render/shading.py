@@ -64,11 +64,14 @@ def light_lookup(basis: LightBasis, width: int = LUT_WIDTH) -> np.ndarray:
 
 @numba.njit(cache=True, inline="always")
 def _lookup(lut, x, y, z):
+    """The table entry of direction ``(x, y, z)`` (any length): its octahedral map cell."""
     N = lut.shape[0]
     s = abs(x) + abs(y) + abs(z)
     u, v = x / s, z / s
-    if y < 0.0:
-        u, v = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0), (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
+    if y < 0.0:                                  # the lower half, folded over the diagonals
+        su = 1.0 if u >= 0.0 else -1.0
+        sv = 1.0 if v >= 0.0 else -1.0
+        u, v = (1.0 - abs(v)) * su, (1.0 - abs(u)) * sv
     col = min(max(int((u + 1.0) * 0.5 * N), 0), N - 1)
     row = min(max(int((v + 1.0) * 0.5 * N), 0), N - 1)
     return lut[row, col]
