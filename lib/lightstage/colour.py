@@ -163,7 +163,7 @@ def _apply(proc: ocio.CPUProcessor, pixels) -> np.ndarray:
     if pixels.shape[-1:] != (3,):
         raise ValueError(f"pixels must have 3 channels in the last axis, got {pixels.shape}")
     flat = np.ascontiguousarray(pixels.reshape(-1, 3)).copy()
-    parts = min(os.cpu_count() or 1, len(flat) // _MIN_PIXELS_PER_THREAD)
+    parts = min(_thread_count(), len(flat) // _MIN_PIXELS_PER_THREAD)
     if parts > 1:      # OCIO releases the GIL: row blocks on threads, the same bits
         list(_pool().map(proc.applyRGB, np.array_split(flat, parts)))
     elif flat.size:
@@ -174,6 +174,13 @@ def _apply(proc: ocio.CPUProcessor, pixels) -> np.ndarray:
 #: Below this many pixels a thread is not worth starting (:func:`_apply`).
 _MIN_PIXELS_PER_THREAD = 16384
 _threads = None
+
+
+def _thread_count() -> int:
+    """Threads a transform may use: numba's thread count, the package's one setting for its
+    own parallel work (a pipeline task sets it to 1)."""
+    import numba
+    return max(1, min(numba.get_num_threads(), os.cpu_count() or 1))
 
 
 def _pool():
