@@ -145,7 +145,6 @@ def test_analyze_uses_the_polarised_separation(pol, tmp_path):
     import shutil
     from lightstage.analysis.field_analysis import analyze_field
     from lightstage.analysis.functions import METHOD_POLARIZED
-    from lightstage import imageio
     path = tmp_path / "field"
     shutil.copytree(pol["field"].path, path)
     analyze_field(path, workers=1)

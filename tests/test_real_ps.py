@@ -40,7 +40,6 @@ def write_shiny_sphere(root: Path, n_lights: int = 20, size: int = 64) -> dict:
     x, y = (u - (size - 1) / 2) / r, -(v - (size - 1) / 2) / r
     inside = x * x + y * y < 0.98
     n = np.stack([x, y, np.sqrt(np.clip(1 - x * x - y * y, 0, 1))], -1)
-    rng = np.random.default_rng(7)
     lights = sphere.fibonacci_directions(n_lights, 0.0, np.radians(55))[:, [0, 2, 1]] * [1, -1, 1]
     lights = lights @ sphere.rotation_y(8).T
     view = np.array([0.0, 0.0, 1.0])

@@ -3,7 +3,6 @@ against ``lightstage relight`` and the simulator's independent ground truth."""
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 
@@ -22,7 +21,7 @@ from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_c
 from lightstage.simulate.truth import render_environment
 
 plugin_path.register()
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux  # noqa: E402
+from pxr import Sdf, Usd, UsdGeom, UsdLux  # noqa: E402
 
 pytestmark = pytest.mark.slow
 SIZE = (160, 120)

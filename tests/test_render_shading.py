@@ -10,7 +10,7 @@ from lightstage import skin, viewsynth
 from lightstage.basis import LightBasis
 from lightstage.relight import eq4_weights, relight_functions
 from lightstage.render.shading import relight_resynthesized
-from lightstage.simulate.render import SurfaceSample, sample_camera, shade, visibility
+from lightstage.simulate.render import sample_camera, shade, visibility
 from lightstage.simulate.scene import HEAD, Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
 

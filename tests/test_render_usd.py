@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lightstage import environment, plugin_path, sphere
+from lightstage import environment, plugin_path
 from lightstage.basis import LightBasis
 from lightstage.camera import Camera
 from lightstage.render.scene import SceneReader, stage_from_usd

@@ -11,7 +11,6 @@ import pytest
 
 from lightstage import brdf, capture, imageio, skin, sphere
 from lightstage.basis import LightBasis
-from lightstage.simulate import materials
 from lightstage.simulate.render import sample_camera, shade, visibility
 from lightstage.simulate.scene import HEAD, Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera, simulate
@@ -214,7 +213,7 @@ def test_specular_energy_matches_dense_integration():
 
 def test_mesh_formats_load_the_same(sphere_obj, tmp_path):
     import trimesh
-    from pxr import Gf, Usd, UsdGeom, Vt
+    from pxr import Usd, UsdGeom, Vt
     from lightstage import mesh as meshio
     ref = meshio.load(sphere_obj)
     tm = trimesh.Trimesh(ref.vertices, ref.faces, process=False)

@@ -12,7 +12,6 @@ import fcntl
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import urllib.error
@@ -23,11 +22,8 @@ import numpy as np
 import pytest
 
 from lightstage import colour, environment, imageio, plugin_path, usdio
+from lightstage_tools.viewer.launch import CHROMIUM, CHROMIUM_ARGS, viewer_process
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                 "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
 RES = (360, 240)          # 3:2 from 4:3 capture cameras: the aperture conform is exercised too
 
 
@@ -64,24 +60,11 @@ def asset(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def server(asset, tmp_path_factory):
     """`lightstage view ASSET --port 0` as a TD starts it; yields its URL."""
-    work = tmp_path_factory.mktemp("view")
-    log = open(work / "view.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "lightstage_tools.cli", "view", str(asset),
-                             "--port", "0", "--res", f"{RES[0]}x{RES[1]}"], cwd=work,
-                            stdout=subprocess.PIPE, stderr=log, text=True)
-    line = proc.stdout.readline()
-    if "http://" not in line:
-        proc.kill()
-        pytest.fail(f"lightstage view did not start: {line}{(work / 'view.log').read_text()}")
-    url = line.split()[2]
-    yield url
-    proc.send_signal(signal.SIGTERM)
     try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    log.close()
+        with viewer_process(asset, tmp_path_factory.mktemp("view"), RES) as url:
+            yield url
+    except RuntimeError as e:
+        pytest.fail(str(e))
 
 
 @pytest.fixture(scope="module")

@@ -46,13 +46,19 @@ def image_info(path, error=LightstageError) -> ImageInfo:
         inp.close()
 
 
-def read_image(path, error=LightstageError, channels: int | None = None
-               ) -> tuple[np.ndarray, ImageInfo]:
-    """Pixels ``float32 (H, W, C)`` and header of an image file.
+#: Pixel types :func:`read_image` returns: OpenImageIO's type and numpy's.
+_READ_TYPES = {"float": (oiio.FLOAT, np.float32), "uint32": (oiio.UINT32, np.uint32)}
+
+
+def read_image(path, error=LightstageError, channels: int | None = None, *,
+               dtype: str = "float") -> tuple[np.ndarray, ImageInfo]:
+    """Pixels ``(H, W, C)`` and header of an image file.
 
     ``channels``: keep only the first ``channels`` channels (e.g. 3 for RGB of an RGBA file);
-    a file with fewer channels is an error.
+    a file with fewer channels is an error. ``dtype``: ``float`` (float32) or ``uint32``
+    (integers as stored, so packed bits survive).
     """
+    oiio_type, np_type = _READ_TYPES[dtype]
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise error(path, "file not found")
@@ -61,7 +67,7 @@ def read_image(path, error=LightstageError, channels: int | None = None
         raise error(path, f"cannot read image: {oiio.geterror() or 'unreadable'}")
     try:
         spec = inp.spec()
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio_type)
         if pixels is None:
             raise error(path, f"cannot read pixels: {inp.geterror() or 'truncated file'}")
         attrs = {a.name: a.value for a in spec.extra_attribs}
@@ -69,7 +75,7 @@ def read_image(path, error=LightstageError, channels: int | None = None
                          list(spec.channelnames), attrs)
     finally:
         inp.close()
-    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    pixels = np.asarray(pixels, dtype=np_type).reshape(spec.height, spec.width, spec.nchannels)
     if channels is not None:
         if spec.nchannels < channels and not (spec.nchannels == 1 and channels == 3):
             raise error(path, f"has {spec.nchannels} channel(s), expected {channels}")

@@ -30,7 +30,6 @@ import cv2
 import numpy as np
 
 from . import __version__, artifacts, capture as capmod
-from .basis import LightBasis
 from .camera import Camera
 from .capture import Capture, CameraSpec
 from .errors import CaptureError

@@ -987,7 +987,7 @@ class AssetView:
     def shadow_bits(self) -> np.ndarray:
         """The packed shadow map, ``uint32 (H, W, ceil(n / 32))`` (see
         :func:`unpack_shadow_bits`)."""
-        return read_uint32_image(self._file("shadow_maps"))
+        return imageio.read_image(self._file("shadow_maps"), AssetError, dtype="uint32")[0]
 
     def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
         """``(bases, mean or None)`` of the ``diffuse`` or ``specular`` component."""
@@ -1042,7 +1042,7 @@ class LayerView:
 
     def shadow_bits(self) -> np.ndarray:
         """The layer's packed shadow map, ``uint32 (H, W, ceil(n / 32))``."""
-        return read_uint32_image(self._file("shadow_maps"))
+        return imageio.read_image(self._file("shadow_maps"), AssetError, dtype="uint32")[0]
 
     def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
         """``(bases, mean or None)`` of the layer's ``diffuse`` or ``specular`` component."""
@@ -1056,23 +1056,6 @@ class LayerView:
                              + (f" ({self.asset_paths[key]} not found)"
                                 if key in self.asset_paths else ""))
         return p
-
-
-def read_uint32_image(path) -> np.ndarray:
-    """An integer image as stored, ``uint32 (H, W, C)`` (packed bits survive)."""
-    import OpenImageIO as oiio
-    path = os.fspath(path)
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        raise AssetError(path, f"cannot read image: {oiio.geterror()}")
-    try:
-        spec = inp.spec()
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.UINT32)
-    finally:
-        inp.close()
-    if pixels is None:
-        raise AssetError(path, "cannot read pixels")
-    return np.asarray(pixels, dtype=np.uint32).reshape(spec.height, spec.width, -1)
 
 
 def _asset_files(prim, roles: dict[str, FileRole]) -> tuple[dict, dict]:

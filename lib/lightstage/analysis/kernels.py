@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ..brdf_jit import fresnel
+from ..brdf_jit import fresnel, vgroove_g
 
 _JIT = dict(cache=True, fastmath=True, nogil=True, error_model="numpy")
 
@@ -277,26 +277,12 @@ def lobe_fit(y, w, L, normal, steps, iterations):
 @njit(**_JIT)
 def _specular(nx, ny, nz, vx, vy, vz, lx, ly, lz, m, rho, eta):
     """:func:`lightstage.brdf.specular_radiance` for one light."""
-    nl = nx * lx + ny * ly + nz * lz
-    nv = nx * vx + ny * vy + nz * vz
-    if nl <= 0.0 or nv <= 0.0 or rho <= 0.0:
+    if rho <= 0.0:
         return 0.0
-    hx, hy, hz = vx + lx, vy + ly, vz + lz
-    hn = math.sqrt(hx * hx + hy * hy + hz * hz)
-    if hn < 1e-30:
+    gf, tan2, c2 = _specular_geometry(nx, ny, nz, vx, vy, vz, lx, ly, lz, eta)
+    if gf <= 0.0:
         return 0.0
-    hx, hy, hz = hx / hn, hy / hn, hz / hn
-    nh = nx * hx + ny * hy + nz * hz
-    if nh <= 0.0:
-        return 0.0
-    vh = vx * hx + vy * hy + vz * hz
-    inv = 2.0 * nh / max(vh, 1e-9)
-    G = min(max(min(inv * nv, inv * nl), 0.0), 1.0)
-    F = fresnel(vh, eta)
-    c2 = min(max(nh, 1e-6), 1.0) ** 2
-    m2 = m * m
-    D = math.exp(-((1.0 - c2) / c2) / m2) / (math.pi * m2 * c2 * c2)
-    return rho * D * G * F / (4.0 * max(nv, 1e-4))
+    return rho * gf * _beckmann(tan2, c2, m)
 
 
 @njit(**_JIT)
@@ -316,8 +302,7 @@ def _specular_geometry(nx, ny, nz, vx, vy, vz, lx, ly, lz, eta):
     if nh <= 0.0:
         return 0.0, 0.0, 1.0
     vh = vx * hx + vy * hy + vz * hz
-    inv = 2.0 * nh / max(vh, 1e-9)
-    G = min(max(min(inv * nv, inv * nl), 0.0), 1.0)
+    G = vgroove_g(nh, nv, nl, vh)
     F = fresnel(vh, eta)
     c2 = min(max(nh, 1e-6), 1.0) ** 2
     return G * F / (4.0 * max(nv, 1e-4)), (1.0 - c2) / c2, c2
@@ -367,8 +352,7 @@ def fit_lobe(S, L, solid_angles, normal, views, eta, lobe_fraction, max_half_ang
             if nh <= cos_max:
                 continue
             vh = vx * hx + vy * hy + vz * hz
-            inv = 2.0 * nh / max(vh, 1e-9)
-            G = min(max(min(inv * nv, inv * nl), 0.0), 1.0)
+            G = vgroove_g(nh, nv, nl, vh)
             if G <= 1e-3:
                 continue
             F = fresnel(vh, eta)

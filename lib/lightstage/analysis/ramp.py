@@ -342,6 +342,7 @@ def fit_gauge(mom: RampMoments, alpha1: np.ndarray, theta: np.ndarray, *,
     cand = np.broadcast_to(np.linspace(-span, span, coarse), (Q, coarse))
     spacing = 2.0 * span / (coarse - 1)
     a0c = np.zeros(Q)
+    a1c = thc = best_score = None           # the best so far, from the first level on
     for level in range(levels + 1):
         if level:
             spacing *= 0.5

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from .. import colour, imageio
-from ..errors import LightstageError
 from ..log import get_logger, progress
 from ..relight_job import exr_attributes
 from .renderer import Renderer

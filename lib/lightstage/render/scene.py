@@ -206,7 +206,7 @@ class SceneReader:
         return False
 
     def _read_geometry(self, t, M) -> tuple[list[FaceItem], list[MeshItem]]:
-        from pxr import UsdGeom, UsdShade
+        from pxr import UsdGeom
         faces, meshes = [], []
         cache = UsdGeom.XformCache(t)
         binding = "LightStageFieldBindingAPI"

@@ -28,7 +28,6 @@ import os
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -155,7 +154,7 @@ def _emission(light, time) -> np.ndarray:
 def read_lights(stage, time, stage_from_usd: np.ndarray, working_space: str,
                 config=None) -> LightRig:
     """The stage's dome, distant and sphere lights in the stage frame (metres, +Y up)."""
-    from pxr import Usd, UsdGeom, UsdLux
+    from pxr import UsdGeom, UsdLux
     rig = LightRig()
     cache = UsdGeom.XformCache(time)
     for prim in stage.Traverse():

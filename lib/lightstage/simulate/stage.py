@@ -308,7 +308,6 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
     sheet_lights = pictures.contact_sheet_lights(basis, cam)
     bar_hides = []
     sheet = {}
-    H, W = cam.height, cam.width
     for start in progress(range(0, len(basis), LIGHT_BATCH), desc=f"simulate {cam.name}",
                           unit="batch"):
         idx = np.arange(start, min(len(basis), start + LIGHT_BATCH))

@@ -33,6 +33,6 @@ def run(work: Path, report):
             with Client(cluster) as client:
                 peaks = client.run(_peak_mib)
         report.add(f"pipeline, {n} worker(s): capture to asset", seconds, "s")
-        report.add(f"  frames ingested per second", 2 * 2048 / seconds, "frames/s")
-        report.add(f"  peak memory per worker (max over workers)", max(peaks.values()), "MiB",
+        report.add("  frames ingested per second", 2 * 2048 / seconds, "frames/s")
+        report.add("  peak memory per worker (max over workers)", max(peaks.values()), "MiB",
                    f"field {field_bytes / 2 ** 20:.0f} MiB")

@@ -15,6 +15,6 @@ def run(work, report):
         seconds, peak = run_measured(["simulate", out, "--size", size, "--cameras", cams])
         n_cams = cams.count(",") + 1
         report.add(f"simulate {n_cams} camera(s) x 2048 lights at {size}", seconds, "s")
-        report.add(f"  frames per second", n_cams * 2048 / seconds, "frames/s")
-        report.add(f"  peak memory", peak, "MiB")
+        report.add("  frames per second", n_cams * 2048 / seconds, "frames/s")
+        report.add("  peak memory", peak, "MiB")
         shutil.rmtree(out, ignore_errors=True)

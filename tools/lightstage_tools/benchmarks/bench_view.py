@@ -22,20 +22,15 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-import signal
 import statistics
-import subprocess
-import sys
 from pathlib import Path
+
+from lightstage_tools.viewer.launch import CHROMIUM, CHROMIUM_ARGS, viewer_process
 
 from .bench_compress import prepared_field
 
 RES = (720, 480)
 STEPS = 20
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                 "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
 
 
 def prepared_asset(work: Path) -> Path:
@@ -91,76 +86,59 @@ def server_figures(asset: Path, report) -> None:
 
 def browser_figures(asset: Path, work: Path, report) -> None:
     from playwright.sync_api import sync_playwright
-    if not Path(CHROMIUM).is_file():
+    if not CHROMIUM.is_file():
         report.add("browser figures", "skipped", "", f"no {CHROMIUM} (make browser)")
         return
-    log = open(work / "view.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "lightstage_tools.cli", "view",
-                             str(asset.resolve()), "--port", "0", "--res", f"{RES[0]}x{RES[1]}"],
-                            cwd=work,
-                            stdout=subprocess.PIPE, stderr=log, text=True)
-    try:
-        line = proc.stdout.readline()
-        if "http://" not in line:
-            raise RuntimeError(f"lightstage view did not start: {line}")
-        url = line.split()[2]
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": 1110, "height": 820})
-            page.goto(url)
-            page.evaluate("window.lightstage.ready")
-            page.evaluate("window.lightstage.idle()")
-            box = page.locator("#view").bounding_box()
-            x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    with viewer_process(asset, work, RES) as url, sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1110, "height": 820})
+        page.goto(url)
+        page.evaluate("window.lightstage.ready")
+        page.evaluate("window.lightstage.idle()")
+        box = page.locator("#view").bounding_box()
+        x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
 
-            def steps(step):
-                """``STEPS`` inputs, each waited for: (browser latencies, server timings)."""
-                n = len(page.evaluate("window.lightstage.stats.latencies"))
-                for i in range(STEPS):
-                    step(i)
-                    page.evaluate("window.lightstage.idle()")
-                st = page.evaluate("window.lightstage.stats")
-                return st["latencies"][n:n + STEPS], st["server"][n:n + STEPS]
-
-            def drag(orbit=False):
-                page.mouse.move(x, y)
-                if orbit:
-                    page.keyboard.down("Shift")
-                page.mouse.down()
-                page.mouse.move(x + 4, y)                      # warm: this view
+        def steps(step):
+            """``STEPS`` inputs, each waited for: (browser latencies, server timings)."""
+            n = len(page.evaluate("window.lightstage.stats.latencies"))
+            for i in range(STEPS):
+                step(i)
                 page.evaluate("window.lightstage.idle()")
-                try:
-                    return steps(lambda i: page.mouse.move(x + 4 * (i + 2), y))
-                finally:
-                    page.mouse.up()
-                    if orbit:
-                        page.keyboard.up("Shift")
-                    page.evaluate("window.lightstage.idle()")
+            st = page.evaluate("window.lightstage.stats")
+            return st["latencies"][n:n + STEPS], st["server"][n:n + STEPS]
 
-            def exposure(i):
-                page.fill("#exposure-num", f"{0.1 * (i + 1):.1f}")
-                page.press("#exposure-num", "Tab")
+        def drag(orbit=False):
+            page.mouse.move(x, y)
+            if orbit:
+                page.keyboard.down("Shift")
+            page.mouse.down()
+            page.mouse.move(x + 4, y)                      # warm: this view
+            page.evaluate("window.lightstage.idle()")
+            try:
+                return steps(lambda i: page.mouse.move(x + 4 * (i + 2), y))
+            finally:
+                page.mouse.up()
+                if orbit:
+                    page.keyboard.up("Shift")
+                page.evaluate("window.lightstage.idle()")
 
-            view = page.evaluate("window.lightstage.state.view")
-            for what, measure in (
-                    ("capture camera, rotation drag step", drag),
-                    ("capture camera, exposure edit", lambda: steps(exposure)),
-                    ("orbit drag step (a new view each step)", lambda: drag(orbit=True)),
-                    ("orbit view, rotation drag step", drag)):
-                latencies, server = measure()
-                report.add(f"browser {what} [{view}]", statistics.median(latencies), "ms",
-                           f"server {statistics.median(s['server'] for s in server):.1f} "
-                           f"(render {statistics.median(s['render'] for s in server):.1f}, "
-                           f"display {statistics.median(s['display'] for s in server):.1f})")
-            screenshot(page, work / "view.png")
-            browser.close()
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
+        def exposure(i):
+            page.fill("#exposure-num", f"{0.1 * (i + 1):.1f}")
+            page.press("#exposure-num", "Tab")
+
+        view = page.evaluate("window.lightstage.state.view")
+        for what, measure in (
+                ("capture camera, rotation drag step", drag),
+                ("capture camera, exposure edit", lambda: steps(exposure)),
+                ("orbit drag step (a new view each step)", lambda: drag(orbit=True)),
+                ("orbit view, rotation drag step", drag)):
+            latencies, server = measure()
+            report.add(f"browser {what} [{view}]", statistics.median(latencies), "ms",
+                       f"server {statistics.median(s['server'] for s in server):.1f} "
+                       f"(render {statistics.median(s['render'] for s in server):.1f}, "
+                       f"display {statistics.median(s['display'] for s in server):.1f})")
+        screenshot(page, work / "view.png")
+        browser.close()
 
 
 def screenshot(page, path: Path) -> None:
