@@ -17,7 +17,7 @@ def make_sphere_obj(path: Path, radius: float = 0.1, subdivisions: int = 4) -> P
     # spherical UVs so the mesh can also serve as capture geometry
     v = s.vertices / radius
     uv = np.stack([0.5 + np.arctan2(v[:, 0], v[:, 2]) / (2 * np.pi), np.arccos(np.clip(v[:, 1], -1, 1)) / np.pi], 1)
-    from lightstage.mesh import Mesh
+    from lightstage.core.mesh import Mesh
     Mesh(s.vertices, s.faces, uv, s.vertices / radius, "sphere").write_obj(path)
     return path
 

@@ -14,10 +14,12 @@ import logging
 import numpy as np
 import pytest
 
-from lightstage import skin, sphere
-from lightstage.analysis import (METHOD_COLOUR, METHOD_GREY, AnalysisOptions, analyze_functions,
-                                 analyze_tile, lobe, ramp, separation, specular)
-from lightstage.basis import LightBasis
+from lightstage.core import skin, sphere
+from lightstage.analysis import (
+    METHOD_COLOUR, METHOD_GREY, AnalysisOptions, analyze_functions, analyze_tile, lobe, ramp,
+    separation, specular,
+)
+from lightstage.core.basis import LightBasis
 from lightstage.simulate import artifacts as art
 from lightstage.simulate import render, truth
 from lightstage.simulate.scene import HEAD, Scene, SceneDescription

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lightstage import imageio, skin
-from lightstage.field import ReflectanceField
+from lightstage.core import imageio, skin
+from lightstage.field.store import ReflectanceField
 from lightstage_tools.cli import main
 
 LUM = np.array([0.2126, 0.7152, 0.0722])
@@ -106,8 +106,8 @@ def test_not_a_field_is_an_error(tmp_path, capsys):
 
 def test_tile_views_reverse_the_pixel_rays():
     from lightstage.analysis.field_analysis import tile_views
-    from lightstage.camera import Camera
-    from lightstage.field import Tile
+    from lightstage.core.camera import Camera
+    from lightstage.field.store import Tile
     tile = Tile(1, 2, 32, 40, 64, 75)
     for projection in ("pinhole", "orthographic"):
         cam = Camera.look_at("c", [0.5, 0.2, 3.0], [0, 0, 0], 96, 64,

@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightstage import capture, imageio, sphere
-from lightstage.errors import CaptureError
+from lightstage.capture import manifest as capture
+from lightstage.core import imageio, sphere
+from lightstage.core.errors import CaptureError
 
 W, H = 8, 6
 

@@ -9,15 +9,17 @@ import sys
 import numpy as np
 import pytest
 
-from lightstage import environment, imageio, sphere
-from lightstage.basis import LightBasis
-from lightstage.clothing import ClothingRelightable, make_clothing_field
-from lightstage.errors import LightstageError
-from lightstage.field import ReflectanceField
-from lightstage.ingest import ingest
-from lightstage.metrics import psnr
-from lightstage.relight_job import FieldRelightable, open_relightable
-from lightstage.relight import eq4_weights
+from lightstage.relight import environment
+from lightstage.core import imageio, sphere
+from lightstage.core.basis import LightBasis
+from lightstage.relight.clothing import ClothingRelightable, make_clothing_field
+from lightstage.core.errors import LightstageError
+from lightstage.field.store import ReflectanceField
+from lightstage.field.ingest import ingest
+from lightstage.core.metrics import psnr
+from lightstage.relight.lighting import FieldRelightable
+from lightstage.render.relight_job import open_relightable
+from lightstage.relight.weighted_sum import eq4_weights
 from lightstage.simulate.render import sample_camera, shade
 from lightstage.simulate.scene import HEAD, TORSO, Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera, simulate

@@ -11,8 +11,9 @@ import OpenImageIO as oiio
 import PyOpenColorIO as ocio
 import pytest
 
-from lightstage import colour, environment, imageio
-from lightstage.errors import EnvironmentMapError, LightstageError
+from lightstage.core import colour, imageio
+from lightstage.relight import environment
+from lightstage.core.errors import EnvironmentMapError, LightstageError
 
 REC709 = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
 AP1 = (0.713, 0.293, 0.165, 0.830, 0.128, 0.044, 0.32168, 0.33767)

@@ -1,4 +1,4 @@
-"""Compression of texel reflectance functions (lightstage.compress), against answers computed
+"""Compression of texel reflectance functions (lightstage.texture.compress), against answers computed
 independently: exact low-rank data, numpy's SVD, scipy's DCT, direct eq. 4 sums."""
 
 from __future__ import annotations
@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 import scipy.fft
 
-from lightstage import compress, usdio
-from lightstage.basis import LightBasis
-from lightstage.errors import LightstageError
-from lightstage.relight import relight_functions
-from lightstage.sphere import fibonacci_directions
+from lightstage.texture import compress
+from lightstage.asset import usdio
+from lightstage.core.basis import LightBasis
+from lightstage.core.errors import LightstageError
+from lightstage.relight.weighted_sum import relight_functions
+from lightstage.core.sphere import fibonacci_directions
 
 GRID = (16, 8)
 

@@ -13,9 +13,10 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from lightstage import environment, imageio, sphere
-from lightstage.basis import LightBasis
-from lightstage.errors import EnvironmentMapError
+from lightstage.relight import environment
+from lightstage.core import imageio, sphere
+from lightstage.core.basis import LightBasis
+from lightstage.core.errors import EnvironmentMapError
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = sorted(glob.glob(str(REPO / "lib/lightstage/data/envmaps/*.hdr"))

@@ -10,12 +10,14 @@ import sys
 import numpy as np
 import pytest
 
-from lightstage import capture, environment, imageio, matte, sphere
-from lightstage.errors import LightstageError
-from lightstage.field import ReflectanceField
-from lightstage.ingest import IngestOptions, ingest
-from lightstage.metrics import psnr
-from lightstage.relight import eq4_weights, relight_field, relight_functions
+from lightstage.capture import manifest as capture
+from lightstage.relight import environment, matte
+from lightstage.core import imageio, sphere
+from lightstage.core.errors import LightstageError
+from lightstage.field.store import ReflectanceField
+from lightstage.field.ingest import IngestOptions, ingest
+from lightstage.core.metrics import psnr
+from lightstage.relight.weighted_sum import eq4_weights, relight_field, relight_functions
 from lightstage.simulate import optics, truth
 from lightstage.simulate.scene import Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate

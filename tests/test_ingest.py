@@ -10,11 +10,12 @@ import sys
 import numpy as np
 import pytest
 
-from lightstage import capture, imageio
-from lightstage.field import ReflectanceField
-from lightstage.ingest import ingest
-from lightstage.metrics import psnr
-from lightstage.relight import eq4_weights, relight_field
+from lightstage.capture import manifest as capture
+from lightstage.core import imageio
+from lightstage.field.store import ReflectanceField
+from lightstage.field.ingest import ingest
+from lightstage.core.metrics import psnr
+from lightstage.relight.weighted_sum import eq4_weights, relight_field
 from lightstage.simulate.render import sample_camera
 from lightstage.simulate.scene import Scene, SceneDescription
 from lightstage.simulate.stage import SimulationOptions, simulate

@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightstage import capture, imageio, lightcal, photometric, sphere
-from lightstage.errors import LightstageError
+from lightstage.capture import manifest as capture, lightcal, photometric
+from lightstage.core import imageio, sphere
+from lightstage.core.errors import LightstageError
 
 SEITZ = Path(photometric.__file__).parent / "data" / "multilight" / "seitz"
 

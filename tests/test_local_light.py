@@ -8,12 +8,13 @@ import sys
 import numpy as np
 import pytest
 
-from lightstage import environment, imageio, sphere
-from lightstage.errors import LightstageError
-from lightstage.field import ReflectanceField
-from lightstage.ingest import ingest
-from lightstage.local_light import combine, load_modulation, modulate, relight_local
-from lightstage.relight import eq4_weights, relight_field
+from lightstage.relight import environment
+from lightstage.core import imageio, sphere
+from lightstage.core.errors import LightstageError
+from lightstage.field.store import ReflectanceField
+from lightstage.field.ingest import ingest
+from lightstage.relight.local_light import combine, load_modulation, modulate, relight_local
+from lightstage.relight.weighted_sum import eq4_weights, relight_field
 
 
 @pytest.fixture(scope="module")

@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightstage import capture, imageio, photometric
-from lightstage.errors import LightstageError
+from lightstage.capture import manifest as capture, photometric
+from lightstage.core import imageio
+from lightstage.core.errors import LightstageError
 from lightstage_tools import cli
 
 SEITZ = Path(photometric.__file__).parent / "data" / "multilight" / "seitz"

@@ -118,7 +118,7 @@ def test_interrupted_run_resumes_with_only_the_remaining_tiles(capture, referenc
     assert not (out.parent / "face").exists()            # nothing published
     done_before = len(list((work / "field").glob("*/done/ingest/*")))
     batches_before = len(list((work / "done" / "decode").glob("*/*")))
-    from lightstage.field import tile_grid
+    from lightstage.field.store import tile_grid
     total = 2 * len(tile_grid(64, 96, 16))
     from lightstage_pipeline import run_pipeline
     report = run_pipeline(capture, out, options(workers=0, work=work))
@@ -134,7 +134,7 @@ def test_interrupted_run_resumes_with_only_the_remaining_tiles(capture, referenc
 
 def test_work_of_another_capture_is_refused(capture, reference, tmp_path):
     import json
-    from lightstage.errors import LightstageError
+    from lightstage.core.errors import LightstageError
     from lightstage_pipeline import run_pipeline
     work = tmp_path / "w"
     work.mkdir()

@@ -7,10 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lightstage import capture, imageio, polarized
-from lightstage.errors import CaptureError
-from lightstage.field import ReflectanceField
-from lightstage.ingest import IngestOptions, ingest
+from lightstage.capture import manifest as capture
+from lightstage.core import imageio
+from lightstage.field import polarized
+from lightstage.core.errors import CaptureError
+from lightstage.field.store import ReflectanceField
+from lightstage.field.ingest import IngestOptions, ingest
 from lightstage.simulate.render import sample_camera, shade
 from lightstage.simulate.scene import HEAD, Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
@@ -161,7 +163,7 @@ def test_analyze_uses_the_polarised_separation(pol, tmp_path):
     rel = np.median(np.abs(energy[inside] - truth[inside]) / np.maximum(truth[inside], 1e-9))
     normal = field.read_map("left", "normal")[y, x]
     n_true = imageio.read_image(pol["cap"] / "truth" / "left" / "normal.exr")[0][y, x]
-    from lightstage.metrics import angular_error_deg
+    from lightstage.core.metrics import angular_error_deg
     err = angular_error_deg(normal[inside], n_true[inside]).mean()
     print(f"analysis with polarised passes: specular energy r = {r:.4f} (median error "
           f"{100 * rel:.2f}%), normals {err:.2f} deg")

@@ -23,15 +23,17 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from lightstage import environment, imageio, texrelight, usdio
+from lightstage.relight import environment
+from lightstage.core import imageio
+from lightstage.asset import texel_field as texrelight, usdio
 from lightstage.analysis.field_analysis import analyze_field
-from lightstage.bake import WHITE, Baker
-from lightstage.compress import DEFAULT_K, DEFAULT_METHOD
-from lightstage.field import ReflectanceField
-from lightstage.ingest import ingest
-from lightstage.metrics import psnr
-from lightstage.publish import PublishOptions, publish_field
-from lightstage.relight import eq4_weights, relight_functions
+from lightstage.texture.bake import WHITE, Baker
+from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD
+from lightstage.field.store import ReflectanceField
+from lightstage.field.ingest import ingest
+from lightstage.core.metrics import psnr
+from lightstage.asset.publish import PublishOptions, publish_field
+from lightstage.relight.weighted_sum import eq4_weights, relight_functions
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -294,7 +296,7 @@ def test_the_asset_has_the_permissions_of_ordinary_files(published):
 
 @pytest.mark.slow
 def test_a_dct_asset_relights_by_the_cosine_coefficients(published, tmp_path):
-    from lightstage.compress import DCTCodec, dct_relight_coefficients
+    from lightstage.texture.compress import DCTCodec, dct_relight_coefficients
     field, _ = published
     root = publish_field(field, tmp_path / "dct" / "head.usd",
                          PublishOptions(compression="dct", k=8, resolution=96))

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightstage import brdf, imageio, sphere
+from lightstage.core import brdf, imageio, sphere
 from lightstage.analysis.field_analysis import analyze_field
-from lightstage.field import ReflectanceField
-from lightstage.ingest import ingest
-from lightstage.metrics import angular_error_deg
-from lightstage.photometric import find_set, import_set
+from lightstage.field.store import ReflectanceField
+from lightstage.field.ingest import ingest
+from lightstage.core.metrics import angular_error_deg
+from lightstage.capture.photometric import find_set, import_set
 
 pytestmark = pytest.mark.slow
 

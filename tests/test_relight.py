@@ -8,11 +8,13 @@ import sys
 import numpy as np
 import pytest
 
-from lightstage import capture, environment, imageio, sphere
-from lightstage.field import ReflectanceField
-from lightstage.ingest import ingest
-from lightstage.metrics import psnr
-from lightstage.relight import eq4_weights, relight_field
+from lightstage.capture import manifest as capture
+from lightstage.relight import environment
+from lightstage.core import imageio, sphere
+from lightstage.field.store import ReflectanceField
+from lightstage.field.ingest import ingest
+from lightstage.core.metrics import psnr
+from lightstage.relight.weighted_sum import eq4_weights, relight_field
 from lightstage.simulate.render import sample_camera
 from lightstage.simulate.scene import Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
@@ -111,7 +113,7 @@ def test_relight_command_batch_and_display(small_capture, tmp_path):
     a, info = imageio.read_image(tmp_path / "out" / "relit_r0.exr")
     b, _ = imageio.read_image(tmp_path / "out" / "relit_r90.exr")
     assert a.shape == (64, 96, 3) and np.abs(a - b).max() > 1e-3
-    from lightstage import colour
+    from lightstage.core import colour
     assert colour.file_colorspace(info) == "Linear Rec.709 (sRGB)"  # tagged in the header
     png, _ = imageio.read_image(tmp_path / "out" / "relit_r0.png")
     assert 0 < png.max() <= 1

@@ -10,8 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from lightstage import capture as capmod, environment, imageio, plugin_path, sphere
-from lightstage.metrics import psnr
+from lightstage.capture import manifest as capmod
+from lightstage.relight import environment
+from lightstage.core import imageio, sphere
+from lightstage.asset import plugin_path
+from lightstage.core.metrics import psnr
 from lightstage.render.scene import SceneReader
 from lightstage.render.renderer import Renderer
 from lightstage.render.usdcamera import define_camera

@@ -1,14 +1,15 @@
 """The renderer's resynthesis operator (lightstage.render.shading) against the array-level
-view synthesis (lightstage.viewsynth) and eq. 4."""
+view synthesis (lightstage.render.viewsynth) and eq. 4."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from lightstage import skin, viewsynth
-from lightstage.basis import LightBasis
-from lightstage.relight import eq4_weights, relight_functions
+from lightstage.core import skin
+from lightstage.render import viewsynth
+from lightstage.core.basis import LightBasis
+from lightstage.relight.weighted_sum import eq4_weights, relight_functions
 from lightstage.render.shading import relight_resynthesized
 from lightstage.simulate.render import sample_camera, shade, visibility
 from lightstage.simulate.scene import HEAD, Scene, SceneDescription
@@ -96,7 +97,7 @@ def test_operators_are_the_relighting_for_any_lighting(texels, monkeypatch):
 def test_octahedral_light_lookup():
     """The kernel's direction -> light table: every cell centre maps back to its own cell, and
     a looked-up light is the nearest one or a neighbour within a table cell of it."""
-    from lightstage import sphere
+    from lightstage.core import sphere
     from lightstage.render import shading
     ident = np.arange(64 * 64, dtype=np.int32).reshape(64, 64)
     centres = shading.octahedral_directions(64).reshape(-1, 3)

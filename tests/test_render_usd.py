@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lightstage import environment, plugin_path
-from lightstage.basis import LightBasis
-from lightstage.camera import Camera
+from lightstage.relight import environment
+from lightstage.asset import plugin_path
+from lightstage.core.basis import LightBasis
+from lightstage.core.camera import Camera
 from lightstage.render.scene import SceneReader, stage_from_usd
 from lightstage.render.usdcamera import camera_from_usd, define_camera
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
@@ -80,7 +81,7 @@ def test_distant_light_energy_and_direction():
 
 
 def test_dome_light_rotation_and_scale(tmp_path):
-    from lightstage import imageio
+    from lightstage.core import imageio
     env = np.random.default_rng(1).uniform(0.2, 2.0, (32, 64, 3)).astype(np.float32)
     imageio.write_image(tmp_path / "env.exr", env)
     stage = Usd.Stage.CreateNew(str(tmp_path / "s.usda"))

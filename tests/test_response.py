@@ -5,7 +5,8 @@ import sys
 
 import numpy as np
 
-from lightstage import capture, imageio
+from lightstage.capture import manifest as capture
+from lightstage.core import imageio
 
 
 def crf(x):

@@ -208,8 +208,8 @@ def test_importing_usdio_registers_the_plugin_even_after_pxr():
     out = run_python("""
         from pxr import Usd, UsdGeom, Sdf          # pxr first: plugins already scanned
         import os
-        import lightstage.usdio
-        from lightstage import plugin_path
+        import lightstage.asset.usdio
+        from lightstage.asset import plugin_path
         print(Usd.SchemaRegistry().FindConcretePrimDefinition(
             "LightStageReflectanceField") is not None)
         print(str(plugin_path.plugin_dir()) in os.environ["PXR_PLUGINPATH_NAME"])
@@ -228,8 +228,8 @@ def test_a_schema_registry_built_too_early_is_reported():
         from pxr import Usd, UsdGeom
         stage = Usd.Stage.CreateInMemory()
         UsdGeom.Mesh.Define(stage, "/m")            # builds USD's schema registry
-        from lightstage import plugin_path
-        from lightstage.errors import AssetError
+        from lightstage.asset import plugin_path
+        from lightstage.core.errors import AssetError
         try:
             plugin_path.require()
         except AssetError as e:

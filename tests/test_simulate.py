@@ -9,8 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from lightstage import brdf, capture, imageio, skin, sphere
-from lightstage.basis import LightBasis
+from lightstage.core import brdf, imageio, skin, sphere
+from lightstage.capture import manifest as capture
+from lightstage.core.basis import LightBasis
 from lightstage.simulate.render import sample_camera, shade, visibility
 from lightstage.simulate.scene import HEAD, Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera, simulate
@@ -214,7 +215,7 @@ def test_specular_energy_matches_dense_integration():
 def test_mesh_formats_load_the_same(sphere_obj, tmp_path):
     import trimesh
     from pxr import Usd, UsdGeom, Vt
-    from lightstage import mesh as meshio
+    from lightstage.core import mesh as meshio
     ref = meshio.load(sphere_obj)
     tm = trimesh.Trimesh(ref.vertices, ref.faces, process=False)
     tm.export(tmp_path / "s.ply")
@@ -293,7 +294,7 @@ def test_every_subcommand_has_help():
 
 
 def test_compiled_brdf_terms_match_numpy():
-    from lightstage import brdf_jit
+    from lightstage.core import brdf_jit
     rng = np.random.default_rng(0)
     for c in rng.uniform(0.01, 1.0, 20):
         assert brdf_jit.fresnel(c, 1.4) == pytest.approx(float(brdf.fresnel(c, 1.4)), rel=1e-12)

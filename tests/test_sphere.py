@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from lightstage import sphere
-from lightstage.basis import LightBasis
+from lightstage.core import sphere
+from lightstage.core.basis import LightBasis
 
 
 def test_direction_convention():

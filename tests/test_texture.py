@@ -1,4 +1,4 @@
-"""Texture space and the bake (lightstage.texture, lightstage.bake), against analytic answers:
+"""Texture space and the bake (lightstage.texture.space, lightstage.texture.bake), against analytic answers:
 UV spheres and a flat quad, fields that are linear in the image, an occluder whose shadow on
 the view is computed by hand, and the simulated capture within its interpolation error."""
 
@@ -7,16 +7,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lightstage import texture
-from lightstage.bake import WHITE, Baker, PixelGather
-from lightstage.basis import LightBasis
-from lightstage.camera import Camera
-from lightstage.field import ReflectanceField
-from lightstage.ingest import ingest
-from lightstage.mesh import Mesh
-from lightstage.metrics import psnr
-from lightstage.raytrace import Tracer
-from lightstage.relight import relight_functions
+from lightstage.texture import space as texture
+from lightstage.texture.bake import WHITE, Baker, PixelGather
+from lightstage.core.basis import LightBasis
+from lightstage.core.camera import Camera
+from lightstage.field.store import ReflectanceField
+from lightstage.field.ingest import ingest
+from lightstage.core.mesh import Mesh
+from lightstage.core.metrics import psnr
+from lightstage.core.raytrace import Tracer
+from lightstage.relight.weighted_sum import relight_functions
 
 GRID = (8, 4)
 

@@ -1,4 +1,4 @@
-"""Publishing and reading assets (lightstage.usdio), texel tangent frames, `lightstage validate`.
+"""Publishing and reading assets (lightstage.asset.usdio), texel tangent frames, `lightstage validate`.
 
 The synthetic asset is a UV sphere with analytic tangent frames, a small light grid, random
 coefficient images with k channels and bases, packed shadow bits; every check compares with
@@ -20,13 +20,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightstage import usdio  # registers the plugin for this process
-from lightstage import imageio
-from lightstage.basis import LightBasis
-from lightstage.camera import Camera
-from lightstage.errors import AssetError
-from lightstage.mesh import Mesh
-from lightstage import tangents
+from lightstage.asset import usdio
+from lightstage.core import imageio
+from lightstage.core.basis import LightBasis
+from lightstage.core.camera import Camera
+from lightstage.core.errors import AssetError
+from lightstage.core.mesh import Mesh
+from lightstage.texture import tangents
 
 REPO = Path(__file__).resolve().parents[1]
 PLUGIN = REPO / "plugins" / "lightStage"
@@ -315,9 +315,9 @@ def test_preview_textures_hold_tangent_normals_and_preview_roughness(published):
 
 
 def test_head_mesh_publishes_and_validates(tmp_path):
-    from lightstage import mesh as meshio
+    from lightstage.core import mesh as meshio
     from lightstage.simulate.scene import default_mesh_path, placement
-    from lightstage.validate import validate
+    from lightstage.asset.validate import validate
     path = default_mesh_path()
     raw = meshio.load(path)
     head = raw.transformed(placement(path, raw))
@@ -423,7 +423,8 @@ def test_republishing_updates_layers_this_process_has_open(tmp_path):
 KILL_SCRIPT = """
     import sys, time
     sys.path.insert(0, {tests!r})
-    from lightstage import usdio, imageio
+    from lightstage.asset import usdio
+    from lightstage.core import imageio
     from test_usdio import make_asset_data
     phase = sys.argv[2]
     def pause(where):
@@ -465,7 +466,7 @@ def _wait_for(proc: subprocess.Popen, marker: str) -> None:
 
 @pytest.mark.parametrize("phase, survivor", [("files", "1"), ("layers", "1"), ("swapped", "2")])
 def test_a_kill_during_publish_leaves_a_complete_asset(tmp_path, phase, survivor):
-    from lightstage.validate import errors_of, validate
+    from lightstage.asset.validate import errors_of, validate
     out = tmp_path / "head"
     usdio.publish(out, make_asset_data(version="1"))
     complete = listing(out)
@@ -490,7 +491,7 @@ def test_a_kill_during_publish_leaves_a_complete_asset(tmp_path, phase, survivor
 
 @pytest.mark.slow
 def test_kills_at_random_times_never_break_the_asset(tmp_path):
-    from lightstage.validate import errors_of, validate
+    from lightstage.asset.validate import errors_of, validate
     out = tmp_path / "head"
     usdio.publish(out, make_asset_data(version="1"))
     complete = listing(out)

@@ -21,7 +21,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightstage import colour, environment, imageio, plugin_path, usdio
+from lightstage.core import colour, imageio
+from lightstage.relight import environment
+from lightstage.asset import plugin_path, usdio
 from lightstage_tools.viewer.launch import CHROMIUM, CHROMIUM_ARGS, viewer_process
 
 RES = (360, 240)          # 3:2 from 4:3 capture cameras: the aperture conform is exercised too
@@ -37,8 +39,8 @@ def asset(tmp_path_factory) -> Path:
     """A published asset of a 16 x 8-grid capture at 160 x 120, two cameras (made once per
     session; pytest-xdist workers share it through a lock)."""
     from lightstage.analysis.field_analysis import analyze_field
-    from lightstage.ingest import ingest
-    from lightstage.publish import publish_field
+    from lightstage.field.ingest import ingest
+    from lightstage.asset.publish import publish_field
     from lightstage.simulate.stage import SimulationOptions, simulate
     base = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):

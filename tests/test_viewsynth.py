@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lightstage import skin, sphere, viewsynth
-from lightstage.basis import LightBasis
+from lightstage.core import skin, sphere
+from lightstage.render import viewsynth
+from lightstage.core.basis import LightBasis
 from lightstage.simulate.render import SurfaceSample, sample_camera, shade, visibility
 from lightstage.simulate.scene import HEAD, Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
@@ -84,11 +85,11 @@ def test_fig12_left_resynthesised_for_right(tmp_path):
     """The paper's fig. 12 check on analysed data: the left camera's reflectance functions,
     separated by the analysis, resynthesised for the right camera's view, against the right
     camera's actual functions at the same surface points."""
-    from lightstage import mesh as meshio
+    from lightstage.core import mesh as meshio
     from lightstage.analysis.field_analysis import analyze_field
-    from lightstage.field import ReflectanceField
-    from lightstage.ingest import ingest
-    from lightstage.raytrace import Tracer
+    from lightstage.field.store import ReflectanceField
+    from lightstage.field.ingest import ingest
+    from lightstage.core.raytrace import Tracer
     from lightstage.simulate.stage import simulate
     cap = simulate(SimulationOptions(out=tmp_path / "cap", grid=(64, 32), size=(96, 64), seed=2))
     field_path = ingest(cap, tmp_path / "field")

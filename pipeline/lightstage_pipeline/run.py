@@ -31,9 +31,9 @@ import time
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 
-from lightstage.errors import LightstageError
-from lightstage.publish import asset_folder
-from lightstage.log import get_logger
+from lightstage.core.errors import LightstageError
+from lightstage.asset.publish import asset_folder
+from lightstage.core.log import get_logger
 
 from . import tasks
 
@@ -51,7 +51,7 @@ class PipelineOptions:
     tiles_per_task: int = 4             # pixel tiles per assemble / analyse task
     texel_tiles_per_task: int = 4       # texel tiles (64 x 64) per bake task
     detect_artifacts: bool = True
-    publish: dict = dc_field(default_factory=dict)   # lightstage.publish.PublishOptions
+    publish: dict = dc_field(default_factory=dict)   # lightstage.asset.publish.PublishOptions
     keep_work: bool = False
 
 
@@ -98,9 +98,9 @@ def connect(opts: PipelineOptions):
 
 def run_pipeline(capture_path, out, opts: PipelineOptions | None = None) -> PipelineReport:
     """Capture at ``capture_path`` to the published asset ``out`` (see the module doc)."""
-    from lightstage import capture as capmod
-    from lightstage.field import ReflectanceField
-    from lightstage.ingest import LightMajorScratch, plan_camera, provenance
+    from lightstage.capture import manifest as capmod
+    from lightstage.field.store import ReflectanceField
+    from lightstage.field.ingest import LightMajorScratch, plan_camera, provenance
     opts = opts or PipelineOptions()
     t0 = time.perf_counter()
     os.environ.setdefault("SOURCE_DATE_EPOCH", "0")
@@ -163,7 +163,7 @@ def run_pipeline(capture_path, out, opts: PipelineOptions | None = None) -> Pipe
 
 def _run_graph(client, work, field_path, plans, cap, opts) -> dict:
     """Submit the ingest and analysis tasks (or run them in this process) and count them."""
-    from lightstage.field import tile_grid
+    from lightstage.field.store import tile_grid
     counts = {}
 
     def add(report):

@@ -53,7 +53,7 @@ def mark_done(work: Path, *parts: str, data=None) -> None:
 def work_field(path):
     """The pipeline's work field, opened for writing whether or not it is complete."""
     import zarr
-    from lightstage.field import ReflectanceField
+    from lightstage.field.store import ReflectanceField
     return ReflectanceField(Path(path), zarr.open_group(str(path), mode="r+", zarr_format=3))
 
 
@@ -63,7 +63,7 @@ def work_field(path):
 def decode_batch(work: str, plan, lights: list[int], batch: int) -> dict:
     """Pass 1 of ingest for a batch of lights: frames into the scratch file, thumbnails to
     ``work/thumbs/<camera>/<batch>.npy``."""
-    from lightstage.ingest import decode_lights
+    from lightstage.field.ingest import decode_lights
     work = Path(work)
     if is_done(work, "decode", plan.camera, str(batch)):
         return {"step": "decode", "done": 0, "skipped": len(lights)}
@@ -82,9 +82,9 @@ def find_unusable(work: str, field_path: str, plan, n_batches: int, detect: bool
                   *decoded) -> dict:
     """One camera's unusable lights from all its thumbnails (after every decode task, which
     ``decoded`` lists so that the scheduler waits for them); written into the field."""
-    from lightstage import artifacts
-    from lightstage.capture import load
-    from lightstage.ingest import mask_threshold, subject_mask, unusable_lights
+    from lightstage.field import artifacts
+    from lightstage.capture.manifest import load
+    from lightstage.field.ingest import mask_threshold, subject_mask, unusable_lights
     work = Path(work)
     cap = load(plan.capture)
     thumbs = np.concatenate([np.load(work / "thumbs" / plan.camera / f"{b}.npy")
@@ -102,7 +102,7 @@ def find_unusable(work: str, field_path: str, plan, n_batches: int, detect: bool
 @deterministic
 def assemble(field_path: str, plan, tiles, unusable: dict) -> dict:
     """Pass 2 of ingest for some pixel tiles."""
-    from lightstage.ingest import assemble_tile
+    from lightstage.field.ingest import assemble_tile
     field = work_field(field_path)
     done = skipped = 0
     for tile in tiles:
@@ -150,8 +150,8 @@ _BAKERS: dict = {}
 
 def baker_for(field_path: str, options: dict):
     """This process's bake of the (complete) work field, made once per process."""
-    from lightstage.field import ReflectanceField
-    from lightstage.publish import PublishOptions, make_baker
+    from lightstage.field.store import ReflectanceField
+    from lightstage.asset.publish import PublishOptions, make_baker
     key = (str(field_path), json.dumps(options, sort_keys=True, default=str))
     if key not in _BAKERS:
         field = ReflectanceField.open(field_path)
@@ -163,7 +163,7 @@ def baker_for(field_path: str, options: dict):
 def bake(work: str, field_path: str, camera: str, tiles: list[tuple[int, int]], part: int,
          options: dict) -> dict:
     """Bake and compress some texel tiles of a camera's layer into ``work/bake/<camera>/``."""
-    from lightstage.compress import DEFAULT_K, DEFAULT_METHOD, compress_layer
+    from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD, compress_layer
     work = Path(work)
     if is_done(work, "bake", camera, str(part)):
         return {"step": "bake", "done": 0, "skipped": len(tiles)}
@@ -180,8 +180,8 @@ def bake(work: str, field_path: str, camera: str, tiles: list[tuple[int, int]], 
 @deterministic
 def publish(work: str, field_path: str, out: str, options: dict, parts: dict, *_after) -> str:
     """Assemble the layers from their pieces and publish the asset ``out``."""
-    from lightstage.compress import CompressedLayer
-    from lightstage.publish import PublishOptions, publish_layers
+    from lightstage.texture.compress import CompressedLayer
+    from lightstage.asset.publish import PublishOptions, publish_layers
     field, baker = baker_for(field_path, options)
     layers = [CompressedLayer.merge([CompressedLayer.load(Path(work) / "bake" / cam / f"{i}.npz")
                                      for i in range(parts[cam])]) for cam in field.cameras]

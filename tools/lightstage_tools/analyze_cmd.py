@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lightstage.errors import LightstageError
+from lightstage.core.errors import LightstageError
 
 
 def add_arguments(p):
@@ -31,7 +31,7 @@ def run(args):
     from lightstage.analysis import AnalysisOptions
     from lightstage.analysis.export import write_maps
     from lightstage.analysis.field_analysis import analyze_field, worker_count
-    from lightstage.field import ReflectanceField
+    from lightstage.field.store import ReflectanceField
     if not 1.0 < args.eta < 3.0:
         raise LightstageError(None, f"--eta {args.eta} is not an index of refraction in (1, 3)")
     analyze_field(args.field, cameras=args.camera, workers=worker_count(args.workers),

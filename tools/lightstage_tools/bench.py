@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     p.add_argument("--only", action="append", help="run only these topics")
     args = p.parse_args(argv)
     os.environ.setdefault("LIGHTSTAGE_PROGRESS", "0")
-    from lightstage import log
+    from lightstage.core import log
     log.configure(-1)
     import lightstage_tools.benchmarks as pkg
     topics = sorted(m.name[len("bench_"):] for m in pkgutil.iter_modules(pkg.__path__)

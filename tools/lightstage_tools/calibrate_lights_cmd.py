@@ -15,7 +15,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from lightstage.errors import LightstageError
+from lightstage.core.errors import LightstageError
 
 
 def _floats(text: str, what: str, n: int) -> list[float]:
@@ -47,7 +47,7 @@ def add_arguments(p):
 
 def run(args):
     import numpy as np
-    from lightstage import lightcal, photometric
+    from lightstage.capture import lightcal, photometric
     images, mask = list(args.images), args.mask
     if len(images) == 1 and (images[0].is_dir() or images[0].suffix.lower() == ".txt"):
         pset = photometric.find_set(images[0])

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lightstage.errors import LightstageError
+from lightstage.core.errors import LightstageError
 
 
 def add_arguments(p):
@@ -21,8 +21,8 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage import response
-    from lightstage.log import get_logger
+    from lightstage.capture import response
+    from lightstage.core.log import get_logger
     try:
         times = [float(t) for t in args.exposures.split(",")]
     except ValueError:

@@ -9,8 +9,8 @@ import importlib
 import re
 import sys
 
-from lightstage.errors import LightstageError
-from lightstage import log
+from lightstage.core.errors import LightstageError
+from lightstage.core import log
 
 def _discover() -> dict[str, str]:
     """Subcommand -> module: every ``<name>_cmd.py`` in this package is the subcommand
@@ -30,7 +30,7 @@ COMMANDS = _discover()
 
 def _plugin_path() -> None:
     """Make our USD schema plugin visible to this process (PXR_PLUGINPATH_NAME)."""
-    from lightstage import plugin_path
+    from lightstage.asset import plugin_path
     plugin_path.register()
 
 

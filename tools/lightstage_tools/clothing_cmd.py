@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lightstage.errors import LightstageError
+from lightstage.core.errors import LightstageError
 
 
 def _albedo(text, what):
@@ -24,7 +24,7 @@ def _albedo(text, what):
 
 
 def add_arguments(p):
-    from lightstage.clothing import BLACK_ALBEDO, WHITE_ALBEDO
+    from lightstage.relight.clothing import BLACK_ALBEDO, WHITE_ALBEDO
     p.add_argument("white", type=Path, help="field of the capture in white clothing")
     p.add_argument("black", type=Path, help="field of the capture in black clothing")
     p.add_argument("--out", type=Path, required=True, help="clothing field to write (FIELD)")
@@ -35,7 +35,7 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage.clothing import make_clothing_field
+    from lightstage.relight.clothing import make_clothing_field
     make_clothing_field(args.white, args.black, args.out,
                         _albedo(args.white_albedo, "--white-albedo"),
                         _albedo(args.black_albedo, "--black-albedo"))

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage import imageio, log, pictures
+from lightstage.core import imageio, log, pictures
 
 ENVS = ("venice_sunset_1k.hdr", "royal_esplanade_1k.hdr")
 
@@ -50,7 +50,7 @@ def relight_sheet(relit_dir: Path, out: Path, cameras=("left", "right")) -> None
 
 def new_view_stage(out: Path, asset: Path, env: Path) -> Path:
     """A shot: the asset referenced, a camera between the capture cameras, a dome light."""
-    from lightstage import plugin_path
+    from lightstage.asset import plugin_path
     plugin_path.register()
     from pxr import Sdf, Usd, UsdGeom, UsdLux
     from lightstage.render.usdcamera import define_camera

@@ -8,7 +8,7 @@ plugin's own folder), and installs the two files (``generatedSchema.usda``,
 
     plugins/lightStage/                 what PXR_PLUGINPATH_NAME=plugins/lightStage finds
     lib/lightstage/plugin/lightStage/   the same files inside the package, for installs that
-                                        are not editable (lightstage.plugin_path looks there)
+                                        are not editable (lightstage.asset.plugin_path looks there)
 
 ``python -m lightstage_tools.genschema --check`` regenerates into a temporary folder and exits
 with status 1, printing a diff, when the committed files differ from what the schema gives.

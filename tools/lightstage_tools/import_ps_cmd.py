@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lightstage.errors import LightstageError
+from lightstage.core.errors import LightstageError
 
 
 def add_arguments(p):
@@ -39,7 +39,7 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage import photometric
+    from lightstage.capture import photometric
     if args.image_width <= 0:
         raise LightstageError(None, "--image-width must be positive")
     pset = photometric.find_set(args.dir, args.set_name)

@@ -21,7 +21,7 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage.ingest import IngestOptions, ingest
+    from lightstage.field.ingest import IngestOptions, ingest
     opts = IngestOptions(tile=args.tile, detect_artifacts=not args.no_detect)
     if args.threads:
         opts.threads = args.threads

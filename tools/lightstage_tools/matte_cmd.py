@@ -19,6 +19,6 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage import matte
+    from lightstage.relight import matte
     matte.extract(args.capture, args.camera).write(args.out)
     return 0

@@ -29,10 +29,11 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage import colour, imageio, matte
-    from lightstage.errors import LightstageError
-    from lightstage.field import ReflectanceField
-    from lightstage.relight_job import Lighting, exr_attributes
+    from lightstage.core import colour, imageio
+    from lightstage.relight import matte
+    from lightstage.core.errors import LightstageError
+    from lightstage.field.store import ReflectanceField
+    from lightstage.relight.lighting import Lighting, exr_attributes
     m = matte.EnvironmentMatte.read(args.matte)
     field = ReflectanceField.open(args.field)
     space = field.color_space(m.camera)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 def add_arguments(p):
-    from lightstage.compress import DEFAULT_K, DEFAULT_METHOD, METHODS
+    from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD, METHODS
     p.add_argument("field", type=Path, help="reflectance field (made by 'lightstage ingest', "
                                             "analysed by 'lightstage analyze' if possible)")
     p.add_argument("--out", type=Path, required=True,
@@ -35,8 +35,8 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage.errors import LightstageError
-    from lightstage.publish import PublishOptions, publish_field
+    from lightstage.core.errors import LightstageError
+    from lightstage.asset.publish import PublishOptions, publish_field
     if args.k < 1:
         raise LightstageError(None, f"--k {args.k}: at least 1")
     if args.resolution is not None and args.resolution < 8:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lightstage.errors import LightstageError
+from lightstage.core.errors import LightstageError
 
 
 def _floats(text, what):
@@ -49,7 +49,8 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage.relight_job import Lighting, RelightJob
+    from lightstage.relight.lighting import Lighting
+    from lightstage.render.relight_job import RelightJob
     rotations = _floats(args.rotate, "--rotate")
     if args.turntable:
         if args.turntable < 1:

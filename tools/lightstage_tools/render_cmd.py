@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lightstage.errors import LightstageError
+from lightstage.core.errors import LightstageError
 
 
 def add_arguments(p):

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from lightstage.errors import LightstageError
+from lightstage.core.errors import LightstageError
 
 
 def _pair(text: str, sep: str, what: str) -> tuple[int, int]:
@@ -86,7 +86,7 @@ def add_arguments(p):
 def _clothing(text: str | None):
     if text is None:
         return None
-    from lightstage.clothing import BLACK_ALBEDO, WHITE_ALBEDO
+    from lightstage.relight.clothing import BLACK_ALBEDO, WHITE_ALBEDO
     named = {"white": WHITE_ALBEDO, "black": BLACK_ALBEDO}
     if text.lower() in named:
         return tuple(named[text.lower()])

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage import capture, environment, imageio, log, pictures, sphere
+from lightstage.capture import manifest as capture
+from lightstage.relight import environment
+from lightstage.core import imageio, log, pictures, sphere
 
 def env_file(name: str) -> Path:
     return Path(str(resources.files("lightstage") / "data" / "envmaps" / name))
@@ -35,12 +37,13 @@ def row(cells, labels, path):
 
 
 def clothing(work: Path, images: Path, grid, size):
-    from lightstage.clothing import (BLACK_ALBEDO, WHITE_ALBEDO, ClothingRelightable,
-                                     make_clothing_field, relight_map)
-    from lightstage.ingest import ingest
-    from lightstage.metrics import psnr
-    from lightstage.relight import eq4_weights
-    from lightstage.relight_job import FieldRelightable
+    from lightstage.relight.clothing import (
+        BLACK_ALBEDO, WHITE_ALBEDO, ClothingRelightable, make_clothing_field, relight_map,
+    )
+    from lightstage.field.ingest import ingest
+    from lightstage.core.metrics import psnr
+    from lightstage.relight.weighted_sum import eq4_weights
+    from lightstage.relight.lighting import FieldRelightable
     from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
     tint = (0.15, 0.35, 0.75)     # a blue costume
     fields = {}
@@ -73,9 +76,9 @@ def clothing(work: Path, images: Path, grid, size):
 
 
 def backdrop(work: Path, images: Path, grid, size):
-    from lightstage.ingest import IngestOptions, ingest
-    from lightstage.field import ReflectanceField
-    from lightstage.relight import eq4_weights, relight_field, relight_functions
+    from lightstage.field.ingest import IngestOptions, ingest
+    from lightstage.field.store import ReflectanceField
+    from lightstage.relight.weighted_sum import eq4_weights, relight_field, relight_functions
     from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
     stops = [-10.0, -5.0, 0.0]
     cap = simulate(SimulationOptions(out=work / "backdrop", grid=grid, size=size, backdrop=True,
@@ -106,10 +109,10 @@ def backdrop(work: Path, images: Path, grid, size):
 
 
 def matting(work: Path, images: Path, grid, size):
-    from lightstage import matte
-    from lightstage.field import ReflectanceField
-    from lightstage.ingest import IngestOptions, ingest
-    from lightstage.metrics import psnr
+    from lightstage.relight import matte
+    from lightstage.field.store import ReflectanceField
+    from lightstage.field.ingest import IngestOptions, ingest
+    from lightstage.core.metrics import psnr
     from lightstage.simulate import optics, truth
     from lightstage.simulate.scene import Scene, SceneDescription
     from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
@@ -144,9 +147,9 @@ def matting(work: Path, images: Path, grid, size):
 
 
 def local(work: Path, images: Path):
-    from lightstage.field import ReflectanceField
-    from lightstage.local_light import relight_local
-    from lightstage.relight import eq4_weights, relight_field
+    from lightstage.field.store import ReflectanceField
+    from lightstage.relight.local_light import relight_local
+    from lightstage.relight.weighted_sum import eq4_weights, relight_field
     field = ReflectanceField.open(work / "cloth_black.field")
     cam = field.camera("left")
     sky = environment.load(env_file("royal_esplanade_1k.hdr"))
@@ -172,9 +175,10 @@ def local(work: Path, images: Path):
 
 
 def polarisation(work: Path, images: Path, grid, size):
-    from lightstage import analysis, polarized
-    from lightstage.field import ReflectanceField
-    from lightstage.ingest import ingest
+    from lightstage import analysis
+    from lightstage.field import polarized
+    from lightstage.field.store import ReflectanceField
+    from lightstage.field.ingest import ingest
     from lightstage.simulate.render import sample_camera, shade
     from lightstage.simulate.scene import HEAD, Scene, SceneDescription
     from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate

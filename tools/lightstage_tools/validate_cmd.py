@@ -22,7 +22,7 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage.validate import validate
+    from lightstage.asset.validate import validate
     failed = False
     for asset in args.assets:
         findings = validate(asset, usd_rules=not args.no_usd_rules)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import signal
 from pathlib import Path
 
-from lightstage.errors import LightstageError
+from lightstage.core.errors import LightstageError
 
 
 def add_arguments(p):
@@ -29,7 +29,7 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage.log import get_logger
+    from lightstage.core.log import get_logger
     from lightstage_tools.viewer import ViewSession, serve
     try:
         res = tuple(int(x) for x in args.res.lower().split("x"))

@@ -8,9 +8,11 @@ albedo from a Lambertian lobe (:mod:`.lobe`), the diffuse chromaticity ramp of e
 (:mod:`.functions`), :func:`analyze_tile` on the masked pixels of a field tile (:mod:`.tile`).
 """
 
-from .functions import (METHOD_COLOUR, METHOD_GREY, METHOD_NAMES, METHOD_UNLIT,
-                        AnalysisOptions, AnalysisResult, analyze_functions, light_chromaticity)
-from .tile import MAPS, analyze_tile
+from lightstage.analysis.functions import (
+    METHOD_COLOUR, METHOD_GREY, METHOD_NAMES, METHOD_UNLIT, AnalysisOptions, AnalysisResult,
+    analyze_functions, light_chromaticity,
+)
+from lightstage.analysis.tile import MAPS, analyze_tile
 
 __all__ = ["analyze_functions", "analyze_tile", "AnalysisOptions", "AnalysisResult", "MAPS",
            "METHOD_COLOUR", "METHOD_GREY", "METHOD_UNLIT", "METHOD_NAMES",

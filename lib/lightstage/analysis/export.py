@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import imageio, pictures
-from ..field import ReflectanceField
-from ..log import get_logger
+from lightstage.core import imageio, pictures
+from lightstage.field.store import ReflectanceField
+from lightstage.core.log import get_logger
 
 log = get_logger(__name__)
 

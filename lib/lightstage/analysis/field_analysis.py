@@ -24,13 +24,13 @@ from dataclasses import asdict
 
 import numpy as np
 
-from .. import brdf
-from ..camera import Camera
-from ..field import ReflectanceField, Tile
-from ..log import get_logger, progress
-from .functions import METHOD_NAMES, AnalysisOptions
-from .. import polarized
-from .tile import MAPS, analyze_polarized_tile, analyze_tile
+from lightstage.core import brdf
+from lightstage.core.camera import Camera
+from lightstage.field.store import ReflectanceField, Tile
+from lightstage.core.log import get_logger, progress
+from lightstage.analysis.functions import METHOD_NAMES, AnalysisOptions
+from lightstage.field import polarized
+from lightstage.analysis.tile import MAPS, analyze_polarized_tile, analyze_tile
 
 log = get_logger(__name__)
 

@@ -43,11 +43,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import brdf, skin
-from ..basis import LightBasis
-from ..log import get_logger
-from ..sphere import normalize
-from . import lobe, ramp, separation, shadow, specular
+from lightstage.core import brdf, skin
+from lightstage.core.basis import LightBasis
+from lightstage.core.log import get_logger
+from lightstage.core.sphere import normalize
+from lightstage.analysis import lobe, ramp, separation, shadow, specular
 
 log = get_logger(__name__)
 
@@ -136,7 +136,7 @@ class AnalysisResult:
         no specular peak.
     roughness : (P,) approximate Beckmann ``m`` of the specular lobe.
     specular_intensity : (P,) the fitted lobe's ``rho_s`` (Torrance-Sparrow scale of
-        :func:`lightstage.brdf.specular_radiance`, per channel like ``specular_energy``).
+        :func:`lightstage.core.brdf.specular_radiance`, per channel like ``specular_energy``).
     shadow : (P, n) bool, the shadow map: True where the light is valid and lit.
     specular : (P, n) float32 >= 0, ``S``: the specular part's coefficient along the unit light
         chromaticity ``s``, so the specular RGB is ``specular[..., None] * s`` and the diffuse
@@ -353,7 +353,7 @@ class _Steps:
             raise ValueError(f"unknown analysis backend {backend!r} (numba or numpy)")
         self.fast = backend == "numba"
         if self.fast:
-            from . import kernels
+            from lightstage.analysis import kernels
             self.k = kernels
         self.opts = opts
         self.eta = float(eta)

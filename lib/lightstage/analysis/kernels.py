@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ..brdf_jit import fresnel, vgroove_g
+from lightstage.core.brdf_jit import fresnel, vgroove_g
 
 _JIT = dict(cache=True, fastmath=True, nogil=True, error_model="numpy")
 
@@ -276,7 +276,7 @@ def lobe_fit(y, w, L, normal, steps, iterations):
 
 @njit(**_JIT)
 def _specular(nx, ny, nz, vx, vy, vz, lx, ly, lz, m, rho, eta):
-    """:func:`lightstage.brdf.specular_radiance` for one light."""
+    """:func:`lightstage.core.brdf.specular_radiance` for one light."""
     if rho <= 0.0:
         return 0.0
     gf, tan2, c2 = _specular_geometry(nx, ny, nz, vx, vy, vz, lx, ly, lz, eta)

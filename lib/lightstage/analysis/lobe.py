@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..sphere import fibonacci_directions, normalize
-from .separation import masked_quantile
+from lightstage.core.sphere import fibonacci_directions, normalize
+from lightstage.analysis.separation import masked_quantile
 
 #: Unit (x, y, z) products used to assemble sum w l l^T as one matrix product.
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))

@@ -54,7 +54,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..sphere import normalize
+from lightstage.core.sphere import normalize
 
 #: Degree of the Chebyshev interpolant of a candidate ramp.
 DEGREE = 8

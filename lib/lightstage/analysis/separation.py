@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..sphere import normalize
+from lightstage.core.sphere import normalize
 
 
 def specular_coefficient(R: np.ndarray, d: np.ndarray, s: np.ndarray) -> np.ndarray:

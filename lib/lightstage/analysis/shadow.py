@@ -44,7 +44,7 @@ def bright_level(lum: np.ndarray, percentile: float = 75.0, epsilon: float = 1e-
     largest value); 0 for a function without such values."""
     if floor is None:
         floor = epsilon * np.max(lum, axis=1, initial=0.0)
-    from .separation import masked_quantile
+    from lightstage.analysis.separation import masked_quantile
     return masked_quantile(lum, lum > floor[:, None], percentile / 100.0, empty=0.0)
 
 

@@ -10,7 +10,7 @@ and an approximate roughness (paper section 4.2 and figs. 12(c), 14(d)).
   specular peak's direction and the view. ``l_peak`` is the ``S dOmega``-weighted mean
   direction of the lights within :data:`PEAK_FRACTION` of the peak value (sub-light accuracy).
 - **Roughness**: the Torrance-Sparrow lobe with a Beckmann distribution (section 4.1; the
-  model in :mod:`lightstage.brdf`), ``S = rho_s D(h) G F / (4 n.v)`` with
+  model in :mod:`lightstage.core.brdf`), ``S = rho_s D(h) G F / (4 n.v)`` with
   ``D = exp(-tan^2(theta_h) / m^2) / (pi m^2 cos^4(theta_h))``, is linear in
   ``x = tan^2(theta_h)`` after taking logarithms::
 
@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import brdf
-from ..sphere import normalize
+from lightstage.core import brdf
+from lightstage.core.sphere import normalize
 
 #: Lights above this fraction of the peak define the peak direction.
 PEAK_FRACTION = 0.5
@@ -125,6 +125,6 @@ def fit_lobe(S: np.ndarray, lights: np.ndarray, solid_angles: np.ndarray, normal
 def lobe_prediction(lights: np.ndarray, normal: np.ndarray, views: np.ndarray, m: np.ndarray,
                     rho_s: np.ndarray, eta: float = brdf.SKIN_ETA) -> np.ndarray:
     """The fitted lobe's specular coefficient ``(P, m)`` at every light (no shadowing):
-    ``rho_s D G F / (4 n.v)`` (:func:`lightstage.brdf.specular_radiance`)."""
+    ``rho_s D G F / (4 n.v)`` (:func:`lightstage.core.brdf.specular_radiance`)."""
     return brdf.specular_radiance(normal[:, None, :], views[:, None, :], lights[None, :, :],
                                   m[:, None], rho_s[:, None], eta)

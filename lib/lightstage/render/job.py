@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import colour, imageio
-from ..log import get_logger, progress
-from ..relight_job import exr_attributes
-from .renderer import Renderer
-from .scene import SceneReader
+from lightstage.core import colour, imageio
+from lightstage.core.log import get_logger, progress
+from lightstage.relight.lighting import exr_attributes
+from lightstage.render.renderer import Renderer
+from lightstage.render.scene import SceneReader
 
 log = get_logger(__name__)
 

@@ -33,16 +33,18 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse
 
-from .. import sphere
-from ..basis import LightBasis
-from ..camera import Camera
-from ..log import get_logger
-from ..mesh import Mesh
-from ..raytrace import Tracer
-from .scene import FaceItem, RenderItems
-from .shading import (CHUNK_BYTES, build_slope, build_specular, light_lookup, relight_slope,
-                      relight_specular, shift_factor)
-from .usdlights import LightRig
+from lightstage.core import sphere
+from lightstage.core.basis import LightBasis
+from lightstage.core.camera import Camera
+from lightstage.core.log import get_logger
+from lightstage.core.mesh import Mesh
+from lightstage.core.raytrace import Tracer
+from lightstage.render.scene import FaceItem, RenderItems
+from lightstage.render.shading import (
+    CHUNK_BYTES, build_slope, build_specular, light_lookup, relight_slope, relight_specular,
+    shift_factor,
+)
+from lightstage.render.usdlights import LightRig
 
 log = get_logger(__name__)
 
@@ -81,7 +83,7 @@ class FaceAsset:
     per-layer lighting caches."""
 
     def __init__(self, path):
-        from ..texrelight import open_asset
+        from lightstage.asset.texel_field import open_asset
         self.asset = open_asset(path)
         self.basis: LightBasis = self.asset.basis
         self.geometry = self.asset.geometry()
@@ -147,7 +149,7 @@ class FaceAsset:
 
 
 def _white():
-    from ..skin import WHITE
+    from lightstage.core.skin import WHITE
     return np.asarray(WHITE, np.float64)
 
 

@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import plugin_path
-from ..camera import Camera
-from ..errors import LightstageError
-from ..log import get_logger
-from ..mesh import Mesh
-from .usdcamera import camera_from_usd
-from .usdlights import LightRig, read_lights
+from lightstage.asset import plugin_path
+from lightstage.core.camera import Camera
+from lightstage.core.errors import LightstageError
+from lightstage.core.log import get_logger
+from lightstage.core.mesh import Mesh
+from lightstage.render.usdcamera import camera_from_usd
+from lightstage.render.usdlights import LightRig, read_lights
 
 log = get_logger(__name__)
 

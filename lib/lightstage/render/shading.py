@@ -6,7 +6,7 @@ radiance per cell, eq. 4's weights ``W = Lbar dOmega``). For each texel seen fro
 
 * diffuse: ``sum_l W[l] D_vn(l)``, ``D_vn`` being each sample's chromaticity shifted from
   the ramp at ``theta_r0`` to the ramp at ``theta_rn`` (eqs. 6-7, magnitude kept), as
-  :func:`lightstage.viewsynth.shift_diffuse` does, but to first order in the change of ``f``:
+  :func:`lightstage.render.viewsynth.shift_diffuse` does, but to first order in the change of ``f``:
   ``D_vn(l) = D(l) + (f_n - f_0) dD/df``. Since ``f_n - f_0 = (alpha0 - alpha1) cos_i
   (cos_rn - cos_r0)``, the relit diffuse is ``base + shift * slope`` with
   ``shift = (alpha0 - alpha1) (cos_rn - cos_r0)`` (:func:`shift_factor`, the only
@@ -34,8 +34,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..basis import LightBasis
-from ..brdf_jit import fresnel, vgroove_g
+from lightstage.core.basis import LightBasis
+from lightstage.core.brdf_jit import fresnel, vgroove_g
 
 #: Cells per side of the octahedral direction -> light table (about 1.2e-5 sr a cell).
 LUT_WIDTH = 1024
@@ -184,7 +184,7 @@ def _f64(a) -> np.ndarray:
 def build_slope(D, normal, v0, alpha0, alpha1, basis: LightBasis, s_rgb=None) -> np.ndarray:
     """``G (3, T, n)`` float32 of :func:`chroma_slope_operator` for diffuse samples
     ``D (T, n, 3)``."""
-    from ..skin import WHITE
+    from lightstage.core.skin import WHITE
     G = np.zeros((3, len(D), len(basis)), np.float32)
     if len(D):
         chroma_slope_operator(np.ascontiguousarray(D, np.float32), _f64(normal), _f64(v0),
@@ -223,7 +223,7 @@ def relight_slope(G: np.ndarray, light_maps: np.ndarray) -> np.ndarray:
 def relight_specular(Bs: np.ndarray, light_maps: np.ndarray, s_rgb=None) -> np.ndarray:
     """``(K, T, 3)`` float64: the specular part ``s_c sum_p Bs[t, p] Lbar[k, p, c]`` under
     light maps ``(K, n, 3)`` (one matrix product)."""
-    from ..skin import WHITE
+    from lightstage.core.skin import WHITE
     lm = _maps(light_maps, Bs.shape[1])
     s_rgb = np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
     K, n = lm.shape[:2]

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import Camera
+from lightstage.core.camera import Camera
 
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])   # OpenCV camera axes from USD camera axes
 

@@ -31,10 +31,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import environment, sphere
-from ..basis import LightBasis
-from ..environment import Environment
-from ..log import get_logger
+from lightstage.relight import environment
+from lightstage.core import sphere
+from lightstage.core.basis import LightBasis
+from lightstage.relight.environment import Environment
+from lightstage.core.log import get_logger
 
 log = get_logger(__name__)
 
@@ -119,9 +120,9 @@ def cone_directions(axis: np.ndarray, half_angle: float, n: int) -> np.ndarray:
 
 def load_texture(path: str, layout: str, colorspace: str | None, working_space: str,
                  config=None) -> Environment:
-    """:func:`lightstage.environment.load` of a dome's texture, cached per file (its real path,
+    """:func:`lightstage.relight.environment.load` of a dome's texture, cached per file (its real path,
     modification time and size), layout and colour spaces: the last :data:`TEXTURE_CACHE`."""
-    from .. import colour
+    from lightstage.core import colour
     st = os.stat(path) if os.path.isfile(path) else None
     key = None if st is None else (os.path.realpath(path), st.st_mtime_ns, st.st_size, layout,
                                    colorspace, working_space,

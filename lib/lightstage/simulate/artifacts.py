@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..basis import LightBasis
-from ..camera import Camera
-from ..sphere import angles, normalize
+from lightstage.core.basis import LightBasis
+from lightstage.core.camera import Camera
+from lightstage.core.sphere import angles, normalize
 
 FLARE_SIGMA_DEG = 4.0      # angular size of the flare's light-space spot
 FLARE_STRENGTH = 0.25      # veiling glare at the spot's centre, linear units

@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 
-from ..sphere import normalize
-from .scene import HEAD, TORSO, Scene
+from lightstage.core.sphere import normalize
+from lightstage.simulate.scene import HEAD, TORSO, Scene
 
 
 @dataclass
@@ -76,7 +76,7 @@ def tangent_frames(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def cloth_view(scene: Scene, sample) -> ClothView:
     """Trace the hemisphere rays of every head point of ``sample`` (a
     :class:`~lightstage.simulate.render.SurfaceSample`) and keep those that see cloth."""
-    from .render import SHADOW_EPSILON
+    from lightstage.simulate.render import SHADOW_EPSILON
     local = hemisphere_directions(scene.desc.cloth_bounce)
     K = len(local)
     head = np.flatnonzero(sample.part == HEAD)
@@ -115,7 +115,7 @@ def cloth_bounce(scene: Scene, sample, lights: np.ndarray, cloth_light=None) -> 
     ``cloth_light``: optionally a function of cloth points ``(H, 3)`` giving the share
     ``(H,)`` of each light that reaches them (e.g. a shaft of light that lights part of the
     cloth only, for local-light truth); default 1 everywhere."""
-    from .render import SHADOW_EPSILON
+    from lightstage.simulate.render import SHADOW_EPSILON
     if sample.cloth_view is None:
         sample.cloth_view = cloth_view(scene, sample)
     cv = sample.cloth_view

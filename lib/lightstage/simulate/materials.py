@@ -15,8 +15,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from .. import brdf, skin
-from ..sphere import normalize
+from lightstage.core import brdf, skin
+from lightstage.core.sphere import normalize
 
 #: Every point's diffuse plus specular directional albedo stays below this (energy).
 ENERGY_LIMIT = 0.97

@@ -38,10 +38,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import sphere
-from ..basis import LightBasis
-from ..camera import Camera
-from .scene import OBJECT, Scene
+from lightstage.core import sphere
+from lightstage.core.basis import LightBasis
+from lightstage.core.camera import Camera
+from lightstage.simulate.scene import OBJECT, Scene
 
 #: Interactions with the object a path may have (each reflection or refraction counts one).
 MAX_DEPTH = 8

@@ -16,11 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import brdf, skin
-from ..camera import Camera
-from ..sphere import normalize
-from .materials import SurfaceMaterial
-from .scene import HEAD, OBJECT, Scene
+from lightstage.core import brdf, skin
+from lightstage.core.camera import Camera
+from lightstage.core.sphere import normalize
+from lightstage.simulate.materials import SurfaceMaterial
+from lightstage.simulate.scene import HEAD, OBJECT, Scene
 
 #: Shadow rays start this far (metres) off the surface, along the geometric normal.
 SHADOW_EPSILON = 2e-4
@@ -152,6 +152,6 @@ def shade(scene: Scene, sample: SurfaceSample, lights: np.ndarray, shadows: bool
                                   mat.eta) * vis
     specular = np.repeat(spec[..., None].astype(np.float32), 3, axis=-1)
     if scene.desc.cloth_bounce and shadows:
-        from .interreflection import cloth_bounce
+        from lightstage.simulate.interreflection import cloth_bounce
         diffuse += cloth_bounce(scene, sample, lights)
     return diffuse, specular

@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import mesh as meshio
-from ..log import get_logger
-from ..mesh import Mesh
-from ..raytrace import Tracer
-from .materials import ClothMaterial, SkinMaterial, SurfaceMaterial
+from lightstage.core import mesh as meshio
+from lightstage.core.log import get_logger
+from lightstage.core.mesh import Mesh
+from lightstage.core.raytrace import Tracer
+from lightstage.simulate.materials import ClothMaterial, SkinMaterial, SurfaceMaterial
 
 log = get_logger(__name__)
 

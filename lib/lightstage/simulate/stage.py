@@ -38,16 +38,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import imageio, pictures
-from ..basis import LightBasis
-from ..camera import Camera
-from ..errors import LightstageError
-from ..log import get_logger, progress
-from . import artifacts as art
-from . import optics
-from .render import SurfaceSample, sample_camera, shade
-from .scene import Scene, SceneDescription
-from .truth import truth_maps
+from lightstage.core import imageio, pictures
+from lightstage.core.basis import LightBasis
+from lightstage.core.camera import Camera
+from lightstage.core.errors import LightstageError
+from lightstage.core.log import get_logger, progress
+from lightstage.simulate import artifacts as art
+from lightstage.simulate import optics
+from lightstage.simulate.render import SurfaceSample, sample_camera, shade
+from lightstage.simulate.scene import Scene, SceneDescription
+from lightstage.simulate.truth import truth_maps
 
 log = get_logger(__name__)
 
@@ -121,7 +121,7 @@ def parse_cameras(spec: str) -> list[CameraPlacement]:
 def make_basis(options: SimulationOptions) -> LightBasis:
     if options.lights:
         # an LED dome: the upper 80% of the sphere, as domes leave room for the floor
-        from ..sphere import fibonacci_directions
+        from lightstage.core.sphere import fibonacci_directions
         return LightBasis.scattered(fibonacci_directions(options.lights, 0.0, np.radians(150)))
     return LightBasis.from_grid(*options.grid)
 

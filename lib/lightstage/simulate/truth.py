@@ -18,12 +18,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import brdf, sphere
-from ..camera import Camera
-from ..log import progress
-from . import optics
-from .render import SurfaceSample, sample_camera, shade, visibility
-from .scene import HEAD, Scene
+from lightstage.core import brdf, sphere
+from lightstage.core.camera import Camera
+from lightstage.core.log import progress
+from lightstage.simulate import optics
+from lightstage.simulate.render import SurfaceSample, sample_camera, shade, visibility
+from lightstage.simulate.scene import HEAD, Scene
 
 #: Lights (or environment samples) shaded at once; bounds memory at (pixels, batch, 3).
 BATCH = 64

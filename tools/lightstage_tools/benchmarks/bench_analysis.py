@@ -56,8 +56,8 @@ def rate(R, basis, views, backend: str, repeat: int = 3) -> tuple[float, float]:
 def run(work, report):
     from threadpoolctl import threadpool_limits
     import numba
-    from lightstage import sphere
-    from lightstage.basis import LightBasis
+    from lightstage.core import sphere
+    from lightstage.core.basis import LightBasis
     grid = LightBasis.from_grid(64, 32)
     dome = LightBasis.scattered(sphere.fibonacci_directions(300, 0.0, np.radians(150)))
     numba.set_num_threads(1)
@@ -78,7 +78,7 @@ def run(work, report):
     shutil.rmtree(field, ignore_errors=True)
     run_measured(["ingest", cap, "--out", field])
     seconds, peak = run_measured(["analyze", field, "--maps", work / "maps"])
-    from lightstage.field import ReflectanceField
+    from lightstage.field.store import ReflectanceField
     pixels = int(ReflectanceField.open(field).mask("left").sum())
     report.add(f"lightstage analyze: {pixels} pixels x 512 lights, 2 workers", seconds, "s")
     report.add("  functions per second (with start-up)", pixels / seconds, "fn/s")

@@ -33,7 +33,7 @@ BIG = 1024
 def prepared_field(work: Path) -> Path:
     """The analysed field of the benchmark capture (made once, reused)."""
     from lightstage.analysis.field_analysis import analyze_field
-    from lightstage.ingest import ingest
+    from lightstage.field.ingest import ingest
     cap = capture(work, "cap160", "--grid", "64x32", "--size", "160x120")
     field = work / "field160"
     stamp = field / ".bench-analysed"
@@ -55,8 +55,8 @@ def raw_bytes(field) -> int:
 
 
 def environment_weights(basis):
-    from lightstage import environment
-    from lightstage.relight import eq4_weights
+    from lightstage.relight import environment
+    from lightstage.relight.weighted_sum import eq4_weights
     paths = sorted(Path(str(resources.files("lightstage") / "data" / "envmaps")).glob("*.hdr"))
     maps = np.stack([environment.project(environment.load(p), basis) for p in paths])
     return [p.stem for p in paths], eq4_weights(basis, maps)
@@ -64,11 +64,11 @@ def environment_weights(basis):
 
 def table(work: Path, report=None) -> list[dict]:
     """Publish at every (method, k); returns the rows of the table."""
-    from lightstage import texrelight
-    from lightstage.bake import Baker
-    from lightstage.field import ReflectanceField
-    from lightstage.metrics import psnr
-    from lightstage.publish import PublishOptions, publish_field
+    from lightstage.asset import texel_field as texrelight
+    from lightstage.texture.bake import Baker
+    from lightstage.field.store import ReflectanceField
+    from lightstage.core.metrics import psnr
+    from lightstage.asset.publish import PublishOptions, publish_field
     field_path = prepared_field(work)
     field = ReflectanceField.open(field_path)
     names, weights = environment_weights(field.basis)
@@ -113,11 +113,11 @@ def markdown(rows, names, raw) -> str:
 def big_texture(work: Path, report) -> None:
     """Publish at 1024 x 1024 texels; relight the asset (compressed) and the uncompressed
     texel field per frame."""
-    from lightstage import texrelight
-    from lightstage.bake import Baker
-    from lightstage.compress import DEFAULT_K, DEFAULT_METHOD
-    from lightstage.publish import PublishOptions, publish_field
-    from lightstage.relight import relight_functions
+    from lightstage.asset import texel_field as texrelight
+    from lightstage.texture.bake import Baker
+    from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD
+    from lightstage.asset.publish import PublishOptions, publish_field
+    from lightstage.relight.weighted_sum import relight_functions
     field_path = prepared_field(work)
     out = work / "assets" / "big" / "head"
     t0 = time.perf_counter()
@@ -138,7 +138,7 @@ def big_texture(work: Path, report) -> None:
     report.add(f"compressed relight per frame, {BIG}x{BIG} texels", compressed, "s",
                f"{texels} layer texels")
     # the uncompressed texel field: float32 functions streamed through eq. 4 as a matrix
-    # product (lightstage.relight), timed on a block of real baked texels held in memory and
+    # product (lightstage.relight.weighted_sum), timed on a block of real baked texels held in memory and
     # scaled to the layers' texel count (the whole field would not fit in memory)
     baker = Baker(field_path, resolution=BIG)
     block = []
@@ -166,7 +166,7 @@ def _timed(fn) -> float:
 
 
 def run(work: Path, report):
-    from lightstage.publish import publish_field
+    from lightstage.asset.publish import publish_field
     field = prepared_field(work)
     t0 = time.perf_counter()
     publish_field(field, work / "assets" / "default" / "head")
@@ -178,7 +178,7 @@ def run(work: Path, report):
 
 if __name__ == "__main__":
     import argparse
-    from lightstage import log
+    from lightstage.core import log
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/bench/compress"))
     parser.add_argument("--table", action="store_true", help="only the table")

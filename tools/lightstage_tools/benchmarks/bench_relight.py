@@ -39,9 +39,9 @@ def _time(fn) -> float:
 
 
 def run(work: Path, report):
-    from lightstage import environment
-    from lightstage.field import ReflectanceField
-    from lightstage.relight import eq4_weights, relight_field
+    from lightstage.relight import environment
+    from lightstage.field.store import ReflectanceField
+    from lightstage.relight.weighted_sum import eq4_weights, relight_field
     cap = capture(work, "cap720", "--size", "720x480", "--cameras", "left:-30")
     field_path = work / "field720"
     shutil.rmtree(field_path, ignore_errors=True)

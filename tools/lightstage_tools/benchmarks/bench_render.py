@@ -14,7 +14,7 @@ RES = (720, 480)
 
 
 def run(work: Path, report):
-    from lightstage import plugin_path
+    from lightstage.asset import plugin_path
     plugin_path.register()
     from pxr import Sdf, Usd, UsdGeom, UsdLux
     from lightstage.render.renderer import Renderer

@@ -12,11 +12,11 @@ from .common import timed
 
 
 def asset_data(size: int = 512, k: int = 8, tile: int = 128):
-    from lightstage import mesh as meshio
-    from lightstage import usdio
-    from lightstage.basis import LightBasis
+    from lightstage.core import mesh as meshio
+    from lightstage.asset import usdio
+    from lightstage.core.basis import LightBasis
     from lightstage.simulate.scene import default_mesh_path, placement
-    from lightstage.tangents import tangent_frames
+    from lightstage.texture.tangents import tangent_frames
     path = default_mesh_path()
     raw = meshio.load(path)
     head = raw.transformed(placement(path, raw))
@@ -42,8 +42,8 @@ def asset_data(size: int = 512, k: int = 8, tile: int = 128):
 
 
 def run(work, report):
-    from lightstage import usdio
-    from lightstage.validate import validate
+    from lightstage.asset import usdio
+    from lightstage.asset.validate import validate
     data = asset_data()
     out = work / "usd" / "head"
     shutil.rmtree(out, ignore_errors=True)

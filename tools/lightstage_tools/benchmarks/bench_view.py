@@ -35,7 +35,7 @@ STEPS = 20
 
 def prepared_asset(work: Path) -> Path:
     """The published asset of the benchmark capture (made once, reused)."""
-    from lightstage.publish import publish_field
+    from lightstage.asset.publish import publish_field
     field = prepared_field(work)
     root = work / "asset" / "head" / "head.usd"
     stamp = work / "asset" / ".bench-published"
@@ -56,7 +56,7 @@ def server_steps(session, state, change, steps=STEPS) -> dict:
 
 
 def server_figures(asset: Path, report) -> None:
-    from lightstage import colour
+    from lightstage.core import colour
     from lightstage_tools.viewer.session import ViewSession, ViewState, orbit_from_camera
     session = ViewSession(asset, RES)
     try:

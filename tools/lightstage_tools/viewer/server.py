@@ -37,8 +37,8 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import parse_qs, urlparse
 
-from lightstage.errors import LightstageError
-from lightstage.log import get_logger
+from lightstage.core.errors import LightstageError
+from lightstage.core.log import get_logger
 
 from .session import ViewSession, ViewState
 

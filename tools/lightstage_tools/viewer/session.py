@@ -15,7 +15,7 @@ through the same :class:`~lightstage.render.scene.SceneReader` and
 is that command's: the change tracking re-reads only the lights or the camera, the renderer
 keeps the asset, the view's texel look-ups and the lighting caches, and the dome's texture is
 read once (``usdlights.load_texture``). Colour goes through
-:func:`lightstage.colour.display` with the config ``$OCIO`` or ``ocio://default``, quantised
+:func:`lightstage.core.colour.display` with the config ``$OCIO`` or ``ocio://default``, quantised
 to 8 bits as OpenImageIO writes a PNG (round to nearest).
 
 The A/B wipe's B is the captured frame of one light as published: the asset relit at the
@@ -42,10 +42,12 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage import colour, environment, imageio, plugin_path
-from lightstage.camera import Camera
-from lightstage.errors import LightstageError
-from lightstage.log import get_logger
+from lightstage.core import colour, imageio
+from lightstage.relight import environment
+from lightstage.asset import plugin_path
+from lightstage.core.camera import Camera
+from lightstage.core.errors import LightstageError
+from lightstage.core.log import get_logger
 
 log = get_logger("lightstage.view")
 
@@ -219,7 +221,7 @@ class ViewSession:
     def __init__(self, asset, resolution: tuple[int, int] = (720, 480), ocio=None, env=None):
         plugin_path.register()
         from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender
-        from lightstage import usdio
+        from lightstage.asset import usdio
         from lightstage.render.renderer import Renderer
         from lightstage.render.scene import SceneReader
         self.view = usdio.open_asset(asset)
@@ -444,7 +446,7 @@ class ViewSession:
                     png: Path | None = None) -> list[Path]:
         """Write the view: ``exr`` scene-linear RGBA (the asset's colour space in the header),
         ``png`` the display image as shown."""
-        from lightstage.relight_job import exr_attributes
+        from lightstage.relight.lighting import exr_attributes
         frame = self.render(state)
         written = []
         if exr is not None:

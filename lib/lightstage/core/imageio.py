@@ -1,0 +1,167 @@
+"""Image files through OpenImageIO: read as float arrays, write EXR and PNG, atomically.
+
+Every reader returns ``float32 (H, W, C)`` arrays with the file's own values (no colour
+conversion: that is OCIO's job, in ``lightstage.core.colour``). Integer files are normalised to
+[0, 1] by OpenImageIO. Failures raise :class:`~lightstage.core.errors.LightstageError` naming the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+from lightstage.core.errors import LightstageError
+
+
+@dataclass
+class ImageInfo:
+    """What a file says about itself: size, channels, pixel format and header attributes."""
+
+    width: int
+    height: int
+    channels: int
+    format: str
+    channel_names: list[str]
+    attributes: dict = field(default_factory=dict)
+
+
+def image_info(path, error=LightstageError) -> ImageInfo:
+    """Header of an image file without reading its pixels."""
+    inp = oiio.ImageInput.open(os.fspath(path))
+    if inp is None:
+        raise error(path, f"cannot open image: {oiio.geterror() or 'unreadable'}")
+    try:
+        spec = inp.spec()
+        attrs = {a.name: a.value for a in spec.extra_attribs}
+        return ImageInfo(spec.width, spec.height, spec.nchannels, str(spec.format),
+                         list(spec.channelnames), attrs)
+    finally:
+        inp.close()
+
+
+#: Pixel types :func:`read_image` returns: OpenImageIO's type and numpy's.
+_READ_TYPES = {"float": (oiio.FLOAT, np.float32), "uint32": (oiio.UINT32, np.uint32)}
+
+
+def read_image(path, error=LightstageError, channels: int | None = None, *,
+               dtype: str = "float") -> tuple[np.ndarray, ImageInfo]:
+    """Pixels ``(H, W, C)`` and header of an image file.
+
+    ``channels``: keep only the first ``channels`` channels (e.g. 3 for RGB of an RGBA file);
+    a file with fewer channels is an error. ``dtype``: ``float`` (float32) or ``uint32``
+    (integers as stored, so packed bits survive).
+    """
+    oiio_type, np_type = _READ_TYPES[dtype]
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise error(path, "file not found")
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise error(path, f"cannot read image: {oiio.geterror() or 'unreadable'}")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio_type)
+        if pixels is None:
+            raise error(path, f"cannot read pixels: {inp.geterror() or 'truncated file'}")
+        attrs = {a.name: a.value for a in spec.extra_attribs}
+        info = ImageInfo(spec.width, spec.height, spec.nchannels, str(spec.format),
+                         list(spec.channelnames), attrs)
+    finally:
+        inp.close()
+    pixels = np.asarray(pixels, dtype=np_type).reshape(spec.height, spec.width, spec.nchannels)
+    if channels is not None:
+        if spec.nchannels < channels and not (spec.nchannels == 1 and channels == 3):
+            raise error(path, f"has {spec.nchannels} channel(s), expected {channels}")
+        if spec.nchannels == 1 and channels == 3:
+            pixels = np.repeat(pixels, 3, axis=2)
+        pixels = pixels[..., :channels]
+    return pixels, info
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """Yield a temporary path beside ``path``; on success rename it onto ``path``.
+
+    A failure (or a kill) leaves any previous ``path`` untouched and no partial file under its
+    name. The temporary keeps ``path``'s extension so that writers choose the right format.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
+                               dir=path.parent)
+    os.close(fd)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())      # mkstemp makes 0600; files are for everyone
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
+                attributes: dict | None = None, compression: str | None = None,
+                tile: int | None = None, channel_names: list[str] | None = None) -> None:
+    """Write ``pixels (H, W[, C])`` to ``path`` atomically; the format follows the extension.
+
+    dtype:        pixel type in the file: ``float``, ``half``, ``uint16`` or ``uint8``. Integer
+                  types take values in [0, 1] (clipped and rounded by OpenImageIO).
+                  ``uint32`` (EXR's UINT) stores integer pixels as they are, e.g. packed bits.
+    attributes:   extra header attributes, e.g. ``{"oiio:ColorSpace": "..."}``. OpenImageIO
+                  stamps ``DateTime`` with the current time unless it is given here or
+                  ``$SOURCE_DATE_EPOCH`` is set (then that time, for bit-identical files).
+    compression:  e.g. ``zip``, ``zips``, ``zstd``, ``piz`` for EXR (default zip for EXR).
+    tile:         write a tiled file with square tiles of this size (EXR).
+    """
+    pixels = np.asarray(pixels)
+    if pixels.ndim == 2:
+        pixels = pixels[..., None]
+    h, w, c = pixels.shape
+    type_desc = {"float": oiio.FLOAT, "half": oiio.HALF, "uint16": oiio.UINT16,
+                 "uint8": oiio.UINT8, "uint32": oiio.UINT32}[dtype]
+    spec = oiio.ImageSpec(w, h, c, type_desc)
+    if channel_names:
+        spec.channelnames = tuple(channel_names)
+    ext = Path(path).suffix.lower()
+    if ext == ".exr":
+        spec.attribute("compression", compression or "zip")
+    elif compression:
+        spec.attribute("compression", compression)
+    if tile:
+        spec.tile_width = spec.tile_height = int(tile)
+    attributes = dict(attributes or {})
+    if "DateTime" not in attributes and os.environ.get("SOURCE_DATE_EPOCH"):
+        # reproducible files (the reproducible-builds convention): OpenImageIO would stamp now
+        stamp = time.gmtime(int(os.environ["SOURCE_DATE_EPOCH"]))
+        attributes["DateTime"] = time.strftime("%Y:%m:%d %H:%M:%S", stamp)
+    for key, value in attributes.items():
+        spec.attribute(key, value)
+    src = pixels.astype(np.uint32) if dtype == "uint32" else pixels.astype(np.float32)
+    with atomic_path(path) as tmp:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None or not out.open(tmp, spec):
+            raise LightstageError(path, f"cannot write image: {oiio.geterror()}")
+        try:
+            if not out.write_image(np.ascontiguousarray(src)):
+                raise LightstageError(path, f"cannot write pixels: {out.geterror()}")
+        finally:
+            out.close()
+
+
+def write_png(path, pixels: np.ndarray, bits: int = 8) -> None:
+    """Write a display-referred image with values in [0, 1] as an 8- or 16-bit PNG."""
+    write_image(path, np.clip(pixels, 0.0, 1.0), dtype="uint8" if bits == 8 else "uint16")

@@ -1,0 +1,374 @@
+"""The reflectance field store: per camera, every pixel's reflectance function, on disk.
+
+A FIELD is a Zarr v3 group (a directory)::
+
+    FIELD/zarr.json                  attributes: format, version, light basis, light colour,
+                                     cameras, tile size, provenance, geometry
+    FIELD/geometry/<mesh>            a copy of the capture's geometry
+    FIELD/<camera>/zarr.json         attributes: the (undistorted) camera, colour space, lights
+                                     declared invalid and flagged at ingest
+    FIELD/<camera>/reflectance       float32 (H, W, n_lights, 3), one chunk per pixel tile
+                                     (T, T, n_lights, 3), uncompressed by default so that
+                                     relighting streams it at memory speed
+    FIELD/<camera>/valid             bool (n_lights,): lights usable for analysis
+    FIELD/<camera>/mask              bool (H, W): the subject
+    FIELD/<camera>/maps/<name>       per-pixel results (analysis: normal, albedo, ...), tiled
+    FIELD/<camera>/done/<ty>_<tx>    marker files: tiles completely written (for resuming)
+
+Reading is lazy, tile by tile: memory is bounded by the tile size, not the capture size.
+After ingest the field is "as if lit by white light" (the light colour is divided out), in the
+camera's scene-linear colour space, with the spec's radiometric convention.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from lightstage.core.basis import LightBasis
+from lightstage.core.camera import Camera
+from lightstage.core.errors import FieldError
+
+FORMAT = "lightstage-field"
+VERSION = 1
+DEFAULT_TILE = 32
+
+
+@dataclass(frozen=True)
+class Tile:
+    """A pixel tile: index ``(ty, tx)`` in the tile grid and its pixel bounds."""
+
+    ty: int
+    tx: int
+    y0: int
+    y1: int
+    x0: int
+    x1: int
+
+    @property
+    def slices(self) -> tuple[slice, slice]:
+        return slice(self.y0, self.y1), slice(self.x0, self.x1)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.y1 - self.y0, self.x1 - self.x0
+
+    @property
+    def key(self) -> str:
+        return f"{self.ty}_{self.tx}"
+
+
+def tile_grid(height: int, width: int, tile: int) -> list[Tile]:
+    """Row-major tiles covering an ``height x width`` image."""
+    out = []
+    for ty, y0 in enumerate(range(0, height, tile)):
+        for tx, x0 in enumerate(range(0, width, tile)):
+            out.append(Tile(ty, tx, y0, min(height, y0 + tile), x0, min(width, x0 + tile)))
+    return out
+
+
+class ReflectanceField:
+    """A reflectance field store opened for reading or being written.
+
+    Use :meth:`open` to read one, :meth:`create` to write one (written aside and moved into
+    place by :meth:`commit`, so that a failure leaves any previous field untouched).
+    """
+
+    def __init__(self, path: Path, group: zarr.Group, final_path: Path | None = None):
+        self.path = Path(path)
+        self._group = group
+        self._final = final_path
+        attrs = dict(group.attrs)
+        self.basis = LightBasis.from_dict(attrs["basis"])
+        self.tile = int(attrs["tile"])
+        self._cameras: dict[str, Camera] = {}
+        for name in attrs.get("cameras", []):
+            self._cameras[name] = Camera.from_dict(dict(group[name].attrs)["camera"])
+
+    # -- opening and creating ------------------------------------------------------------------
+    @classmethod
+    def open(cls, path, mode: str = "r") -> "ReflectanceField":
+        """Open an existing field (``mode`` ``r`` or ``r+`` to add analysis results)."""
+        path = Path(path)
+        if not (path / "zarr.json").is_file():
+            raise FieldError(path, "not a reflectance field (no zarr.json); run "
+                             "'lightstage ingest' first")
+        try:
+            group = zarr.open_group(str(path), mode=mode, zarr_format=3)
+        except Exception as e:  # zarr raises several types for corrupt metadata
+            raise FieldError(path, f"cannot open field: {e}") from None
+        attrs = dict(group.attrs)
+        if attrs.get("format") != FORMAT:
+            raise FieldError(path, f"format is {attrs.get('format')!r}, not {FORMAT!r}")
+        if attrs.get("version") != VERSION:
+            raise FieldError(path, f"field version {attrs.get('version')} is not supported")
+        if not attrs.get("complete", False):
+            raise FieldError(path, "field is incomplete (an interrupted ingest?)")
+        return cls(path, group)
+
+    @classmethod
+    def create(cls, path, basis: LightBasis, *, tile: int = DEFAULT_TILE,
+               light_color=(1.0, 1.0, 1.0), provenance: dict | None = None,
+               in_place: bool = False) -> "ReflectanceField":
+        """Start writing a new field for ``path``.
+
+        Unless ``in_place``, it is written into a hidden directory beside ``path`` and only
+        :meth:`commit` moves it into place (replacing any previous field there).
+        ``in_place`` writes at ``path`` directly (the pipeline's resumable work store).
+        """
+        final = Path(path)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if in_place:
+            target = final
+        else:
+            target = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp",
+                                           dir=final.parent))
+        group = zarr.open_group(str(target), mode="a" if in_place else "w", zarr_format=3)
+        if "format" not in group.attrs:
+            group.attrs.update({
+                "format": FORMAT, "version": VERSION, "complete": False,
+                "basis": basis.to_dict(), "tile": int(tile),
+                "light_color_divided": [float(c) for c in light_color],
+                "provenance": provenance or {}, "cameras": [], "geometry": None,
+            })
+        return cls(target, group, None if in_place else final)
+
+    def commit(self) -> Path:
+        """Mark the field complete and move it into place; returns its final path."""
+        self._group.attrs["complete"] = True
+        if self._final is None:
+            return self.path
+        final = self._final
+        old = None
+        if final.exists():
+            old = final.with_name(f".{final.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            final.rename(old)
+        os.rename(self.path, final)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        self.path = final
+        self._final = None
+        self._group = zarr.open_group(str(final), mode="r+", zarr_format=3)
+        return final
+
+    def discard(self) -> None:
+        """Remove a field that is being written aside (after a failure)."""
+        if self._final is not None:
+            shutil.rmtree(self.path, ignore_errors=True)
+
+    # -- cameras -------------------------------------------------------------------------------
+    def add_camera(self, camera: Camera, *, color_space: str, declared_invalid=(),
+                   source: dict | None = None) -> None:
+        """Create a camera's arrays (reflectance, validity, mask)."""
+        name = camera.name
+        if name in self._group:
+            g = self._group[name]
+        else:
+            g = self._group.create_group(name)
+            n = len(self.basis)
+            g.create_array("reflectance", shape=(camera.height, camera.width, n, 3),
+                           chunks=(self.tile, self.tile, n, 3), dtype="float32",
+                           compressors=None, fill_value=0.0,
+                           dimension_names=("y", "x", "light", "rgb"))
+            g.create_array("valid", shape=(n,), chunks=(n,), dtype="bool", fill_value=True)
+            g.create_array("mask", shape=(camera.height, camera.width),
+                           chunks=(self.tile, self.tile), dtype="bool", fill_value=False)
+        g.attrs.update({"camera": camera.to_dict(), "color_space": color_space,
+                        "declared_invalid": [int(i) for i in declared_invalid],
+                        "flagged": {}, "source": source or {}})
+        if name not in self._cameras:
+            self._group.attrs["cameras"] = list(self._group.attrs["cameras"]) + [name]
+        self._cameras[name] = camera
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self._cameras)
+
+    def camera(self, name: str) -> Camera:
+        if name not in self._cameras:
+            raise FieldError(self.path, f"no camera named {name!r} (cameras: "
+                             f"{', '.join(self._cameras)})")
+        return self._cameras[name]
+
+    def camera_attrs(self, name: str) -> dict:
+        self.camera(name)
+        return dict(self._group[name].attrs)
+
+    def color_space(self, name: str) -> str:
+        return self.camera_attrs(name)["color_space"]
+
+    @property
+    def attrs(self) -> dict:
+        return dict(self._group.attrs)
+
+    def set_attrs(self, **values) -> None:
+        """Set field-level attributes (e.g. ``kind="clothing"``, see lightstage.relight.clothing)."""
+        self._group.attrs.update(values)
+
+    def set_camera_attrs(self, name: str, **values) -> None:
+        self.camera(name)
+        self._group[name].attrs.update(values)
+
+    # -- tiles ---------------------------------------------------------------------------------
+    def tiles(self, name: str) -> list[Tile]:
+        cam = self.camera(name)
+        return tile_grid(cam.height, cam.width, self.tile)
+
+    def _array(self, name: str, key: str):
+        self.camera(name)
+        try:
+            return self._group[name][key]
+        except KeyError:
+            raise FieldError(self.path, f"camera {name!r} has no {key!r} (run the step that "
+                             "writes it)") from None
+
+    def read_tile(self, name: str, tile: Tile) -> np.ndarray:
+        """Reflectance functions of a tile, ``float32 (h, w, n_lights, 3)``."""
+        return np.asarray(self._array(name, "reflectance")[tile.y0:tile.y1, tile.x0:tile.x1])
+
+    def tile_view(self, name: str, tile: Tile) -> np.ndarray:
+        """Like :meth:`read_tile`, without a copy where possible: an uncompressed chunk is
+        memory-mapped straight from its file (the Zarr v3 ``bytes`` codec stores a chunk as
+        raw little-endian values, edge chunks padded to the full chunk shape)."""
+        arr, raw = self._reflectance(name)
+        if raw:
+            chunk = self._chunk_path(name, tile)
+            h, w = tile.shape
+            if chunk.is_file():
+                return _map_chunk(chunk, arr.chunks)[:h, :w]
+            # Zarr writes no chunk that holds only the fill value (0): an empty tile
+            return np.zeros((h, w) + tuple(arr.shape[2:]), np.float32)
+        return self.read_tile(name, tile)
+
+    def tile_is_empty(self, name: str, tile: Tile) -> bool:
+        """Whether a tile holds only zeros (no chunk was written for it), when the store says
+        so cheaply (uncompressed chunks); False when it cannot tell."""
+        _, raw = self._reflectance(name)
+        return raw and not self._chunk_path(name, tile).is_file()
+
+    def _chunk_path(self, name: str, tile: Tile) -> Path:
+        return self.path / name / "reflectance" / "c" / str(tile.ty) / str(tile.tx) / "0" / "0"
+
+    def _reflectance(self, name: str):
+        """The camera's reflectance array and whether its chunks are raw bytes (cached)."""
+        cache = self.__dict__.setdefault("_reflectance_cache", {})
+        if name not in cache:
+            arr = self._array(name, "reflectance")
+            cache[name] = (arr, _is_raw(arr))
+        return cache[name]
+
+    def write_tile(self, name: str, tile: Tile, data: np.ndarray) -> None:
+        arr = self._array(name, "reflectance")
+        arr[tile.y0:tile.y1, tile.x0:tile.x1] = np.asarray(data, dtype=np.float32)
+
+    def mark_done(self, name: str, tile: Tile, step: str = "ingest") -> None:
+        d = self.path / name / "done" / step
+        d.mkdir(parents=True, exist_ok=True)
+        (d / tile.key).touch()
+
+    def is_done(self, name: str, tile: Tile, step: str = "ingest") -> bool:
+        return (self.path / name / "done" / step / tile.key).is_file()
+
+    # -- per-camera arrays ---------------------------------------------------------------------
+    def valid(self, name: str) -> np.ndarray:
+        """Lights usable for analysis (not declared invalid, no flare, no bar)."""
+        return np.asarray(self._array(name, "valid")[:])
+
+    def set_valid(self, name: str, valid: np.ndarray) -> None:
+        self._array(name, "valid")[:] = np.asarray(valid, dtype=bool)
+
+    def mask(self, name: str) -> np.ndarray:
+        return np.asarray(self._array(name, "mask")[:])
+
+    def write_mask(self, name: str, tile: Tile, mask: np.ndarray) -> None:
+        self._array(name, "mask")[tile.y0:tile.y1, tile.x0:tile.x1] = mask
+
+    # -- maps (analysis results and other per-pixel arrays) ------------------------------------
+    def create_map(self, name: str, key: str, channels: tuple[int, ...] = (),
+                   dtype: str = "float32", fill_value=0, compress: bool = True) -> None:
+        """A per-pixel array ``(H, W, *channels)`` under ``<camera>/maps/<key>``, tiled like the
+        reflectance (replaced if it exists)."""
+        cam = self.camera(name)
+        g = self._group[name]
+        maps = g["maps"] if "maps" in g else g.create_group("maps")
+        if key in maps:
+            del maps[key]
+        maps.create_array(key, shape=(cam.height, cam.width) + tuple(channels),
+                          chunks=(self.tile, self.tile) + tuple(channels), dtype=dtype,
+                          fill_value=fill_value, compressors="auto" if compress else None)
+
+    def has_map(self, name: str, key: str) -> bool:
+        g = self._group[name]
+        return "maps" in g and key in g["maps"]
+
+    def write_map(self, name: str, key: str, tile: Tile | None, data: np.ndarray) -> None:
+        arr = self._map(name, key)
+        if tile is None:
+            arr[:] = data
+        else:
+            arr[tile.y0:tile.y1, tile.x0:tile.x1] = data
+
+    def read_map(self, name: str, key: str, tile: Tile | None = None) -> np.ndarray:
+        arr = self._map(name, key)
+        if tile is None:
+            return np.asarray(arr[:])
+        return np.asarray(arr[tile.y0:tile.y1, tile.x0:tile.x1])
+
+    def _map(self, name: str, key: str):
+        self.camera(name)
+        g = self._group[name]
+        if "maps" not in g or key not in g["maps"]:
+            raise FieldError(self.path, f"camera {name!r} has no map {key!r} (run "
+                             "'lightstage analyze' first)")
+        return g["maps"][key]
+
+    # -- geometry ------------------------------------------------------------------------------
+    def set_geometry(self, source: Path) -> None:
+        """Copy the capture's mesh into the field."""
+        d = self.path / "geometry"
+        d.mkdir(exist_ok=True)
+        shutil.copy2(source, d / source.name)
+        self._group.attrs["geometry"] = f"geometry/{source.name}"
+
+    @property
+    def geometry_path(self) -> Path | None:
+        rel = self._group.attrs.get("geometry")
+        return None if not rel else self.path / rel
+
+    def summary(self) -> str:
+        lines = [f"{self.path}: {len(self.basis)} lights "
+                 f"({'grid %dx%d' % self.basis.grid if self.basis.grid else 'scattered'}), "
+                 f"tile {self.tile}"]
+        for name in self.cameras:
+            cam = self.camera(name)
+            a = self.camera_attrs(name)
+            flagged = a.get("flagged", {})
+            lines.append(f"  {name}: {cam.width}x{cam.height}, {a['color_space']}, "
+                         f"invalid {len(a.get('declared_invalid', []))} declared, "
+                         + ", ".join(f"{len(v)} {k}" for k, v in flagged.items()))
+        return "\n".join(lines)
+
+
+def _map_chunk(path: Path, shape) -> np.ndarray:
+    """A read-only float32 view of a raw chunk file, its pages read in at once (MAP_POPULATE,
+    faster than faulting them in one by one) where the platform has it."""
+    import mmap
+    flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+    with open(path, "rb") as f:
+        m = mmap.mmap(f.fileno(), 0, flags=flags, prot=mmap.PROT_READ)
+    return np.frombuffer(m, dtype="<f4").reshape(shape)
+
+
+def _is_raw(arr) -> bool:
+    """Whether an array's chunks are stored as plain little-endian bytes (no compression)."""
+    from zarr.codecs import BytesCodec
+    codecs = getattr(arr.metadata, "codecs", ())
+    return (len(codecs) == 1 and isinstance(codecs[0], BytesCodec)
+            and getattr(codecs[0].endian, "value", "little") == "little")

@@ -1,0 +1,608 @@
+"""Compression of texel reflectance functions, relightable straight from the coefficients.
+
+A component of a layer (the diffuse ``D``, ``C = 3`` colour channels, or the specular ``S``,
+``C = 1``, in the light's colour) is stored as a **coefficient image** ``a (H, W, K)`` and
+**bases** ``B (T, K, n, C)`` with an optional mean ``mu (T, n, C)`` per tile ``t`` of the
+texture (``T = 1``: one basis for the whole texture). A texel's function is
+
+    f(i, c) = mu_t(i, c) + sum_j a_j B_t,j(i, c)
+
+and, since relighting (eq. 4) is linear, its relit value under eq. 4 weights
+``w_i,c = Lbar_i,c dOmega_i`` is
+
+    L_c = sum_i f(i, c) w_i,c = mu_t . w_c + sum_j a_j (B_t,j . w_c)
+
+so a relight projects the weights onto the bases once per tile (``K`` dot products over the
+lights) and then costs ``K`` multiply-adds per texel and channel (:meth:`Component.relight`).
+A one-channel component carries a colour ``s`` (the white light's unit chromaticity for the
+specular part, whose RGB is ``S s``): its weights are ``w_i,c s_c``.
+
+Two methods (:data:`METHODS`):
+
+- ``pca``: per tile of :data:`PCA_TILE` texels and component, the mean and the first ``k``
+  principal components of the tile's functions (``K = k``), in the plain metric of the light
+  samples: the error they minimise is the relit error under a single light (a point light of
+  power ``P`` in light ``i``'s cell has eq. 4 weight ``Lbar_i dOmega_i = P`` whatever the
+  cell's size), which is what a sun makes of an environment. (The solid-angle metric,
+  ``sqrt(dOmega_i)`` per light, minimises the error under a uniform sky instead; it loses
+  3 dB under the sunny environment, see docs/compression.md.) A randomised SVD (Halko,
+  Martinsson and Tropp 2011: Gaussian sketch, two power iterations) finds them.
+- ``dct``: the paper's section 3.3 with Smith and Rowe's compressed-domain product: a grid
+  basis's reflectance function is an ``n_phi x n_theta`` (32 x 64) image per channel
+  (:meth:`lightstage.core.basis.LightBasis.as_image`); its orthonormal 2D DCT
+  (``scipy.fft.dctn(norm="ortho")``) keeps the ``k`` lowest frequencies in JPEG zig-zag order
+  per colour channel (``K = C k``: channel ``c``'s coefficients are ``c k .. c k + k - 1``).
+  The bases are the retained cosine images sampled at the lights (the same for every texel:
+  ``T = 1``, no mean), so the reconstruction above holds unchanged; and because the DCT is
+  orthonormal, ``B_j . w`` is coefficient ``j`` of the DCT of the weight image: the relit value
+  is the dot product of the function's and the light map's DCT coefficients
+  (:func:`dct_relight_coefficients`). A scattered basis has no such image: "dct needs a grid
+  basis".
+
+Coefficients, bases and means are stored as half floats (coefficients in tiled multi-channel
+EXRs, bases in ``.npz`` archives beside them): :func:`quantise` applies that rounding, so the
+figures measured in memory are those of the published asset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.fft
+
+from lightstage.core.basis import LightBasis
+from lightstage.core.errors import LightstageError
+
+METHODS = ("pca", "dct")
+#: the defaults of `lightstage publish` (chosen from the table in docs/compression.md)
+DEFAULT_METHOD = "pca"
+DEFAULT_K = 48
+#: texels per edge of a PCA tile (and of the coefficient EXRs' tiles)
+PCA_TILE = 64
+
+
+def quantise(x: np.ndarray) -> np.ndarray:
+    """Round to half precision (as stored), returned as float32."""
+    return np.asarray(x, dtype=np.float32).astype(np.float16).astype(np.float32)
+
+
+@dataclass
+class Encoded:
+    """One tile of a component: ``coefficients (m, K)``, ``bases (K, n, C)``, ``mean (n, C)``
+    or None."""
+
+    coefficients: np.ndarray
+    bases: np.ndarray
+    mean: np.ndarray | None
+
+
+# -- PCA --------------------------------------------------------------------------------------------
+def principal_axes(X: np.ndarray, k: int, oversample: int = 10, iterations: int = 2,
+                   seed: int = 0) -> np.ndarray:
+    """The first ``k`` right singular vectors of ``X (m, d)`` as rows ``(k, d)`` (rows of
+    zeros past the rank). Exact (an eigen-decomposition of the smaller Gram matrix) when
+    ``X`` is small, else a randomised SVD with ``oversample`` extra directions and
+    ``iterations`` power iterations; the tall thin matrices are orthonormalised by Cholesky
+    QR, twice (CholeskyQR2: the small Gram matrices in float64), which costs matrix products
+    only."""
+    X = np.asarray(X, dtype=np.float32)
+    m, d = X.shape
+    out = np.zeros((k, d), np.float32)
+    if m == 0:
+        return out
+    r = min(k + oversample, m, d)
+    if min(m, d) <= max(512, 2 * r):
+        if m <= d:
+            gram = (X.astype(np.float64) @ X.T.astype(np.float64))
+            values, vectors = np.linalg.eigh(gram)
+            order = np.argsort(values)[::-1][:k]
+            values, vectors = values[order], vectors[:, order]
+            keep = values > values.max(initial=0.0) * 1e-12
+            axes = (vectors[:, keep].T @ X.astype(np.float64)) / np.sqrt(values[keep])[:, None]
+        else:
+            cov = X.T.astype(np.float64) @ X.astype(np.float64)
+            values, vectors = np.linalg.eigh(cov)
+            order = np.argsort(values)[::-1][:k]
+            keep = values[order] > values.max(initial=0.0) * 1e-12
+            axes = vectors[:, order][:, keep].T
+        out[:len(axes)] = axes
+        return out
+    rng = np.random.default_rng(seed)
+    Y = _orthonormal(X @ rng.standard_normal((d, r)).astype(np.float32))
+    for _ in range(iterations):
+        Z = _orthonormal(X.T @ Y)
+        Y = _orthonormal(X @ Z)
+    B = (Y.T @ X).astype(np.float64)                       # (r, d): X ~ Y B
+    values, vectors = np.linalg.eigh(B @ B.T)              # B B^T = U S^2 U^T
+    order = np.argsort(values)[::-1]
+    values, vectors = values[order], vectors[:, order]
+    keep = min(k, int(np.sum(values > values.max(initial=0.0) * 1e-10)))
+    vt = (vectors[:, :keep].T @ B) / np.sqrt(values[:keep])[:, None]    # rows of V^T
+    out[:keep] = vt
+    return out
+
+
+def _orthonormal(Y: np.ndarray) -> np.ndarray:
+    """An orthonormal basis of the columns of a tall ``Y (m, r)`` (CholeskyQR2)."""
+    for _ in range(2):
+        gram = Y.T.astype(np.float64) @ Y.astype(np.float64)
+        gram += np.eye(len(gram)) * (1e-12 * np.trace(gram) + 1e-300)
+        L = np.linalg.cholesky(gram)
+        Y = (Y @ np.linalg.inv(L).T.astype(np.float32))
+    return Y
+
+
+class PCACodec:
+    """Per-tile principal components (see the module doc).
+
+    basis:         the light basis
+    k:             components per tile and component
+    solid_angle:   decompose in the solid-angle metric instead of the plain one
+    """
+
+    method = "pca"
+
+    def __init__(self, basis: LightBasis, k: int, oversample: int = 10, iterations: int = 2,
+                 solid_angle: bool = False):
+        if k < 1:
+            raise ValueError(f"k = {k}: at least one component")
+        self.basis, self.k = basis, int(k)
+        self.oversample, self.iterations = oversample, iterations
+        self.tile = PCA_TILE
+        self._metric = (np.sqrt(basis.solid_angles) if solid_angle
+                        else np.ones(len(basis))).astype(np.float32)
+
+    def coefficient_count(self, channels: int) -> int:
+        return self.k
+
+    def encode(self, functions: np.ndarray) -> Encoded:
+        """Bases, mean and coefficients of one tile's functions ``(m, n, C)``."""
+        F = np.asarray(functions, dtype=np.float32)
+        m, n, C = F.shape
+        metric = np.repeat(self._metric, C)                       # per (i, c), i major
+        flat = np.all(metric == 1.0)
+        mean = quantise(F.mean(axis=0)).reshape(-1)                     # as stored
+        X = F.reshape(m, n * C) - mean                                  # centred on it
+        if not flat:
+            X *= metric
+        axes = principal_axes(X, self.k, self.oversample, self.iterations)  # (k, n C)
+        bases = quantise(axes if flat else axes / metric)               # back to plain values
+        # coefficients of the stored (rounded) bases: least squares in the metric
+        Bm = bases if flat else bases * metric                          # (k, n C)
+        gram = (Bm @ Bm.T).astype(np.float64) + 1e-12 * np.eye(self.k)
+        coefficients = np.linalg.lstsq(gram, (Bm @ X.T).astype(np.float64), rcond=None)[0].T
+        return Encoded(coefficients.astype(np.float32), bases.reshape(self.k, n, C),
+                       mean.reshape(n, C))
+
+
+# -- DCT --------------------------------------------------------------------------------------------
+def zigzag(rows: int, cols: int) -> np.ndarray:
+    """``(rows cols, 2)`` frequency indices ``(r, c)`` of a ``rows x cols`` DCT in JPEG zig-zag
+    order: by anti-diagonal ``r + c``, alternating direction."""
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    r, c = r.ravel(), c.ravel()
+    s = r + c
+    order = np.lexsort((np.where(s % 2 == 0, -r, r), s))
+    return np.stack([r[order], c[order]], axis=1)
+
+
+def dct_cosines(grid: tuple[int, int], k: int) -> np.ndarray:
+    """The ``k`` lowest-frequency orthonormal 2D DCT-II basis images of an
+    ``n_phi x n_theta`` grid, sampled at the lights: ``(k, n)`` in light index order
+    ``i = row n_theta + column`` (row phi, column theta)."""
+    n_theta, n_phi = grid
+    if k > n_theta * n_phi:
+        raise ValueError(f"k = {k} exceeds the {n_theta * n_phi} frequencies of the grid")
+    freq = zigzag(n_phi, n_theta)[:k]
+    eye = np.zeros((k, n_phi, n_theta))
+    eye[np.arange(k), freq[:, 0], freq[:, 1]] = 1.0
+    # the inverse transform of a unit coefficient is that frequency's basis image
+    images = scipy.fft.idctn(eye, axes=(1, 2), norm="ortho")
+    return images.reshape(k, n_theta * n_phi)
+
+
+class DCTCodec:
+    """The k lowest 2D-DCT frequencies of a grid basis's function images, per channel."""
+
+    method = "dct"
+
+    def __init__(self, basis: LightBasis, k: int):
+        if not basis.is_grid:
+            raise LightstageError(None, "dct needs a grid basis (the light basis is scattered; "
+                                        "use --compression pca)")
+        n_theta, n_phi = basis.grid
+        if not 1 <= k <= n_theta * n_phi:
+            raise ValueError(f"k = {k}: between 1 and {n_theta * n_phi}")
+        self.basis, self.k = basis, int(k)
+        self.tile = 0
+        self.frequencies = zigzag(n_phi, n_theta)[:k]
+        self.cosines = dct_cosines(basis.grid, k).astype(np.float32)   # (k, n)
+
+    def coefficient_count(self, channels: int) -> int:
+        return self.k * channels
+
+    def bases(self, channels: int) -> np.ndarray:
+        """``(C k, n, C)``: cosine ``j`` in channel ``c`` is basis ``c k + j``."""
+        n = len(self.basis)
+        out = np.zeros((channels, self.k, n, channels), np.float32)
+        for c in range(channels):
+            out[c, :, :, c] = self.cosines
+        return quantise(out.reshape(channels * self.k, n, channels))
+
+    def transform(self, functions: np.ndarray) -> np.ndarray:
+        """``(m, C k)``: the retained DCT coefficients of functions ``(m, n, C)``."""
+        F = np.asarray(functions, dtype=np.float32)
+        m, n, C = F.shape
+        n_theta, n_phi = self.basis.grid
+        images = F.reshape(m, n_phi, n_theta, C)                        # as_image's layout
+        spectrum = scipy.fft.dctn(images, axes=(1, 2), norm="ortho")    # (m, n_phi, n_theta, C)
+        kept = spectrum[:, self.frequencies[:, 0], self.frequencies[:, 1], :]   # (m, k, C)
+        return np.moveaxis(kept, 2, 1).reshape(m, C * self.k)
+
+    def encode(self, functions: np.ndarray) -> Encoded:
+        C = np.shape(functions)[-1]
+        return Encoded(self.transform(functions), self.bases(C), None)
+
+
+def dct_relight_coefficients(codec: DCTCodec, weights: np.ndarray) -> np.ndarray:
+    """The light side of Smith and Rowe's compressed-domain product: the DCT of the eq. 4
+    weight images ``(L, n, 3)`` (the light map times dOmega), transformed once, its retained
+    frequencies ``(L, k, 3)``. The relit value of a function is the dot product of its
+    coefficients with these (orthonormality: ``<f, w> = <DCT f, DCT w>``)."""
+    w = np.asarray(weights, dtype=np.float64)
+    L, n, C = w.shape
+    n_theta, n_phi = codec.basis.grid
+    spectrum = scipy.fft.dctn(w.reshape(L, n_phi, n_theta, C), axes=(1, 2), norm="ortho")
+    return spectrum[:, codec.frequencies[:, 0], codec.frequencies[:, 1], :]
+
+
+def make_codec(method: str, basis: LightBasis, k: int):
+    """The codec of ``method`` (``pca`` or ``dct``) with ``k`` coefficients."""
+    if method == "pca":
+        return PCACodec(basis, k)
+    if method == "dct":
+        return DCTCodec(basis, k)
+    raise LightstageError(None, f"unknown compression {method!r} (choose from "
+                                f"{', '.join(METHODS)})")
+
+
+# -- a component: coefficient image and bases -------------------------------------------------------
+@dataclass
+class Component:
+    """A compressed component over a ``W x H`` texture.
+
+    coefficients:  ``float32 (H, W, K)`` (half-rounded); 0 where the layer has no texel
+    bases:         ``float32 (T, K, n, C)`` per tile, row-major over the texture's tiles
+                   (``T = 1`` and ``tile = 0``: one basis for the whole texture)
+    mean:          ``(T, n, C)`` or None
+    tile:          tile edge in texels (0: one basis)
+    colour:        ``(3,)`` RGB of a one-channel component (None for C = 3)
+    """
+
+    coefficients: np.ndarray
+    bases: np.ndarray
+    mean: np.ndarray | None
+    tile: int
+    colour: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.coefficients.shape[:2]
+
+    @property
+    def k(self) -> int:
+        return self.coefficients.shape[2]
+
+    @property
+    def channels(self) -> int:
+        return self.bases.shape[-1]
+
+    def tile_index(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Row-major tile index of texels ``(rows, cols)``."""
+        if self.tile <= 0:
+            return np.zeros(np.shape(rows), np.int64)
+        W = self.shape[1]
+        return (np.asarray(rows) // self.tile) * (-(-W // self.tile)) + np.asarray(cols) // self.tile
+
+    def decode(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """The functions ``(m, n, C)`` of texels ``(rows, cols)``, reconstructed: per tile one
+        ``(s, K) x (K, n C)`` product written in place (texels grouped by tile, any order)."""
+        t = self.tile_index(rows, cols)
+        order = np.argsort(t, kind="stable")
+        grouped = not np.any(np.diff(t) < 0)            # already in tile order: no shuffle
+        a = self.coefficients[rows, cols] if grouped else self.coefficients[rows[order],
+                                                                             cols[order]]
+        ts = t if grouped else t[order]
+        K, n, C = self.bases.shape[1:]
+        out = np.empty((len(a), n * C), np.float32)
+        starts = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]]) if len(ts) else []
+        for i, a0 in enumerate(starts):
+            a1 = starts[i + 1] if i + 1 < len(starts) else len(ts)
+            tile = ts[a0]
+            np.matmul(a[a0:a1], self.bases[tile].reshape(K, n * C), out=out[a0:a1])
+            if self.mean is not None:
+                out[a0:a1] += self.mean[tile].reshape(1, n * C)
+        out = out.reshape(len(a), n, C)
+        if grouped:
+            return out
+        result = np.empty_like(out)
+        result[order] = out
+        return result
+
+    def project(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The eq. 4 weights ``(L, n, 3)`` projected onto every tile's bases and mean:
+        ``P (T, K, L, 3)`` with ``P[t, j, l, c] = B_t,j(., c) . w_l(., c)`` (for a one-channel
+        component ``B_t,j(., 0) . w_l(., c) s_c``) and ``M (T, L, 3)`` likewise."""
+        w = np.asarray(weights, dtype=np.float32)
+        L, n, _ = w.shape
+        T, K = self.bases.shape[:2]
+        used = self.used_tiles()
+        bases, mean = self._channel_major()
+
+        def dot(values: list[np.ndarray]) -> np.ndarray:   # per channel (R, n) -> (R, L, 3)
+            R = len(values[0])
+            if self.channels == 3:
+                out = np.empty((R, L, 3), np.float32)
+                for c in range(3):
+                    out[:, :, c] = values[c] @ w[:, :, c].T
+                return out
+            colour = np.ones(3) if self.colour is None else np.asarray(self.colour)
+            lw = (w * colour.astype(np.float32)).transpose(1, 0, 2).reshape(n, L * 3)
+            return (values[0] @ lw).reshape(R, L, 3)
+
+        P = np.zeros((T, K, L, 3), np.float32)
+        M = np.zeros((T, L, 3), np.float32)
+        if len(used):
+            P[used] = dot(bases).reshape(len(used), K, L, 3)
+            if mean is not None:
+                M[used] = dot(mean)
+        return P, M
+
+    def _channel_major(self):
+        """The used tiles' bases (and means) per colour channel, contiguous ``(R, n)``
+        matrices for the projection's matrix products (made once)."""
+        if getattr(self, "_channels_cache", None) is None:
+            used = self.used_tiles()
+            n = self.bases.shape[2]
+            b = self.bases[used].reshape(-1, n, self.channels)
+            bases = [np.ascontiguousarray(b[:, :, c], np.float32) for c in range(self.channels)]
+            mean = None
+            if self.mean is not None:
+                m = self.mean[used]
+                mean = [np.ascontiguousarray(m[:, :, c], np.float32)
+                        for c in range(self.channels)]
+            self._channels_cache = (bases, mean)
+        return self._channels_cache
+
+    def used_tiles(self) -> np.ndarray:
+        """Indices of the tiles that have bases (a layer reaches only some)."""
+        if getattr(self, "_used", None) is None:
+            nonzero = np.any(self.bases.reshape(len(self.bases), -1) != 0, axis=1)
+            if self.mean is not None:
+                nonzero |= np.any(self.mean.reshape(len(self.mean), -1) != 0, axis=1)
+            self._used = np.flatnonzero(nonzero)
+        return self._used
+
+    def relight(self, weights: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """Relit texture ``float32 (L, H, W, 3)`` under eq. 4 weights ``(L, n, 3)``, straight
+        from the coefficients (``K`` multiply-adds per texel and channel).
+
+        mask:  ``(H, W)`` the texels to relight (a layer's, where its weight is positive);
+               the others are 0. Without it every texel is relit (texels whose coefficients
+               are all 0 get their tile's mean)."""
+        weights = np.asarray(weights)
+        if weights.ndim == 2:
+            weights = weights[None]
+        P, M = self.project(weights)
+        L = weights.shape[0]
+        H, W = self.shape
+        K = self.k
+        if mask is None:
+            mask = np.ones((H, W), bool)
+        index, runs, coefficients = self._compact(np.asarray(mask, bool))
+        values = np.empty((len(index), L * 3), np.float32)
+        for t, start, stop in runs:                 # one small matrix product per tile
+            np.matmul(coefficients[start:stop], P[t].reshape(K, L * 3), out=values[start:stop])
+            values[start:stop] += M[t].reshape(-1)
+        out = np.zeros((H * W, L * 3), np.float32)
+        out[index] = values
+        return np.ascontiguousarray(np.moveaxis(out.reshape(H, W, L, 3), 2, 0))
+
+    def _compact(self, mask: np.ndarray):
+        """The masked texels grouped by tile: flat texel indices, ``(tile, start, stop)`` runs
+        and their coefficients ``(m, K)`` in that order (cached for the last mask)."""
+        key = (mask.shape, hash(np.packbits(mask).tobytes()))
+        cached = getattr(self, "_compact_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        rows, cols = np.nonzero(mask)
+        tiles = self.tile_index(rows, cols)
+        order = np.argsort(tiles, kind="stable")
+        rows, cols, tiles = rows[order], cols[order], tiles[order]
+        starts = np.flatnonzero(np.diff(tiles, prepend=-1)) if len(tiles) else np.zeros(0, int)
+        stops = np.append(starts[1:], len(tiles))
+        runs = [(int(tiles[a]), int(a), int(b)) for a, b in zip(starts, stops)]
+        index = rows * self.shape[1] + cols
+        result = (index, runs, np.ascontiguousarray(self.coefficients[rows, cols]))
+        self._compact_cache = (key, result)
+        return result
+
+    def nbytes_stored(self) -> int:
+        """Bytes of the half-float arrays before file compression (for reports)."""
+        n = self.coefficients.size + self.bases.size + (0 if self.mean is None else self.mean.size)
+        return 2 * n
+
+
+class ComponentEncoder:
+    """Builds a :class:`Component` tile by tile.
+
+    codec:       a :class:`PCACodec` or :class:`DCTCodec`
+    resolution:  ``(width, height)`` of the texture
+    channels:    C (3 for the diffuse part, 1 for the specular)
+    colour:      RGB of a one-channel component
+    """
+
+    def __init__(self, codec, resolution: tuple[int, int], channels: int, colour=None):
+        self.codec = codec
+        W, H = resolution
+        self.channels = channels
+        self.K = codec.coefficient_count(channels)
+        self.coefficients = np.zeros((H, W, self.K), np.float32)
+        self.colour = None if colour is None else np.asarray(colour, np.float64)
+        n = len(codec.basis)
+        if codec.tile > 0:
+            T = codec.tile
+            count = (-(-H // T)) * (-(-W // T))
+            self.bases = np.zeros((count, self.K, n, channels), np.float32)
+            self.mean = np.zeros((count, n, channels), np.float32)
+        else:
+            self.bases = codec.bases(channels)[None]
+            self.mean = None
+        self.tile = codec.tile
+
+    def add(self, rows: np.ndarray, cols: np.ndarray, functions: np.ndarray) -> None:
+        """Encode the functions ``(m, n, C)`` of texels ``(rows, cols)``, all in one tile of
+        the codec's (any texels for a codec with one basis)."""
+        functions = np.asarray(functions, dtype=np.float32).reshape(len(rows), -1, self.channels)
+        enc = self.codec.encode(functions)
+        if self.tile > 0:
+            W = self.coefficients.shape[1]
+            t = int(rows[0] // self.tile) * (-(-W // self.tile)) + int(cols[0] // self.tile)
+            self.bases[t] = enc.bases
+            self.mean[t] = enc.mean
+        self.coefficients[rows, cols] = quantise(enc.coefficients)
+
+    def finish(self) -> Component:
+        return Component(self.coefficients, self.bases, self.mean, self.tile, self.colour)
+
+
+# -- a layer: one camera's compressed functions -----------------------------------------------------
+@dataclass
+class CompressedLayer:
+    """One source camera's layer, compressed: what the asset stores for it.
+
+    camera:           the source camera's name
+    weight:           ``(H, W)`` the camera's blend weight (0 where it has no texel)
+    diffuse:          the ``D`` component (C = 3)
+    specular:         the ``S`` component (C = 1, colour ``s``)
+    view_directions:  ``(H, W, 3)`` ``v0`` (0 where empty)
+    shadow_bits:      ``uint32 (H, W, ceil(n / 32))`` packed shadow maps
+                      (:func:`lightstage.asset.usdio.pack_shadow_bits` layout)
+    """
+
+    camera: str
+    weight: np.ndarray
+    diffuse: Component
+    specular: Component
+    view_directions: np.ndarray
+    shadow_bits: np.ndarray
+
+    def relight(self, weights: np.ndarray) -> np.ndarray:
+        """``(L, H, W, 3)``: the layer relit, ``D`` and ``S s`` together (0 where empty)."""
+        mask = self.weight > 0
+        return self.diffuse.relight(weights, mask) + self.specular.relight(weights, mask)
+
+    @classmethod
+    def merge(cls, parts: list["CompressedLayer"]) -> "CompressedLayer":
+        """The layer from pieces compressed over disjoint texel tiles (``compress_layer(...,
+        tiles=...)``): every array is the sum of the pieces' (exact: each value comes from
+        one piece, the others hold zeros there)."""
+        first = parts[0]
+
+        def total(get):
+            out = get(first).copy()
+            for p in parts[1:]:
+                out += get(p)
+            return out
+
+        def component(get):
+            c = get(first)
+            return Component(total(lambda p: get(p).coefficients), total(lambda p: get(p).bases),
+                             None if c.mean is None else total(lambda p: get(p).mean), c.tile,
+                             c.colour)
+
+        return cls(first.camera, first.weight.copy(), component(lambda p: p.diffuse),
+                   component(lambda p: p.specular), total(lambda p: p.view_directions),
+                   total(lambda p: p.shadow_bits))
+
+    def save(self, path) -> None:
+        """Write the layer (or a piece of it) to an ``.npz``, atomically."""
+        arrays = {"weight": self.weight, "views": self.view_directions, "bits": self.shadow_bits}
+        for name, c in (("diffuse", self.diffuse), ("specular", self.specular)):
+            arrays[f"{name}_coefficients"] = c.coefficients
+            arrays[f"{name}_bases"] = c.bases
+            if c.mean is not None:
+                arrays[f"{name}_mean"] = c.mean
+            arrays[f"{name}_tile"] = np.array(c.tile)
+            if c.colour is not None:
+                arrays[f"{name}_colour"] = c.colour
+        from lightstage.core.imageio import atomic_path
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, camera=np.array(self.camera), **arrays)
+
+    @classmethod
+    def load(cls, path) -> "CompressedLayer":
+        z = np.load(path)
+
+        def component(name):
+            get = lambda key: z[key] if key in z.files else None  # noqa: E731
+            return Component(z[f"{name}_coefficients"], z[f"{name}_bases"], get(f"{name}_mean"),
+                             int(z[f"{name}_tile"]), get(f"{name}_colour"))
+
+        return cls(str(z["camera"]), z["weight"], component("diffuse"), component("specular"),
+                   z["views"], z["bits"])
+
+
+def pack_bits(visible: np.ndarray) -> np.ndarray:
+    """``bool (m, n)`` -> ``uint32 (m, ceil(n / 32))``, light ``i`` in bit ``i mod 32`` of word
+    ``i // 32`` (the asset's shadow-map layout)."""
+    visible = np.asarray(visible, dtype=bool)
+    m, n = visible.shape
+    words = -(-n // 32)
+    padded = np.zeros((m, 32 * words), bool)
+    padded[:, :n] = visible
+    return np.packbits(padded, axis=-1, bitorder="little").view("<u4").astype(np.uint32)
+
+
+def unpack_bits(bits: np.ndarray, n: int) -> np.ndarray:
+    """The inverse of :func:`pack_bits`: ``bool (..., n)``."""
+    words = np.ascontiguousarray(np.asarray(bits).astype("<u4"))
+    return np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")[..., :n].astype(bool)
+
+
+def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DEFAULT_K,
+                   tiles=None) -> CompressedLayer:
+    """Bake and compress one camera's layer tile by tile (memory: one tile's functions).
+
+    tiles: only these texel tiles (the others stay empty): a share of the work, the pieces
+    added up by :meth:`CompressedLayer.merge` (their texels and tiles are disjoint, so the sum
+    is exactly the whole layer's)."""
+    from lightstage.texture.bake import WHITE
+    codec = make_codec(method, baker.basis, k)
+    if codec.tile and codec.tile != baker.tile:
+        raise ValueError(f"the bake's tile ({baker.tile}) must be the PCA tile ({codec.tile})")
+    resolution = baker.texel_resolution
+    W, H = resolution
+    diffuse = ComponentEncoder(codec, resolution, 3)
+    specular = ComponentEncoder(codec, resolution, 1, colour=WHITE)
+    views = np.zeros((H, W, 3), np.float32)
+    n = len(baker.basis)
+    bits = np.zeros((H, W, -(-n // 32)), np.uint32)
+    for lt in baker.layer_tiles(camera, desc=f"bake+{method} {camera}", tiles=tiles):
+        diffuse.add(lt.rows, lt.cols, lt.diffuse)
+        specular.add(lt.rows, lt.cols, lt.specular[..., None])
+        views[lt.rows, lt.cols] = lt.view_directions
+        bits[lt.rows, lt.cols] = pack_bits(lt.shadow)
+    return CompressedLayer(camera, baker.weight(camera).copy(), diffuse.finish(),
+                           specular.finish(), views, bits)
+
+
+def blend(relit: list[np.ndarray], weights: list[np.ndarray]) -> np.ndarray:
+    """Layers' relit textures ``(L, H, W, 3)`` blended by their weights ``(H, W)`` (section
+    4.5: the cameras blended over their overlap); 0 where no layer has the texel."""
+    total = sum(np.asarray(w, np.float64) for w in weights)
+    out = sum(r * np.asarray(w, np.float32)[None, :, :, None] for r, w in zip(relit, weights))
+    scale = np.where(total > 0, 1.0 / np.maximum(total, 1e-30), 0.0).astype(np.float32)
+    return out * scale[None, :, :, None]
