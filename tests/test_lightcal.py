@@ -17,7 +17,7 @@ from lightstage.capture import manifest as capture, lightcal, photometric
 from lightstage.core import imageio, sphere
 from lightstage.core.errors import LightstageError
 
-SEITZ = Path(photometric.__file__).parent / "data" / "multilight" / "seitz"
+SEITZ = Path(photometric.__file__).parents[1] / "data" / "multilight" / "seitz"
 
 W, H = 320, 240
 CENTRE = (161.3, 118.7)       # deliberately off-grid

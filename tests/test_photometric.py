@@ -19,7 +19,7 @@ from lightstage.core import imageio
 from lightstage.core.errors import LightstageError
 from lightstage_tools import cli
 
-SEITZ = Path(photometric.__file__).parent / "data" / "multilight" / "seitz"
+SEITZ = Path(photometric.__file__).parents[1] / "data" / "multilight" / "seitz"
 
 
 def _codes(path: Path) -> np.ndarray:
