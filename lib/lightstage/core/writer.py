@@ -202,6 +202,7 @@ def check_file_output(out, *, inputs: Iterable = (),
 _AT_FDCWD = -100
 _RENAME_NOREPLACE = 1
 _RENAME_EXCHANGE = 2
+_AT_SYMLINK_FOLLOW = 0x400
 _libc = ctypes.CDLL(None, use_errno=True)
 
 
@@ -209,6 +210,14 @@ def _renameat2(src: Path, dst: Path, flags: int) -> None:
     if _libc.renameat2(_AT_FDCWD, os.fsencode(src), _AT_FDCWD, os.fsencode(dst), flags) != 0:
         err = ctypes.get_errno()
         raise OSError(err, os.strerror(err), os.fspath(src), None, os.fspath(dst))
+
+
+def _link_open_file(fd: int, path: Path) -> None:
+    """Give an unnamed (``O_TMPFILE``) open file the name ``path`` (``linkat`` through /proc)."""
+    if _libc.linkat(_AT_FDCWD, f"/proc/self/fd/{fd}".encode(), _AT_FDCWD, os.fsencode(path),
+                    _AT_SYMLINK_FOLLOW) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err), os.fspath(path))
 
 
 def exchange(a, b) -> None:
@@ -250,18 +259,26 @@ class _Temporary:
     """A temporary path ``token[suffix]`` beside ``out`` and its lock file ``token.lock``."""
 
     def __init__(self, out: Path, suffix: str = ""):
-        while True:
-            token = out.parent / f".{out.name}{TMP_TAG}{secrets.token_hex(4)}"
-            lock_path = token.with_name(token.name + LOCK_SUFFIX)
-            try:
-                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
-            except FileExistsError:
-                continue
-            break
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        pid = os.getpid()
-        os.write(fd, json.dumps({"tool": TOOL, "host": socket.gethostname(), "pid": pid,
-                                 "start": _process_start(pid)}).encode())
+        # the lock is made unnamed (O_TMPFILE), locked, filled, and only then linked under its
+        # name, so that no other writer's clean_stale ever finds it unlocked while we live
+        fd = os.open(out.parent, os.O_TMPFILE | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            pid = os.getpid()
+            os.write(fd, json.dumps({"tool": TOOL, "host": socket.gethostname(), "pid": pid,
+                                     "start": _process_start(pid)}).encode())
+            os.fchmod(fd, 0o666 & ~_umask())
+            while True:
+                token = out.parent / f".{out.name}{TMP_TAG}{secrets.token_hex(4)}"
+                lock_path = token.with_name(token.name + LOCK_SUFFIX)
+                try:
+                    _link_open_file(fd, lock_path)
+                except FileExistsError:
+                    continue
+                break
+        except BaseException:
+            os.close(fd)
+            raise
         self.fd = fd
         self.lock_path = lock_path
         self.path = token.with_name(token.name + suffix)
