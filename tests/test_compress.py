@@ -8,7 +8,7 @@ import pytest
 import scipy.fft
 
 from lightstage.texture import compress
-from lightstage.asset import usdio
+from lightstage.asset import names
 from lightstage.core.basis import LightBasis
 from lightstage.core.errors import LightstageError
 from lightstage.relight.weighted_sum import relight_functions
@@ -139,7 +139,7 @@ def test_shadow_bits_pack_like_the_asset_layout(rng=np.random.default_rng(6)):
     bits = compress.pack_bits(visible)
     assert bits.dtype == np.uint32 and bits.shape == (7, 3)
     assert np.array_equal(compress.unpack_bits(bits, 75), visible)
-    assert np.array_equal(bits, usdio.pack_shadow_bits(visible[None])[0])
+    assert np.array_equal(bits, names.pack_shadow_bits(visible[None])[0])
     # light i is bit i % 32 of word i // 32
     i = 40
     assert np.array_equal((bits[:, i // 32] >> (i % 32)) & 1, visible[:, i])

@@ -25,7 +25,7 @@ import pytest
 
 from lightstage.relight import environment
 from lightstage.core import imageio
-from lightstage.asset import texel_field as texrelight, usdio
+from lightstage.asset import read, texel_field as texrelight
 from lightstage.analysis.field_analysis import analyze_field
 from lightstage.texture.bake import WHITE, Baker
 from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD
@@ -87,7 +87,7 @@ def test_the_asset_is_20x_smaller_than_the_raw_field(published):
 @pytest.mark.slow
 def test_relit_asset_matches_the_uncompressed_texel_field_to_40_db(published):
     field_path, asset = published
-    view = texrelight.open_asset(asset)
+    view = texrelight.open_texel_asset(asset)
     assert view.compression == DEFAULT_METHOD and view.k == DEFAULT_K
     assert [l.camera_name for l in view.layers] == ["left", "right"]
     basis = view.basis
@@ -108,7 +108,7 @@ def test_relit_asset_matches_the_uncompressed_texel_field_to_40_db(published):
 @pytest.mark.slow
 def test_layers_decode_to_the_baked_functions(published):
     field_path, asset = published
-    view = texrelight.open_asset(asset)
+    view = texrelight.open_texel_asset(asset)
     baker = Baker(field_path)
     layer = view.layer("right")
     tile = next(t for t in view.tiles() if layer.decode_tile(t) is not None
@@ -143,7 +143,7 @@ def test_layers_decode_to_the_baked_functions(published):
 @pytest.mark.slow
 def test_coefficients_are_tiled_half_float_zip_exrs(published):
     _, asset = published
-    a = usdio.open_asset(asset)
+    a = read.open_asset_view(asset)
     for layer in a.layers:
         for key in ("diffuse_coefficients", "specular_coefficients"):
             inp = oiio.ImageInput.open(str(layer.files[key]))
@@ -195,7 +195,7 @@ def test_relight_command_writes_the_asset_texture(published, tmp_path):
     proc = cli("relight", asset, "--env", ENVMAPS[1], "--out", out)
     assert proc.returncode == 0, proc.stderr
     written, _ = imageio.read_image(out)
-    view = texrelight.open_asset(asset)
+    view = texrelight.open_texel_asset(asset)
     basis = view.basis
     weights = eq4_weights(basis, environment.project(environment.load(ENVMAPS[1]), basis)[None])
     assert written.shape == (*view.texel_resolution[::-1], 3)
@@ -241,14 +241,14 @@ def test_a_kill_during_publish_leaves_the_previous_asset(published, tmp_path, wh
     _kill_publish(field, out, when)
     assert folder_digest(out) == before                  # untouched, nothing stray inside
     assert cli("validate", out / "head.usd").returncode == 0
-    assert texrelight.open_asset(out).k == DEFAULT_K
+    assert texrelight.open_texel_asset(out).k == DEFAULT_K
     leftovers = list(tmp_path.glob(".head.publish-*"))
     assert len(leftovers) == (1 if when == "writing" else 0)
     # the next publish replaces the asset and clears what the killed one left
     proc = cli("publish", field, "--out", out, "--k", "8", "--resolution", "96")
     assert proc.returncode == 0, proc.stderr
     assert not list(tmp_path.glob(".head.publish-*"))
-    assert texrelight.open_asset(out).k == 8
+    assert texrelight.open_texel_asset(out).k == 8
 
 
 @pytest.fixture(scope="module")
@@ -268,7 +268,7 @@ def test_publish_refuses_dct_on_a_scattered_basis(scattered_field, tmp_path):
 
 def test_publish_takes_any_basis_with_pca_and_relights(scattered_field, tmp_path):
     root = publish_field(scattered_field, tmp_path / "dome.usd")
-    view = texrelight.open_asset(root)
+    view = texrelight.open_texel_asset(root)
     assert view.basis.grid is None and len(view.layers) == 1
     weights = eq4_weights(view.basis, np.ones((1, len(view.basis), 3)))
     relit = view.relight(weights)
@@ -301,7 +301,7 @@ def test_a_dct_asset_relights_by_the_cosine_coefficients(published, tmp_path):
     root = publish_field(field, tmp_path / "dct" / "head.usd",
                          PublishOptions(compression="dct", k=8, resolution=96))
     assert cli("validate", root).returncode == 0
-    view = texrelight.open_asset(root)
+    view = texrelight.open_texel_asset(root)
     assert (view.compression, view.k, view.tile_size) == ("dct", 8, 0)
     layer = view.layers[0]
     diffuse, specular = layer.component("diffuse"), layer.component("specular")

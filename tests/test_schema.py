@@ -204,11 +204,11 @@ def test_without_the_plugin_path_the_types_are_unknown():
     assert out.strip() == "None"
 
 
-def test_importing_usdio_registers_the_plugin_even_after_pxr():
+def test_importing_the_asset_package_registers_the_plugin_even_after_pxr():
     out = run_python("""
         from pxr import Usd, UsdGeom, Sdf          # pxr first: plugins already scanned
         import os
-        import lightstage.asset.usdio
+        import lightstage.asset.names
         from lightstage.asset import plugin_path
         print(Usd.SchemaRegistry().FindConcretePrimDefinition(
             "LightStageReflectanceField") is not None)

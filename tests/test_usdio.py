@@ -1,4 +1,4 @@
-"""Publishing and reading assets (lightstage.asset.usdio), texel tangent frames, `lightstage validate`.
+"""Writing and reading assets (lightstage.asset.write, .read), texel tangent frames, `lightstage validate`.
 
 The synthetic asset is a UV sphere with analytic tangent frames, a small light grid, random
 coefficient images with k channels and bases, packed shadow bits; every check compares with
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightstage.asset import usdio
+from lightstage.asset import layout, names, read, write
 from lightstage.core import imageio
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
@@ -62,7 +62,7 @@ def analytic_frames(width: int, height: int):
     return T, B, N
 
 
-def make_asset_data(seed: int = 0, version: str = "1") -> usdio.AssetData:
+def make_asset_data(seed: int = 0, version: str = "1") -> write.AssetData:
     rng = np.random.default_rng(seed)
     mesh = uv_sphere()
     basis = LightBasis.from_grid(*GRID)
@@ -72,17 +72,17 @@ def make_asset_data(seed: int = 0, version: str = "1") -> usdio.AssetData:
     coverage[:, :3] = 0.0
     visible = rng.random((H, W, n)) > 0.3
     camera = Camera.look_at("left", (-1.5, 0.0, 2.6), (0, 0, 0), 96, 64, 180.0)
-    return usdio.AssetData(
+    return write.AssetData(
         mesh=mesh, texel_resolution=(W, H), basis=basis,
         maps={"normal": N, "albedo": rng.uniform(0.2, 0.8, (H, W, 3)), "coverage": coverage,
               "roughness": rng.uniform(0.1, 0.5, (H, W)), "alpha0": rng.uniform(0, 1, (H, W)),
               "alpha1": rng.uniform(-1, 0, (H, W)), "specular_energy": rng.uniform(0, 1, (H, W))},
         diffuse_coefficients=rng.normal(size=(H, W, K)),
-        diffuse_bases=usdio.BasesData(rng.normal(size=(K, n, 3)), mean=rng.normal(size=(n, 3))),
+        diffuse_bases=write.BasesData(rng.normal(size=(K, n, 3)), mean=rng.normal(size=(n, 3))),
         specular_coefficients=rng.normal(size=(H, W, K)),
         specular_bases=rng.normal(size=(K, n, 1)),
         specular_view_directions=N,
-        shadow_maps=usdio.pack_shadow_bits(visible),
+        shadow_maps=names.pack_shadow_bits(visible),
         compression="pca", k=K, tile_size=0, light_color=(1.0, 0.9, 0.8), eta=1.4,
         cameras=[camera], capture={"path": "/captures/subject01", "checksum": "sha256:abc"},
         version=version)
@@ -96,7 +96,7 @@ def listing(folder: Path) -> list[str]:
 def published(tmp_path_factory):
     data = make_asset_data()
     out = tmp_path_factory.mktemp("assets") / "head"
-    root = usdio.publish(out, data)
+    root = write.write_asset(out, data)
     return root, data
 
 
@@ -151,12 +151,12 @@ def test_shadow_bits_round_trip():
     rng = np.random.default_rng(3)
     for n in (1, 31, 32, 33, 70):
         visible = rng.random((3, 5, n)) > 0.5
-        bits = usdio.pack_shadow_bits(visible)
+        bits = names.pack_shadow_bits(visible)
         assert bits.dtype == np.uint32 and bits.shape == (3, 5, -(-n // 32))
-        np.testing.assert_array_equal(usdio.unpack_shadow_bits(bits, n), visible)
+        np.testing.assert_array_equal(names.unpack_shadow_bits(bits, n), visible)
     one = np.zeros((1, 1, 40), bool)
     one[0, 0, 35] = True
-    assert usdio.pack_shadow_bits(one)[0, 0].tolist() == [0, 1 << 3]
+    assert names.pack_shadow_bits(one)[0, 0].tolist() == [0, 1 << 3]
 
 
 # -- publish / open ------------------------------------------------------------------------------------
@@ -181,7 +181,7 @@ def test_publish_writes_crate_layers_and_the_documented_layout(published):
     spec = inp.spec()
     inp.close()
     assert (spec.width, spec.height, spec.nchannels) == (W, H, K)
-    assert str(spec.format) == "half" and spec.tile_width == usdio.DEFAULT_EXR_TILE
+    assert str(spec.format) == "half" and spec.tile_width == names.DEFAULT_EXR_TILE
     assert list(spec.channelnames) == ["c000", "c001", "c002", "c003"]
 
 
@@ -270,11 +270,11 @@ def test_a_plain_usd_process_opens_the_asset(published, tmp_path):
 
 def test_open_asset_returns_what_was_published(published):
     root, data = published
-    view = usdio.open_asset(root.parent)
+    view = read.open_asset_view(root.parent)
     assert view.root == root and view.name == "head" and view.version == "1"
     assert view.texel_resolution == (W, H) and view.k == K and view.compression == "pca"
     assert view.tile_size == 0 and view.eta == pytest.approx(1.4)
-    assert view.color_space == usdio.DEFAULT_COLOR_SPACE
+    assert view.color_space == names.DEFAULT_COLOR_SPACE
     np.testing.assert_allclose(view.light_color, (1.0, 0.9, 0.8), rtol=1e-6)
     np.testing.assert_allclose(view.basis.directions, data.basis.directions, atol=1e-6)
     np.testing.assert_allclose(view.basis.solid_angles, data.basis.solid_angles, rtol=1e-6)
@@ -289,8 +289,8 @@ def test_open_asset_returns_what_was_published(published):
     np.testing.assert_allclose(view.image("normal"), data.maps["normal"], atol=1e-6)
     np.testing.assert_allclose(view.image("diffuse_coefficients"),
                                data.diffuse_coefficients, rtol=2e-3, atol=2e-3)
-    visible = usdio.unpack_shadow_bits(data.shadow_maps, len(data.basis))
-    np.testing.assert_array_equal(usdio.unpack_shadow_bits(view.shadow_bits(), view.n_lights),
+    visible = names.unpack_shadow_bits(data.shadow_maps, len(data.basis))
+    np.testing.assert_array_equal(names.unpack_shadow_bits(view.shadow_bits(), view.n_lights),
                                   visible)
     bases, mean = view.bases("diffuse")
     np.testing.assert_allclose(bases, data.diffuse_bases.bases, rtol=1e-6)
@@ -304,7 +304,7 @@ def test_open_asset_returns_what_was_published(published):
 
 def test_preview_textures_hold_tangent_normals_and_preview_roughness(published):
     root, data = published
-    view = usdio.open_asset(root)
+    view = read.open_asset_view(root)
     encoded = imageio.read_image(view.preview["normal"])[0]
     ts = 2.0 * encoded - 1.0
     # the normal map is the geometric normal: unperturbed, (0, 0, 1), in tangent space
@@ -327,7 +327,7 @@ def test_head_mesh_publishes_and_validates(tmp_path):
     data.maps["normal"] = N
     data.maps["coverage"] = ok.astype(float)
     data.specular_view_directions = N
-    root = usdio.publish(tmp_path / "LeePerrySmith", data)
+    root = write.write_asset(tmp_path / "LeePerrySmith", data)
     assert validate(root) == []
     ts = 2.0 * imageio.read_image(root.parent / "preview/normal_tangent.exr")[0] - 1.0
     assert np.percentile(np.abs(ts[ok] - (0, 0, 1)).max(axis=1), 99) < 0.02
@@ -338,26 +338,26 @@ def test_publish_refuses_bad_data_before_writing(tmp_path):
     data = make_asset_data()
     data.diffuse_coefficients = np.zeros((H, W, K + 1))
     with pytest.raises(AssetError, match=r"diffuse_coefficients has 5 channel\(s\), expected 4"):
-        usdio.publish(out, data)
+        write.write_asset(out, data)
     data = make_asset_data()
     data.maps["albedo"] = np.zeros((H // 2, W, 3))
     with pytest.raises(AssetError, match="albedo is 48 x 12, the texel resolution is 48 x 24"):
-        usdio.publish(out, data)
+        write.write_asset(out, data)
     data = make_asset_data()
     del data.maps["coverage"]
     with pytest.raises(AssetError, match="needs coverage"):
-        usdio.publish(out, data)
+        write.write_asset(out, data)
     data = make_asset_data()
     data.diffuse_bases = None
     with pytest.raises(AssetError, match="'pca' needs the diffuse bases"):
-        usdio.publish(out, data)
+        write.write_asset(out, data)
     data = make_asset_data()
     data.shadow_maps = np.ones((H, W, len(data.basis)), bool)
     with pytest.raises(AssetError, match="expected 1 .pack the per-light visibility"):
-        usdio.publish(out, data)
+        write.write_asset(out, data)
     assert not out.exists() and list(tmp_path.iterdir()) == []
     with pytest.raises(AssetError, match="not a valid USD prim name"):
-        usdio.publish(tmp_path / "my head", make_asset_data())
+        write.write_asset(tmp_path / "my head", make_asset_data())
 
 
 def test_publish_takes_in_files_already_written(tmp_path):
@@ -367,37 +367,37 @@ def test_publish_takes_in_files_already_written(tmp_path):
     imageio.write_image(coeffs, data.diffuse_coefficients, dtype="half", tile=16)
     bases = tmp_path / "scratch" / "bases.npy"
     np.save(bases, np.ones((K, len(data.basis), 1), np.float32))
-    data.diffuse_coefficients = usdio.TextureData(file=coeffs, move=True)
+    data.diffuse_coefficients = write.TextureData(file=coeffs, move=True)
     data.diffuse_bases = bases
-    root = usdio.publish(tmp_path / "head", data)
+    root = write.write_asset(tmp_path / "head", data)
     assert not coeffs.exists() and bases.exists()          # moved, copied
-    view = usdio.open_asset(root)
+    view = read.open_asset_view(root)
     assert view.files["diffuse_coefficients"].name == "diffuse_coefficients.exr"
     assert view.bases("diffuse")[0].shape == (K, len(data.basis), 1)
 
 
 def test_a_failed_publish_keeps_the_previous_version_and_cleans_up(tmp_path, monkeypatch):
     out = tmp_path / "head"
-    usdio.publish(out, make_asset_data(version="1"))
+    write.write_asset(out, make_asset_data(version="1"))
     before = listing(out)
 
     def broken(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(usdio, "_write_layers", broken)
+    monkeypatch.setattr(write, "_write_layers", broken)
     with pytest.raises(RuntimeError, match="disk full"):
-        usdio.publish(out, make_asset_data(seed=1, version="2"))
+        write.write_asset(out, make_asset_data(seed=1, version="2"))
     assert listing(out) == before
-    assert usdio.open_asset(out).version == "1"
+    assert read.open_asset_view(out).version == "1"
     assert [p.name for p in tmp_path.iterdir()] == ["head"]
 
 
 def test_publish_without_an_atomic_exchange_still_replaces_the_asset(tmp_path, monkeypatch):
     out = tmp_path / "head"
-    usdio.publish(out, make_asset_data(version="1"))
-    monkeypatch.setattr(usdio, "_exchange", lambda a, b: False)   # e.g. not Linux
-    usdio.publish(out, make_asset_data(seed=2, version="2"))
-    assert usdio.open_asset(out).version == "2"
+    write.write_asset(out, make_asset_data(version="1"))
+    monkeypatch.setattr(layout, "exchange", lambda a, b: False)   # e.g. not Linux
+    write.write_asset(out, make_asset_data(seed=2, version="2"))
+    assert read.open_asset_view(out).version == "2"
     assert [p.name for p in tmp_path.iterdir()] == ["head"]
 
 
@@ -406,16 +406,16 @@ def test_publish_never_replaces_a_folder_that_is_not_an_asset(tmp_path):
     out.mkdir()
     (out / "notes.txt").write_text("precious")
     with pytest.raises(AssetError, match="not a lightstage asset"):
-        usdio.publish(out, make_asset_data())
+        write.write_asset(out, make_asset_data())
     assert (out / "notes.txt").read_text() == "precious"
 
 
 def test_republishing_updates_layers_this_process_has_open(tmp_path):
     out = tmp_path / "head"
-    usdio.publish(out, make_asset_data(version="1"))
-    view = usdio.open_asset(out)                       # holds the version-1 layers
-    usdio.publish(out, make_asset_data(seed=5, version="2"))
-    assert usdio.open_asset(out).version == "2"
+    write.write_asset(out, make_asset_data(version="1"))
+    view = read.open_asset_view(out)                       # holds the version-1 layers
+    write.write_asset(out, make_asset_data(seed=5, version="2"))
+    assert read.open_asset_view(out).version == "2"
     assert view.stage.GetDefaultPrim().GetAssetInfoByKey("version") == "2"
 
 
@@ -423,7 +423,7 @@ def test_republishing_updates_layers_this_process_has_open(tmp_path):
 KILL_SCRIPT = """
     import sys, time
     sys.path.insert(0, {tests!r})
-    from lightstage.asset import usdio
+    from lightstage.asset import layout, write
     from lightstage.core import imageio
     from test_usdio import make_asset_data
     phase = sys.argv[2]
@@ -431,21 +431,21 @@ KILL_SCRIPT = """
         print(where, flush=True)
         time.sleep(60)
     if phase == "files":
-        write, count = imageio.write_image, [0]
+        write_image, count = imageio.write_image, [0]
         def slow_write(*a, **k):
-            write(*a, **k)
+            write_image(*a, **k)
             count[0] += 1
             if count[0] == 3:
                 pause("files")
         imageio.write_image = slow_write
     elif phase == "layers":
-        swap = usdio._swap_into_place
-        usdio._swap_into_place = lambda tmp, out: (pause("layers"), swap(tmp, out))
+        swap = layout.swap_into_place
+        layout.swap_into_place = lambda tmp, out: (pause("layers"), swap(tmp, out))
     elif phase == "swapped":
-        discard = usdio._discard
-        usdio._discard = lambda tmp: (pause("swapped"), discard(tmp))
+        discard = layout.discard
+        layout.discard = lambda tmp: (pause("swapped"), discard(tmp))
     print("start", flush=True)
-    usdio.publish(sys.argv[1], make_asset_data(seed=7, version="2"))
+    write.write_asset(sys.argv[1], make_asset_data(seed=7, version="2"))
     print("done", flush=True)
 """
 
@@ -468,7 +468,7 @@ def _wait_for(proc: subprocess.Popen, marker: str) -> None:
 def test_a_kill_during_publish_leaves_a_complete_asset(tmp_path, phase, survivor):
     from lightstage.asset.validate import errors_of, validate
     out = tmp_path / "head"
-    usdio.publish(out, make_asset_data(version="1"))
+    write.write_asset(out, make_asset_data(version="1"))
     complete = listing(out)
     proc = _publish_in_child(out, phase)
     try:
@@ -479,21 +479,21 @@ def test_a_kill_during_publish_leaves_a_complete_asset(tmp_path, phase, survivor
     assert proc.returncode == -signal.SIGKILL
     # the asset is one complete version, nothing stray inside it
     assert listing(out) == complete
-    assert usdio.open_asset(out).version == survivor
+    assert read.open_asset_view(out).version == survivor
     assert errors_of(validate(out)) == []
     leftovers = [p for p in tmp_path.iterdir() if p.name.startswith(".head.publish-")]
     assert len(leftovers) == 1                           # the killed publish's hidden folder
     # the next publish removes it
-    usdio.publish(out, make_asset_data(seed=9, version="3"))
+    write.write_asset(out, make_asset_data(seed=9, version="3"))
     assert [p.name for p in tmp_path.iterdir()] == ["head"]
-    assert usdio.open_asset(out).version == "3"
+    assert read.open_asset_view(out).version == "3"
 
 
 @pytest.mark.slow
 def test_kills_at_random_times_never_break_the_asset(tmp_path):
     from lightstage.asset.validate import errors_of, validate
     out = tmp_path / "head"
-    usdio.publish(out, make_asset_data(version="1"))
+    write.write_asset(out, make_asset_data(version="1"))
     complete = listing(out)
     rng = np.random.default_rng(11)
     # time one whole child publish to spread the kills over it
@@ -511,7 +511,7 @@ def test_kills_at_random_times_never_break_the_asset(tmp_path):
         proc.kill()
         proc.wait(timeout=60)
         assert listing(out) == complete
-        seen.add(usdio.open_asset(out).version)
+        seen.add(read.open_asset_view(out).version)
         assert errors_of(validate(out)) == []
     assert seen <= {"1", "2"}
 
@@ -565,7 +565,7 @@ def _k_attribute(prim, layer):
 
 
 def _newer_version(prim, layer):
-    prim.attributes["lightStage:schemaVersion"].default = usdio.SCHEMA_VERSION + 1
+    prim.attributes["lightStage:schemaVersion"].default = names.SCHEMA_VERSION + 1
 
 
 def _target_mesh(prim, layer):
@@ -633,7 +633,7 @@ def test_open_asset_refuses_a_newer_layout(published, tmp_path):
     copy = _corrupt_copy(root, tmp_path)
     _edit_field(copy, _newer_version)
     with pytest.raises(AssetError, match="schemaVersion 2; this lightstage reads up to 1"):
-        usdio.open_asset(copy)
+        read.open_asset_view(copy)
 
 
 def test_validate_reports_usd_rules_too(published, tmp_path, capsys):

@@ -23,7 +23,7 @@ import pytest
 
 from lightstage.core import colour, imageio
 from lightstage.relight import environment
-from lightstage.asset import plugin_path, usdio
+from lightstage.asset import plugin_path, read
 from lightstage_tools.viewer.launch import CHROMIUM, CHROMIUM_ARGS, viewer_process
 
 RES = (360, 240)          # 3:2 from 4:3 capture cameras: the aperture conform is exercised too
@@ -215,13 +215,13 @@ def test_page_shows_the_asset_and_a_drag_turns_the_environment(page, asset, tmp_
     s = state(page)
     assert (s["exposure"], s["intensity"], s["view"]) == (0.5, 1.25, view)
     shown = canvas(page)
-    cam = usdio.open_asset(asset).cameras[0]
+    cam = read.open_asset_view(asset).cameras[0]
     assert s["camera"] == cam.name
     ref = reference_stage(tmp_path / "ref.usda", asset, cam, s["env"], s["rotation"],
                           s["exposure"], s["intensity"])
     assert_same_8bit(shown, render_png(ref, tmp_path / "ref.png", view), "view vs render")
     # the light map beside the image: the environment projected on the asset's basis
-    basis = usdio.open_asset(asset).basis
+    basis = read.open_asset_view(asset).basis
     env = environment.load(s["env"]).rotated(s["rotation"]).exposed(0.5).scaled(1.25)
     img = environment.light_map_image(basis, environment.project(env, basis), 256)
     want = np.rint(np.clip(colour.display(img, colour.LINEAR_REC709, s["display"], view), 0, 1)
@@ -264,7 +264,7 @@ def test_orbit_view_and_exported_layers_reproduce_the_view(page, tmp_path):
 
 @pytest.mark.slow
 def test_wipe_against_a_lights_captured_frame(page, asset, tmp_path):
-    view = usdio.open_asset(asset)
+    view = read.open_asset_view(asset)
     cam = view.cameras[0]
     # the light nearest the camera's direction lights the face it sees
     light = int(view.basis.nearest(cam.centre / np.linalg.norm(cam.centre)))
@@ -313,7 +313,7 @@ def test_dropped_and_typed_environments(page, asset, tmp_path):
     assert page.locator("#env option:checked").inner_text() == "patch.hdr (dropped)"
     shown = canvas(page)
     assert np.abs(shown.astype(int) - before.astype(int)).max() > 10
-    cam = usdio.open_asset(asset).cameras[0]
+    cam = read.open_asset_view(asset).cameras[0]
     ref = reference_stage(tmp_path / "patch.usda", asset, cam, path, s["rotation"],
                           s["exposure"], s["intensity"])
     assert_same_8bit(shown, render_png(ref, tmp_path / "patch.png"), "dropped environment")

@@ -11,7 +11,7 @@ list of prim types and API schemas, once, on first use (e.g. the first ``Usd.Sta
 - and, when ``pxr`` is already imported, registers the folder with ``Plug.Registry`` directly,
   which works as long as the schema registry is not built yet.
 
-:func:`require` says whether that worked. ``lightstage.asset.usdio`` calls :func:`register` on import
+:func:`require` says whether that worked. ``lightstage.asset.names`` calls :func:`register` on import
 and the ``lightstage`` command calls it before running a subcommand.
 
 The folder is the package's own copy (``lightstage/plugin/lightStage``, for installs that are
@@ -73,6 +73,6 @@ def require(error=None) -> None:
     if d is None:
         raise error(None, "the lightStage USD plugin is not built: run `make schema`")
     raise error(d, "USD does not know the lightStage schema: its schema registry was built "
-                   "before the plugin was registered; import lightstage.asset.usdio (or call "
+                   "before the plugin was registered; import lightstage.asset.names (or call "
                    "lightstage.asset.plugin_path.register()) before using pxr.Usd, or set "
                    f"PXR_PLUGINPATH_NAME={d}")

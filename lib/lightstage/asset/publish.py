@@ -7,7 +7,7 @@ published as a USD asset.
 2. **Compress** (:func:`lightstage.texture.compress.compress_layer`): per layer, tile by tile, the
    diffuse and specular parts as coefficient images and bases (``pca`` per 64-texel tile, or
    the paper's ``dct``); the shadow maps packed in bits.
-3. **Publish** (:func:`lightstage.asset.usdio.publish`): a layered LightStageReflectanceField (one
+3. **Publish** (:func:`lightstage.asset.write.write_asset`): a layered LightStageReflectanceField (one
    LightStageFieldLayer per camera) bound to the mesh, written aside, validated and swapped
    into place atomically, so a failure or a kill leaves the previous version intact.
 
@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from lightstage.texture import compress
-from lightstage.asset import usdio
+from lightstage.asset import write
+from lightstage.asset.names import MAP_KEYS
 from lightstage.texture.bake import Baker
 from lightstage.core.errors import LightstageError
 from lightstage.field.store import ReflectanceField
@@ -105,16 +106,16 @@ def asset_folder(out) -> Path:
 def publish_layers(field: ReflectanceField, baker: Baker, layers: list[compress.CompressedLayer],
                    out, options: PublishOptions) -> Path:
     """Publish compressed layers (with the bake's maps) as the asset folder ``out``."""
-    return usdio.publish(asset_folder(out), asset_data(field, baker, layers, baker.maps(),
+    return write.write_asset(asset_folder(out), asset_data(field, baker, layers, baker.maps(),
                                                        options))
 
 
 def asset_data(field: ReflectanceField, baker: Baker, layers: list[compress.CompressedLayer],
-               maps: dict[str, np.ndarray], options: PublishOptions) -> usdio.AssetData:
-    """The :class:`lightstage.asset.usdio.AssetData` of a baked and compressed field."""
+               maps: dict[str, np.ndarray], options: PublishOptions) -> write.AssetData:
+    """The :class:`lightstage.asset.write.AssetData` of a baked and compressed field."""
     layer_data = []
     for layer in layers:
-        layer_data.append(usdio.LayerData(
+        layer_data.append(write.LayerData(
             camera=field.camera(layer.camera),
             coverage=layer.weight,
             diffuse_coefficients=_half(layer.diffuse.coefficients),
@@ -137,9 +138,9 @@ def asset_data(field: ReflectanceField, baker: Baker, layers: list[compress.Comp
             capture.pop(key, None)
         else:
             capture[key] = value
-    return usdio.AssetData(
+    return write.AssetData(
         mesh=baker.mesh, texel_resolution=baker.texel_resolution, basis=field.basis,
-        maps={k: v for k, v in maps.items() if k in usdio.MAP_KEYS},
+        maps={k: v for k, v in maps.items() if k in MAP_KEYS},
         compression=options.compression, k=int(options.k),
         tile_size=int(compress.PCA_TILE if options.compression == "pca" else 0),
         light_color=tuple(float(c) for c in attrs.get("light_color_divided", (1, 1, 1))),
@@ -148,11 +149,11 @@ def asset_data(field: ReflectanceField, baker: Baker, layers: list[compress.Comp
         version=str(options.version), layers=layer_data)
 
 
-def _half(coefficients: np.ndarray) -> usdio.TextureData:
-    return usdio.TextureData(pixels=coefficients, dtype="half")
+def _half(coefficients: np.ndarray) -> write.TextureData:
+    return write.TextureData(pixels=coefficients, dtype="half")
 
 
-def _bases(component: compress.Component) -> usdio.BasesData:
+def _bases(component: compress.Component) -> write.BasesData:
     """Bases (and mean) as half floats, as the asset stores them."""
     mean = None if component.mean is None else component.mean.astype(np.float16)
-    return usdio.BasesData(bases=component.bases.astype(np.float16), mean=mean)
+    return write.BasesData(bases=component.bases.astype(np.float16), mean=mean)

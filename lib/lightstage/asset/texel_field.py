@@ -1,7 +1,7 @@
 """A published asset's texel field: reading it, decoding it, relighting it in texture space.
 
-:func:`open_asset` reads a published asset (:func:`lightstage.asset.usdio.open_asset`) into a
-:class:`TexelAsset`: the light basis, the fitted maps, the mesh and its texel geometry
+:func:`open_texel_asset` reads a published asset (:func:`lightstage.asset.read.open_asset_view`)
+into a :class:`TexelAsset`: the light basis, the fitted maps, the mesh and its texel geometry
 (recomputed from the published mesh with :func:`lightstage.texture.space.texel_geometry`, which is
 deterministic: the bake used the same float32 mesh), and one :class:`TexelLayer` per source
 camera (or one for a field published without layers). A layer decodes its texels
@@ -19,11 +19,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from lightstage.asset import usdio
+from lightstage.asset import read
 from lightstage.texture.bake import WHITE, Baker, LayerTile
 from lightstage.texture.compress import Component, blend, unpack_bits
 from lightstage.core.errors import AssetError, LightstageError
-from lightstage.field.store import Tile
+from lightstage.field.store import Tile, tile_grid
 from lightstage.relight.weighted_sum import relight_functions
 from lightstage.relight.lighting import Relightable
 from lightstage.texture.space import TexelGeometry, texel_geometry
@@ -60,7 +60,7 @@ class TexelLayer:
     camera_name:  the source camera's name; ``camera`` its model (None if unknown)
     """
 
-    def __init__(self, asset: "TexelAsset", view: usdio.LayerView | None):
+    def __init__(self, asset: "TexelAsset", view: read.LayerView | None):
         self.asset = asset
         self._view = view
         if view is None:                                  # a field published without layers
@@ -204,12 +204,12 @@ class TexelLayer:
 class TexelAsset:
     """A published asset's texel field (see the module doc).
 
-    view:               the :class:`lightstage.asset.usdio.AssetView` it was read from
+    view:               the :class:`lightstage.asset.read.AssetView` it was read from
     basis, color_space, texel_resolution, compression, k, tile_size: the field's
     layers:             one :class:`TexelLayer` per source camera
     """
 
-    def __init__(self, view: usdio.AssetView):
+    def __init__(self, view: read.AssetView):
         self.view = view
         self.path = view.root
         if view.basis is None:
@@ -231,7 +231,6 @@ class TexelAsset:
 
     def tiles(self, tile: int | None = None) -> list[Tile]:
         """Row-major texel tiles (default: the compression's tile, else 64)."""
-        from lightstage.field.store import tile_grid
         W, H = self.texel_resolution
         return tile_grid(H, W, int(tile or self.tile_size or 64))
 
@@ -262,9 +261,9 @@ class TexelAsset:
                      [layer.weight for layer in self.layers])
 
 
-def open_asset(path) -> TexelAsset:
+def open_texel_asset(path) -> TexelAsset:
     """Read a published asset (its folder or root layer) as a :class:`TexelAsset`."""
-    return TexelAsset(usdio.open_asset(path))
+    return TexelAsset(read.open_asset_view(path))
 
 
 def relight_baked(baker: Baker, weights: np.ndarray) -> np.ndarray:
@@ -291,7 +290,7 @@ class AssetRelightable(Relightable):
         if clothing_color is not None:
             raise LightstageError(path, "--clothing-color needs a field made by "
                                         "'lightstage clothing', not a published asset")
-        self.asset = open_asset(path)
+        self.asset = open_texel_asset(path)
         self.basis = self.asset.basis
         self.color_space = self.asset.color_space
         self.views = [TEXTURE_VIEW]

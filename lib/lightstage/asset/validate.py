@@ -24,12 +24,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from lightstage.asset import usdio
+from lightstage.asset import layout, names, plugin_path, read
+from lightstage.asset.names import Tokens
 from lightstage.core import imageio
 from lightstage.core.errors import AssetError
 
@@ -57,9 +59,9 @@ def errors_of(findings: list[Finding]) -> list[Finding]:
 def validate(path, usd_rules: bool = True) -> list[Finding]:
     """Every finding for the asset at ``path`` (its root layer or folder). An asset that
     cannot be opened at all raises :class:`~lightstage.core.errors.AssetError`."""
-    usdio.plugin_path.require(AssetError)
-    root = usdio.asset_root(path)
-    stage = usdio.open_stage(root)
+    plugin_path.require(AssetError)
+    root = layout.asset_root(path)
+    stage = read.open_stage(root)
     findings = usd_findings(stage) if usd_rules else []
     findings += schema_findings(stage, root)
     return findings
@@ -106,33 +108,33 @@ class _Collector:
 def schema_findings(stage, root: Path) -> list[Finding]:
     """The lightStage schema's checks (see the module docstring)."""
     c = _Collector()
-    fields, meshes = usdio.find_field(stage)
+    fields, meshes = read.find_field(stage)
     if not stage.GetDefaultPrim():
         c.error("the stage has no defaultPrim")
     elif stage.GetDefaultPrim().GetMetadata("kind") != "component":
         c.warning(f"{stage.GetDefaultPrim().GetPath()} is not of kind 'component'")
     if len(fields) != 1:
-        c.error(f"expected exactly one {usdio.FIELD_TYPE} prim, found {len(fields)}")
+        c.error(f"expected exactly one {names.FIELD_TYPE} prim, found {len(fields)}")
         return c.findings
     field = fields[0]
     at = field.GetPath()
     get = lambda name: field.GetAttribute(name).Get()  # noqa: E731
 
-    version = get("lightStage:schemaVersion")
-    if version is None or int(version) > usdio.SCHEMA_VERSION:
+    version = get(Tokens.schemaVersion)
+    if version is None or int(version) > names.SCHEMA_VERSION:
         c.error(f"{at}: lightStage:schemaVersion {version} is newer than this reader "
-                f"({usdio.SCHEMA_VERSION})")
-    texels = tuple(int(x) for x in get("lightStage:texelResolution"))
+                f"({names.SCHEMA_VERSION})")
+    texels = tuple(int(x) for x in get(Tokens.texelResolution))
     if min(texels) < 1:
         c.error(f"{at}: lightStage:texelResolution {texels} is not set (must be positive)")
     n = _check_basis(c, field)
     _check_binding(c, stage, field, meshes, texels)
-    method = get("lightStage:compression:method")
-    k = int(get("lightStage:compression:k"))
-    tile = int(get("lightStage:compression:tileSize"))
-    if method not in usdio.COMPRESSION_METHODS:
+    method = get(Tokens.compressionMethod)
+    k = int(get(Tokens.compressionK))
+    tile = int(get(Tokens.compressionTileSize))
+    if method not in names.COMPRESSION_METHODS:
         c.error(f"{at}: lightStage:compression:method {method!r} is not one of "
-                f"{', '.join(usdio.COMPRESSION_METHODS)}")
+                f"{', '.join(names.COMPRESSION_METHODS)}")
     if k < 1:
         c.error(f"{at}: lightStage:compression:k = {k}; it must be at least 1")
     if tile < 0:
@@ -140,13 +142,13 @@ def schema_findings(stage, root: Path) -> list[Finding]:
     if method == "none" and n and k not in (n, 3 * n):
         c.error(f"{at}: compression 'none' stores the functions themselves: k must be n = {n} "
                 f"or 3 n = {3 * n}, not {k}")
-    colour = np.asarray(get("lightStage:lightColor"), dtype=np.float64)
+    colour = np.asarray(get(Tokens.lightColor), dtype=np.float64)
     if not np.all(np.isfinite(colour)) or np.any(colour <= 0):
         c.error(f"{at}: lightStage:lightColor {tuple(colour)} must be positive")
-    eta = float(get("lightStage:eta"))
+    eta = float(get(Tokens.eta))
     if not 1.0 < eta < 3.0:
         c.warning(f"{at}: lightStage:eta = {eta} is not a plausible index of refraction")
-    layers = usdio.layer_prims(field)
+    layers = read.layer_prims(field)
     if min(texels) >= 1 and k >= 1:
         _check_files(c, field, root, texels, n, k, tile, method, layered=bool(layers))
         _check_layers(c, field, layers, root, texels, n, k, tile, method)
@@ -158,35 +160,35 @@ def _check_layers(c: _Collector, field, layers, root: Path, texels, n: int, k: i
                   method: str) -> None:
     """Each layer of a layered field: its type and place, its camera, its files."""
     at = field.GetPath()
-    cameras = list(field.GetAttribute("lightStage:provenance:cameras").Get() or [])
+    cameras = list(field.GetAttribute(Tokens.provenanceCameras).Get() or [])
     seen = set()
     for layer in layers:
-        if not layer or layer.GetTypeName() != usdio.LAYER_TYPE:
+        if not layer or layer.GetTypeName() != names.LAYER_TYPE:
             c.error(f"{at}: lightStage:layers targets "
                     f"{layer.GetPath() if layer else 'a missing prim'}, which is not a "
-                    f"{usdio.LAYER_TYPE}")
+                    f"{names.LAYER_TYPE}")
             continue
         if layer.GetPath().GetParentPath() != at:
             c.warning(f"{layer.GetPath()}: a layer should be a child of its field {at}")
-        camera = layer.GetAttribute("lightStage:layer:camera").Get() or ""
+        camera = layer.GetAttribute(Tokens.layerCamera).Get() or ""
         if camera not in cameras:
             c.error(f"{layer.GetPath()}: lightStage:layer:camera {camera!r} is not one of the "
                     f"field's lightStage:provenance:cameras ({', '.join(cameras) or 'none'})")
         if camera in seen:
             c.warning(f"{layer.GetPath()}: camera {camera!r} has more than one layer")
         seen.add(camera)
-        _check_files(c, layer, root, texels, n, k, tile, method, roles=usdio.LAYER_FILES,
-                     required=usdio.LAYER_REQUIRED, coverage_threshold=0.0)
+        _check_files(c, layer, root, texels, n, k, tile, method, roles=names.LAYER_FILES,
+                     required=names.LAYER_REQUIRED, coverage_threshold=0.0)
 
 
 def _check_basis(c: _Collector, field) -> int:
     """Directions vs solid angles vs grid; unit directions. Returns n (0 if unusable)."""
     at = field.GetPath()
-    directions = np.asarray(field.GetAttribute("lightStage:basis:directions").Get() or [],
+    directions = np.asarray(field.GetAttribute(Tokens.basisDirections).Get() or [],
                             dtype=np.float64).reshape(-1, 3)
-    solid = np.asarray(field.GetAttribute("lightStage:basis:solidAngles").Get() or [],
+    solid = np.asarray(field.GetAttribute(Tokens.basisSolidAngles).Get() or [],
                        dtype=np.float64)
-    grid = tuple(int(x) for x in field.GetAttribute("lightStage:basis:grid").Get())
+    grid = tuple(int(x) for x in field.GetAttribute(Tokens.basisGrid).Get())
     n = len(directions)
     if n == 0:
         c.error(f"{at}: lightStage:basis:directions is empty")
@@ -213,35 +215,35 @@ def _check_binding(c: _Collector, stage, field, meshes, texels) -> None:
     bound = []
     for prim in meshes:
         if not prim.IsA(UsdGeom.Mesh):
-            c.error(f"{prim.GetPath()}: {usdio.BINDING_API} is applied to a "
+            c.error(f"{prim.GetPath()}: {names.BINDING_API} is applied to a "
                     f"{prim.GetTypeName() or 'typeless prim'}, but only meshes can carry it")
             continue
-        targets = prim.GetRelationship("lightStage:field").GetTargets()
+        targets = prim.GetRelationship(Tokens.field).GetTargets()
         if len(targets) != 1:
             c.error(f"{prim.GetPath()}: lightStage:field has {len(targets)} targets, expected 1")
             continue
         target = stage.GetPrimAtPath(targets[0])
-        if not target or target.GetTypeName() != usdio.FIELD_TYPE:
+        if not target or target.GetTypeName() != names.FIELD_TYPE:
             c.error(f"{prim.GetPath()}: lightStage:field targets {targets[0]}, which is not a "
-                    f"{usdio.FIELD_TYPE}")
+                    f"{names.FIELD_TYPE}")
             continue
         if target.GetPath() != field.GetPath():
             continue
         bound.append(prim)
         binding_texels = tuple(int(x) for x in
-                               prim.GetAttribute("lightStage:texelResolution").Get())
+                               prim.GetAttribute(Tokens.texelResolution).Get())
         if binding_texels != texels:
             c.error(f"{prim.GetPath()}: lightStage:texelResolution {binding_texels} differs from "
                     f"the field's {texels}")
         _check_uvs(c, prim)
     if not bound:
-        c.error(f"no mesh has {usdio.BINDING_API} applied with lightStage:field targeting "
+        c.error(f"no mesh has {names.BINDING_API} applied with lightStage:field targeting "
                 f"{field.GetPath()}")
 
 
 def _check_uvs(c: _Collector, prim) -> None:
     from pxr import UsdGeom
-    name = prim.GetAttribute("lightStage:uvPrimvar").Get() or "st"
+    name = prim.GetAttribute(Tokens.uvPrimvar).Get() or "st"
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
     if not primvar or not primvar.HasValue():
         c.error(f"{prim.GetPath()}: no UVs under the declared primvar 'primvars:{name}'")
@@ -269,13 +271,13 @@ def _check_uvs(c: _Collector, prim) -> None:
 def _check_files(c: _Collector, field, root: Path, texels, n: int, k: int, tile: int,
                  method: str, roles=None, required=None, layered: bool = False,
                  coverage_threshold: float = 0.5) -> None:
-    """The files of the field prim (or, with ``roles=usdio.LAYER_FILES``, of a layer):
+    """The files of the field prim (or, with ``roles=names.LAYER_FILES``, of a layer):
     present, readable, of the texel resolution and channel count they must have; bases
     consistent with k, n and the tiles. ``layered``: the field's per-camera files are in its
     layers (they must not be set on the field). Unit vectors are checked where the
     coverage exceeds ``coverage_threshold``."""
-    roles = usdio.FILES if roles is None else roles
-    required = usdio.REQUIRED if required is None else required
+    roles = names.FILES if roles is None else roles
+    required = names.REQUIRED if required is None else required
     at = field.GetPath()
     width, height = texels
     present = {}
@@ -283,11 +285,11 @@ def _check_files(c: _Collector, field, root: Path, texels, n: int, k: int, tile:
     for key, role in roles.items():
         value = field.GetAttribute(role.attribute).Get()
         if value is None or not value.path:
-            if key in required and not (layered and key in usdio.PER_LAYER):
+            if key in required and not (layered and key in names.PER_LAYER):
                 c.error(f"{at}: {role.attribute} is not set (every "
-                        f"{'layer' if roles is usdio.LAYER_FILES else 'asset'} needs it)")
+                        f"{'layer' if roles is names.LAYER_FILES else 'asset'} needs it)")
             continue
-        if layered and key in usdio.PER_LAYER:
+        if layered and key in names.PER_LAYER:
             c.error(f"{at}: {role.attribute} is set on a layered field; each layer carries "
                     "its own")
         if not value.resolvedPath:
@@ -309,7 +311,7 @@ def _check_files(c: _Collector, field, root: Path, texels, n: int, k: int, tile:
         if (info.width, info.height) != (width, height):
             c.error(f"{rel}: is {info.width} x {info.height}, the texel resolution is "
                     f"{width} x {height}")
-        want = usdio.expected_channels(key, n, k)
+        want = names.expected_channels(key, n, k)
         if key.endswith("_coefficients") and method == "dct" and info.channels in (k, 3 * k):
             pass  # k frequencies per colour channel; checked against the bases below
         elif info.channels != want:
@@ -360,7 +362,7 @@ def _check_bases(c: _Collector, path: Path, root: Path, n: int, k: int, tile: in
     if len(bases) not in (3, 4):
         c.error(f"{rel}: bases have shape {bases}, expected (k, n, C) or (tiles, k, n, C)")
         return
-    if bases[-3] not in usdio.bases_counts(method, k, bases[-1]):
+    if bases[-3] not in names.bases_counts(method, k, bases[-1]):
         c.error(f"{rel}: holds {bases[-3]} bases but lightStage:compression:k is {k}"
                 + (f" (dct: k or {bases[-1]} k)" if method == "dct" else ""))
     if bases[-2] != n:
@@ -383,7 +385,6 @@ def _bases_shapes(path: Path):
     """Shapes of the bases (and mean) without reading the arrays."""
     if path.suffix.lower() == ".npy":
         return np.load(path, mmap_mode="r").shape, None
-    import zipfile
     with zipfile.ZipFile(path) as z:
         shapes = {}
         for name in ("bases", "mean"):
@@ -433,8 +434,8 @@ def _check_unit_maps(c: _Collector, present: dict, root: Path,
 
 def _check_provenance(c: _Collector, field) -> None:
     at = field.GetPath()
-    names = list(field.GetAttribute("lightStage:provenance:cameras").Get() or [])
-    models = list(field.GetAttribute("lightStage:provenance:cameraModels").Get() or [])
+    names = list(field.GetAttribute(Tokens.provenanceCameras).Get() or [])
+    models = list(field.GetAttribute(Tokens.provenanceCameraModels).Get() or [])
     if len(names) != len(models):
         c.error(f"{at}: {len(names)} provenance camera name(s) but {len(models)} camera "
                 "model(s)")
@@ -451,7 +452,7 @@ def _check_provenance(c: _Collector, field) -> None:
         if K.shape != (3, 3) or pose.shape != (4, 4) or len(size) != 2:
             c.error(f"{at}: camera model of {name!r} needs K 3x3, world_to_camera 4x4 and "
                     "size [width, height]")
-    capture = field.GetAttribute("lightStage:provenance:capture").Get()
+    capture = field.GetAttribute(Tokens.provenanceCapture).Get()
     if capture:
         try:
             if not isinstance(json.loads(capture), dict):

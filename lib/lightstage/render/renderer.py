@@ -83,8 +83,8 @@ class FaceAsset:
     per-layer lighting caches."""
 
     def __init__(self, path):
-        from lightstage.asset.texel_field import open_asset
-        self.asset = open_asset(path)
+        from lightstage.asset.texel_field import open_texel_asset
+        self.asset = open_texel_asset(path)
         self.basis: LightBasis = self.asset.basis
         self.geometry = self.asset.geometry()
         self.mesh: Mesh = self.asset.mesh()

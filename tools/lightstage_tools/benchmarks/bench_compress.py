@@ -81,7 +81,7 @@ def table(work: Path, report=None) -> list[dict]:
             t0 = time.perf_counter()
             root = publish_field(field_path, out, PublishOptions(compression=method, k=k))
             seconds = time.perf_counter() - t0
-            asset = texrelight.open_asset(root)
+            asset = texrelight.open_texel_asset(root)
             relit = asset.relight(weights)
             covered = asset.image("coverage")[..., 0] > 0
             values = [psnr(relit[i], reference[i], covered) for i in range(len(names))]
@@ -124,7 +124,7 @@ def big_texture(work: Path, report) -> None:
     root = publish_field(field_path, out, PublishOptions(resolution=BIG))
     report.add(f"publish {BIG}x{BIG} texels ({DEFAULT_METHOD} k={DEFAULT_K}, 2 cameras)",
                time.perf_counter() - t0, "s")
-    asset = texrelight.open_asset(root)
+    asset = texrelight.open_texel_asset(root)
     _, weights = environment_weights(asset.basis)
     w1 = weights[:1]
     asset.relight(w1)                                              # read the files once

@@ -13,7 +13,8 @@ from .common import timed
 
 def asset_data(size: int = 512, k: int = 8, tile: int = 128):
     from lightstage.core import mesh as meshio
-    from lightstage.asset import usdio
+    from lightstage.asset.names import pack_shadow_bits
+    from lightstage.asset.write import AssetData, BasesData
     from lightstage.core.basis import LightBasis
     from lightstage.simulate.scene import default_mesh_path, placement
     from lightstage.texture.tangents import tangent_frames
@@ -26,34 +27,35 @@ def asset_data(size: int = 512, k: int = 8, tile: int = 128):
     _, _, normals, covered = tangent_frames(head, size, size)
     tiles = (-(-size // tile)) ** 2
     f32 = np.float32
-    return usdio.AssetData(
+    return AssetData(
         mesh=head, texel_resolution=(size, size), basis=basis,
         maps={"normal": normals, "albedo": np.full((size, size, 3), 0.5, f32),
               "coverage": covered.astype(f32), "roughness": np.full((size, size), 0.3, f32),
               "specular_energy": np.full((size, size), 0.05, f32)},
         diffuse_coefficients=rng.normal(size=(size, size, k)).astype(f32),
-        diffuse_bases=usdio.BasesData(rng.normal(size=(tiles, k, n, 3)).astype(f32),
-                                      mean=rng.normal(size=(tiles, n, 3)).astype(f32)),
+        diffuse_bases=BasesData(rng.normal(size=(tiles, k, n, 3)).astype(f32),
+                                mean=rng.normal(size=(tiles, n, 3)).astype(f32)),
         specular_coefficients=rng.normal(size=(size, size, k)).astype(f32),
         specular_bases=rng.normal(size=(tiles, k, n, 1)).astype(f32),
         specular_view_directions=normals.astype(f32),
-        shadow_maps=usdio.pack_shadow_bits(rng.random((size, size, n), dtype=f32) > 0.3),
+        shadow_maps=pack_shadow_bits(rng.random((size, size, n), dtype=f32) > 0.3),
         compression="pca", k=k, tile_size=tile)
 
 
 def run(work, report):
-    from lightstage.asset import usdio
+    from lightstage.asset.read import open_asset_view
     from lightstage.asset.validate import validate
+    from lightstage.asset.write import write_asset
     data = asset_data()
     out = work / "usd" / "head"
     shutil.rmtree(out, ignore_errors=True)
-    seconds, root = timed(usdio.publish, out, data)
+    seconds, root = timed(write_asset, out, data)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     report.add("publish head asset 512x512 texels, 2048 lights, k=8 (incl. validation)",
                seconds, "s")
     report.add("  asset size on disk", size / 2**20, "MiB")
     seconds, findings = timed(validate, root)
     report.add("validate the asset (USD rules + schema checks)", seconds, "s")
-    seconds, _ = timed(usdio.open_asset, root, repeat=3)
-    report.add("open_asset (metadata and paths)", seconds, "s")
+    seconds, _ = timed(open_asset_view, root, repeat=3)
+    report.add("open_asset_view (metadata and paths)", seconds, "s")
     shutil.rmtree(out.parent, ignore_errors=True)

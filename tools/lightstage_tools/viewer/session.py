@@ -221,10 +221,10 @@ class ViewSession:
     def __init__(self, asset, resolution: tuple[int, int] = (720, 480), ocio=None, env=None):
         plugin_path.register()
         from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender
-        from lightstage.asset import usdio
+        from lightstage.asset.read import open_asset_view
         from lightstage.render.renderer import Renderer
         from lightstage.render.scene import SceneReader
-        self.view = usdio.open_asset(asset)
+        self.view = open_asset_view(asset)
         self.asset_path = Path(self.view.root).resolve()
         self.basis = self.view.basis
         self.color_space = self.view.color_space

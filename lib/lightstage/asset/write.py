@@ -1,41 +1,36 @@
-"""Publishing and opening lightstage assets: a USD component with its reflectance field.
+"""Writing a lightstage asset: a USD component with its reflectance field.
 
-An asset is a folder named for the asset, written by :func:`publish` from an
-:class:`AssetData` and read back by :func:`open_asset`::
+:func:`write_asset` writes an :class:`AssetData` (what the engineers upstream hand over:
+arrays, or files already written) as the asset ``out``; :mod:`lightstage.asset.read` reads it
+back. What is written::
 
-    head/                            the asset, replaced as a whole (atomically) by publish
-      head.usd                       root layer (crate): /head, kind component, assetInfo,
-                                     extentsHint, and a payload holding everything else
-      head_payload.usd               payload layer (crate):
-                                       /head/Geom/face      Mesh, LightStageFieldBindingAPI,
-                                                            the preview material bound
-                                       /head/field          LightStageReflectanceField
-                                       /head/Looks/preview  UsdPreviewSurface material
-      field/diffuse_coefficients.exr k-channel tiled half EXR (and specular_coefficients.exr)
-      field/diffuse_bases.npy        the bases (.npy, or .npz with a mean; and specular_...)
-      field/specular_view_directions.exr, field/shadow_maps.exr
-      field/<layer>/...              or, for a layered field (one LightStageFieldLayer prim per
-                                     source camera, /head/field/<layer>), the same files per
-                                     layer plus coverage.exr (the camera's blend weight)
-      maps/normal.exr, albedo.exr, roughness.exr, specular_energy.exr, alpha0.exr, ...
-      preview/normal_tangent.exr     what the preview material reads: tangent-space normals,
-      preview/roughness.exr          UsdPreviewSurface roughness (sqrt of the Beckmann slope)
+    NAME.usd                       root layer (crate): /NAME, kind component, assetInfo,
+                                   extentsHint, and a payload holding everything else
+    NAME_payload.usd               payload layer (crate):
+                                     /NAME/Geom/face      Mesh, LightStageFieldBindingAPI,
+                                                          the preview material bound
+                                     /NAME/field          LightStageReflectanceField
+                                     /NAME/Looks/preview  UsdPreviewSurface material
+    field/diffuse_coefficients.exr k-channel tiled half EXR (and specular_coefficients.exr)
+    field/diffuse_bases.npy        the bases (.npy, or .npz with a mean; and specular_...)
+    field/specular_view_directions.exr, field/shadow_maps.exr
+    field/<layer>/...              or, for a layered field (one LightStageFieldLayer prim per
+                                   source camera, /NAME/field/<layer>), the same files per
+                                   layer plus coverage.exr (the camera's blend weight)
+    maps/normal.exr, albedo.exr, roughness.exr, specular_energy.exr, alpha0.exr, ...
+    preview/normal_tangent.exr     what the preview material reads: tangent-space normals,
+    preview/roughness.exr          UsdPreviewSurface roughness (sqrt of the Beckmann slope)
 
-Every file is referenced by a relative asset path (``./maps/albedo.exr``), so the folder can be
-moved or copied as a whole. Images follow the texel convention of
-:mod:`lightstage.texture.tangents` (row 0 is the top, at ``v`` near 1), as UsdUVTexture reads them.
-
-Importing this module registers the lightStage schema plugin (:mod:`lightstage.asset.plugin_path`)
-before ``pxr`` builds its schema registry.
+(where each goes on disk: :mod:`lightstage.asset.layout`). Every file is referenced by a
+relative asset path (``./maps/albedo.exr``). Images follow the texel convention of
+:mod:`lightstage.texture.tangents` (row 0 is the top, at ``v`` near 1), as UsdUVTexture reads
+them. Every schema attribute is authored through :func:`_set`, which refuses a name the
+schema does not declare.
 """
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
-import ctypes.util
 import datetime
-import errno
 import json
 import os
 import shutil
@@ -47,136 +42,25 @@ from typing import Union
 import numpy as np
 
 from lightstage import __version__
-from lightstage.asset import plugin_path
-
-plugin_path.register()  # before the first ``from pxr import Usd`` of this process, if any
-
+from lightstage.asset import layout, plugin_path
+from lightstage.asset.names import (BINDING_API, COMPRESSION_METHODS, DEFAULT_COLOR_SPACE,
+                                    DEFAULT_EXR_TILE, FIELD_TYPE, FILES, LAYER_FILES, LAYER_REQUIRED,
+                                    LAYER_TYPE, MAP_KEYS, PER_LAYER, PREVIEW_FILES, REQUIRED,
+                                    SCHEMA_VERSION, FileRole, Tokens, bases_counts, camera_model,
+                                    expected_channels, layer_prim_name)
+from lightstage.asset.read import reload_cached_layers
+from lightstage.asset.validate import errors_of, validate
 from lightstage.core import imageio
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.core.errors import AssetError
 from lightstage.core.log import get_logger
 from lightstage.core.mesh import Mesh
+from lightstage.texture.tangents import rasterize_uvs, tangent_space_normals
 
 log = get_logger(__name__)
 
-#: the schema's names, as registered by the plugin
-FIELD_TYPE = "LightStageReflectanceField"
-LAYER_TYPE = "LightStageFieldLayer"
-BINDING_API = "LightStageFieldBindingAPI"
-#: the version of the layout this module writes and reads (lightStage:schemaVersion)
-SCHEMA_VERSION = 1
-COMPRESSION_METHODS = ("none", "pca", "dct")
-DEFAULT_COLOR_SPACE = "Linear Rec.709 (sRGB)"
-#: tile edge of the coefficient EXRs when the compression has no tiles of its own
-DEFAULT_EXR_TILE = 64
 
-
-@dataclass(frozen=True)
-class FileRole:
-    """One file of the asset: the field attribute naming it, where it goes in the folder
-    (without extension), its default pixel type and whether it is an image or bases."""
-
-    attribute: str
-    stem: str
-    dtype: str = "half"
-    kind: str = "image"            # "image" (an EXR) or "bases" (.npy / .npz)
-    tiled: bool = False
-
-
-#: every file of the reflectance field, by the key AssetData and AssetView use for it
-FILES: dict[str, FileRole] = {
-    "diffuse_coefficients": FileRole("lightStage:diffuse:coefficients",
-                                     "field/diffuse_coefficients", "half", tiled=True),
-    "diffuse_bases": FileRole("lightStage:diffuse:bases", "field/diffuse_bases", kind="bases"),
-    "specular_coefficients": FileRole("lightStage:specular:coefficients",
-                                      "field/specular_coefficients", "half", tiled=True),
-    "specular_bases": FileRole("lightStage:specular:bases", "field/specular_bases",
-                               kind="bases"),
-    "specular_view_directions": FileRole("lightStage:specular:viewDirections",
-                                         "field/specular_view_directions", "float"),
-    "shadow_maps": FileRole("lightStage:shadowMaps", "field/shadow_maps", "uint32"),
-    "normal": FileRole("lightStage:maps:normal", "maps/normal", "float"),
-    "albedo": FileRole("lightStage:maps:albedo", "maps/albedo", "half"),
-    "specular_intensity": FileRole("lightStage:maps:specularIntensity",
-                                   "maps/specular_intensity", "half"),
-    "specular_energy": FileRole("lightStage:maps:specularEnergy", "maps/specular_energy", "half"),
-    "roughness": FileRole("lightStage:maps:roughness", "maps/roughness", "half"),
-    "alpha0": FileRole("lightStage:maps:alpha0", "maps/alpha0", "half"),
-    "alpha1": FileRole("lightStage:maps:alpha1", "maps/alpha1", "half"),
-    "coverage": FileRole("lightStage:maps:coverage", "maps/coverage", "half"),
-}
-#: the fitted maps (AssetData.maps keys)
-MAP_KEYS = ("normal", "albedo", "specular_intensity", "specular_energy", "roughness", "alpha0",
-            "alpha1", "coverage")
-#: what every asset must have
-REQUIRED = ("diffuse_coefficients", "normal", "albedo", "coverage")
-#: the files of a layer (a LightStageFieldLayer prim), by the key LayerData and LayerView use;
-#: stems relative to the layer's folder ``field/<layer>/``
-LAYER_FILES: dict[str, FileRole] = {
-    "coverage": FileRole("lightStage:layer:coverage", "coverage", "half"),
-    "diffuse_coefficients": FileRole("lightStage:diffuse:coefficients", "diffuse_coefficients",
-                                     "half", tiled=True),
-    "diffuse_bases": FileRole("lightStage:diffuse:bases", "diffuse_bases", kind="bases"),
-    "specular_coefficients": FileRole("lightStage:specular:coefficients",
-                                      "specular_coefficients", "half", tiled=True),
-    "specular_bases": FileRole("lightStage:specular:bases", "specular_bases", kind="bases"),
-    "specular_view_directions": FileRole("lightStage:specular:viewDirections",
-                                         "specular_view_directions", "float"),
-    "shadow_maps": FileRole("lightStage:shadowMaps", "shadow_maps", "uint32"),
-}
-#: what every layer must have
-LAYER_REQUIRED = ("coverage", "diffuse_coefficients")
-#: the field prim's files that a layered field keeps in its layers instead (a layered asset
-#: needs no field-level diffuse coefficients)
-PER_LAYER = ("diffuse_coefficients", "diffuse_bases", "specular_coefficients", "specular_bases",
-             "specular_view_directions", "shadow_maps")
-PREVIEW_FILES = {"normal": "preview/normal_tangent.exr", "roughness": "preview/roughness.exr"}
-
-
-def shadow_channels(n_lights: int) -> int:
-    """Channels of the packed shadow map: one 32-bit word per 32 lights."""
-    return -(-int(n_lights) // 32)
-
-
-def expected_channels(key: str, n_lights: int, k: int, bases: int | None = None
-                      ) -> int | None:
-    """Channel count the file ``key`` (of the field or of a layer) must have (None: not an
-    image); a coefficient image has one channel per basis (``bases``, when known), else k."""
-    role = FILES.get(key) or LAYER_FILES[key]
-    if role.kind != "image":
-        return None
-    if key.endswith("_coefficients"):
-        return k if bases is None else int(bases)
-    if key == "shadow_maps":
-        return shadow_channels(n_lights)
-    return 3 if key in ("normal", "albedo", "specular_view_directions") else 1
-
-
-def bases_counts(method: str, k: int, channels: int) -> tuple[int, ...]:
-    """How many bases a bases file of ``channels`` colour channels may hold: k, or for
-    ``dct`` also C k (k frequencies per colour channel)."""
-    return (k, channels * k) if method == "dct" else (k,)
-
-
-def pack_shadow_bits(visible: np.ndarray) -> np.ndarray:
-    """Per-texel light visibility ``bool (H, W, n)`` packed as the shadow map stores it:
-    ``uint32 (H, W, ceil(n / 32))``, light ``i`` in bit ``i mod 32`` of word ``i // 32``."""
-    visible = np.asarray(visible, dtype=bool)
-    h, w, n = visible.shape
-    padded = np.zeros((h, w, 32 * shadow_channels(n)), dtype=bool)
-    padded[..., :n] = visible
-    return np.packbits(padded, axis=-1, bitorder="little").view("<u4").astype(np.uint32)
-
-
-def unpack_shadow_bits(bits: np.ndarray, n_lights: int) -> np.ndarray:
-    """The inverse of :func:`pack_shadow_bits`: ``bool (H, W, n_lights)``."""
-    words = np.ascontiguousarray(np.asarray(bits).astype("<u4"))
-    unpacked = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")
-    return unpacked[..., :n_lights].astype(bool)
-
-
-# -- what the engineers upstream hand to publish ------------------------------------------------
 @dataclass
 class TextureData:
     """One image of the asset: ``pixels (H, W[, C])`` to write, or a ``file`` already written
@@ -239,15 +123,6 @@ def _bases(value) -> BasesData | None:
     if isinstance(value, (str, os.PathLike)):
         return BasesData(file=Path(value))
     return BasesData(bases=np.asarray(value))
-
-
-def layer_prim_name(camera_name: str) -> str:
-    """A valid USD prim name for a camera's layer: the camera's name with every character
-    that is not a letter, digit or underscore replaced by ``_`` (``_`` first if it starts
-    with a digit)."""
-    import re
-    name = re.sub(r"[^A-Za-z0-9_]", "_", camera_name) or "camera"
-    return f"_{name}" if name[0].isdigit() else name
 
 
 @dataclass
@@ -357,8 +232,7 @@ class AssetData:
         return out
 
 
-# -- publish --------------------------------------------------------------------------------------
-def publish(out, asset: AssetData) -> Path:
+def write_asset(out, asset: AssetData) -> Path:
     """Write ``asset`` as the asset folder ``out`` (its name is the asset's name); return the
     root layer ``out/<name>.usd``.
 
@@ -379,26 +253,25 @@ def publish(out, asset: AssetData) -> Path:
     files = asset.files()
     _check_asset_data(out, asset, files)
     if out.exists():
-        _check_replaceable(out)
+        layout.check_replaceable(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(out)
+    layout.remove_stale_temporaries(out)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.publish-{os.getpid()}-", dir=out.parent))
     try:
         written = _write_files(tmp, asset, files)
         layer_files = _write_layer_files(tmp, asset)
         _write_layers(tmp, name, asset, written, layer_files)
-        _share(tmp)
-        from lightstage.asset.validate import errors_of, validate
+        layout.share(tmp)
         errors = errors_of(validate(tmp / f"{name}.usd"))
         if errors:
             raise AssetError(out, "refusing to publish an invalid asset:\n  "
                              + "\n  ".join(f.problem for f in errors))
-        _swap_into_place(tmp, out)
+        layout.swap_into_place(tmp, out)
     except BaseException:
-        _discard(tmp)
+        layout.discard(tmp)
         raise
-    _discard(tmp)                   # after the exchange it holds the previous version
-    _reload_cached_layers(out, name)
+    layout.discard(tmp)                   # after the exchange it holds the previous version
+    reload_cached_layers(out, name)
     root = out / f"{name}.usd"
     log.info("published %s: %d x %d texels, %d lights, %s k=%d, %d file(s)%s", root,
              *asset.texel_resolution, len(asset.basis), asset.compression, asset.k,
@@ -608,7 +481,6 @@ def _take_in(src: Path, dst: Path, move: bool) -> None:
 def _write_preview(tmp: Path, asset: AssetData, files: dict) -> dict[str, str]:
     """The preview material's textures: tangent-space normals (what UsdPreviewSurface's
     ``normal`` input expects) and UsdPreviewSurface roughness."""
-    from lightstage.texture.tangents import rasterize_uvs, tangent_space_normals
     out = {}
     width, height = (int(x) for x in asset.texel_resolution)
     normal = _pixels(files["normal"], 3)
@@ -649,10 +521,10 @@ def _write_layers(tmp: Path, name: str, asset: AssetData, written: dict[str, str
     material = _write_preview_material(stage, root_path.AppendPath("Looks/preview"), asset,
                                        written)
     mesh_prim.ApplyAPI(BINDING_API)
-    binding = mesh_prim.CreateRelationship("lightStage:field", custom=False)
+    binding = mesh_prim.CreateRelationship(Tokens.field, custom=False)
     binding.SetTargets([field_prim.GetPath()])
-    _set(mesh_prim, "lightStage:texelResolution", Gf.Vec2i(*map(int, asset.texel_resolution)))
-    _set(mesh_prim, "lightStage:uvPrimvar", asset.uv_primvar)
+    _set(mesh_prim, Tokens.texelResolution, Gf.Vec2i(*map(int, asset.texel_resolution)))
+    _set(mesh_prim, Tokens.uvPrimvar, asset.uv_primvar)
     from pxr import UsdShade
     UsdShade.MaterialBindingAPI.Apply(mesh_prim).Bind(material)
     layer.Save()
@@ -733,48 +605,39 @@ def _write_field(stage, path, asset: AssetData, written: dict[str, str],
     from pxr import Gf, Sdf, Vt
     prim = stage.DefinePrim(path, FIELD_TYPE)
     basis = asset.basis
-    _set(prim, "lightStage:schemaVersion", SCHEMA_VERSION)
-    _set(prim, "lightStage:basis:directions",
+    _set(prim, Tokens.schemaVersion, SCHEMA_VERSION)
+    _set(prim, Tokens.basisDirections,
          Vt.Vec3fArray.FromNumpy(basis.directions.astype(np.float32)))
-    _set(prim, "lightStage:basis:solidAngles",
+    _set(prim, Tokens.basisSolidAngles,
          Vt.FloatArray.FromNumpy(basis.solid_angles.astype(np.float32)))
-    _set(prim, "lightStage:basis:grid", Gf.Vec2i(*(basis.grid or (0, 0))))
-    _set(prim, "lightStage:lightColor", Gf.Vec3f(*map(float, np.ravel(asset.light_color))))
-    _set(prim, "lightStage:colorSpace", asset.color_space)
-    _set(prim, "lightStage:eta", float(asset.eta))
-    _set(prim, "lightStage:texelResolution", Gf.Vec2i(*map(int, asset.texel_resolution)))
-    _set(prim, "lightStage:compression:method", asset.compression)
-    _set(prim, "lightStage:compression:k", int(asset.k))
-    _set(prim, "lightStage:compression:tileSize", int(asset.tile_size))
+    _set(prim, Tokens.basisGrid, Gf.Vec2i(*(basis.grid or (0, 0))))
+    _set(prim, Tokens.lightColor, Gf.Vec3f(*map(float, np.ravel(asset.light_color))))
+    _set(prim, Tokens.colorSpace, asset.color_space)
+    _set(prim, Tokens.eta, float(asset.eta))
+    _set(prim, Tokens.texelResolution, Gf.Vec2i(*map(int, asset.texel_resolution)))
+    _set(prim, Tokens.compressionMethod, asset.compression)
+    _set(prim, Tokens.compressionK, int(asset.k))
+    _set(prim, Tokens.compressionTileSize, int(asset.tile_size))
     for key, role in FILES.items():
         if key in written:
             _set(prim, role.attribute, Sdf.AssetPath(f"./{written[key]}"))
-    _set(prim, "lightStage:provenance:cameras", [c.name for c in asset.cameras])
-    _set(prim, "lightStage:provenance:cameraModels",
+    _set(prim, Tokens.provenanceCameras, [c.name for c in asset.cameras])
+    _set(prim, Tokens.provenanceCameraModels,
          [json.dumps(camera_model(c)) for c in asset.cameras])
     capture = {"tool": "lightstage", "version": __version__,
                "date": _publish_date(),
                **asset.capture}
-    _set(prim, "lightStage:provenance:capture", json.dumps(capture, sort_keys=True))
+    _set(prim, Tokens.provenanceCapture, json.dumps(capture, sort_keys=True))
     targets = []
     for layer in asset.layers:
         layer_prim = stage.DefinePrim(path.AppendChild(layer.prim_name), LAYER_TYPE)
-        _set(layer_prim, "lightStage:layer:camera", layer.camera.name)
+        _set(layer_prim, Tokens.layerCamera, layer.camera.name)
         for key, rel in (layer_files or {}).get(layer.prim_name, {}).items():
             _set(layer_prim, LAYER_FILES[key].attribute, Sdf.AssetPath(f"./{rel}"))
         targets.append(layer_prim.GetPath())
     if targets:
-        prim.CreateRelationship("lightStage:layers", custom=False).SetTargets(targets)
+        prim.CreateRelationship(Tokens.layers, custom=False).SetTargets(targets)
     return prim
-
-
-def camera_model(camera: Camera) -> dict:
-    """A source camera as lightStage:provenance:cameraModels stores it."""
-    d = {"K": camera.K.tolist(), "world_to_camera": camera.camera_from_world.tolist(),
-         "size": [camera.width, camera.height], "projection": camera.projection}
-    if camera.distortion is not None:
-        d["distortion"] = camera.distortion.tolist()
-    return d
 
 
 def _write_preview_material(stage, path, asset: AssetData, written: dict[str, str]):
@@ -835,272 +698,6 @@ def _input(shader, name: str):
     return shader.CreateInput(name, _sdr_type(shader_id, name))
 
 
-# -- putting the new version in place --------------------------------------------------------------
-RENAME_EXCHANGE = 2
-_AT_FDCWD = -100
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False if unsupported."""
-    libc_name = ctypes.util.find_library("c")
-    if not libc_name:
-        return False
-    libc = ctypes.CDLL(libc_name, use_errno=True)
-    fn = getattr(libc, "renameat2", None)
-    if fn is None:
-        return False
-    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
-    if fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
-        return True
-    err = ctypes.get_errno()
-    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EXDEV):
-        return False
-    raise OSError(err, os.strerror(err), os.fspath(b))
-
-
-def _swap_into_place(tmp: Path, out: Path) -> None:
-    """Make ``tmp`` the asset ``out``; afterwards ``tmp`` holds the previous version (or is
-    gone)."""
-    if not out.exists():
-        os.rename(tmp, out)
-        return
-    if _exchange(tmp, out):
-        return
-    # no atomic exchange on this system: out is missing between these two renames
-    aside = Path(tempfile.mkdtemp(prefix=f".{out.name}.publish-{os.getpid()}-", dir=out.parent))
-    os.rmdir(aside)
-    os.rename(out, aside)
-    os.rename(tmp, out)
-    os.rename(aside, tmp)
-
-
-def _share(folder: Path) -> None:
-    """Give the asset the permissions of files made normally (the umask's), not the private
-    ones of the temporary folder and files it was written through (mkdtemp, mkstemp)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    for p in [folder, *folder.rglob("*")]:
-        if not p.is_symlink():
-            os.chmod(p, (0o777 if p.is_dir() else 0o666) & ~umask)
-
-
-def _discard(tmp: Path) -> None:
-    shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _check_replaceable(out: Path) -> None:
-    """Refuse to replace anything but an earlier version of the asset (or an empty folder)."""
-    if not out.is_dir():
-        raise AssetError(out, "exists and is not an asset folder; refusing to replace it")
-    if any(out.iterdir()) and not (out / f"{out.name}.usd").is_file():
-        raise AssetError(out, f"exists and is not a lightstage asset (no {out.name}.usd); "
-                              "refusing to replace it")
-
-
-def remove_stale_temporaries(out: Path) -> list[Path]:
-    """Remove the hidden ``.<name>.publish-<pid>-*`` siblings of ``out`` left by publishes
-    that were killed (their process is gone); returns what was removed."""
-    removed = []
-    for p in Path(out).parent.glob(f".{Path(out).name}.publish-*"):
-        try:
-            pid = int(p.name[len(f".{Path(out).name}.publish-"):].split("-", 1)[0])
-        except ValueError:
-            continue
-        if pid == os.getpid() or _alive(pid):
-            continue
-        shutil.rmtree(p, ignore_errors=True)
-        removed.append(p)
-        log.info("removed %s, left by an interrupted publish", p)
-    return removed
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _reload_cached_layers(out: Path, name: str, force: bool = True) -> None:
-    """Layers of the asset still open in this process re-read the files on disk (after a
-    publish, or when another process published since); layers with unsaved edits are left
-    alone unless ``force``."""
-    from pxr import Sdf
-    for path in (out / f"{name}.usd", out / f"{name}_payload.usd"):
-        layer = Sdf.Layer.Find(os.fspath(path))
-        if layer is not None and (force or not layer.dirty):
-            with contextlib.suppress(Exception):
-                layer.Reload(force=True)
-
-
-# -- reading ---------------------------------------------------------------------------------------
-@dataclass
-class AssetView:
-    """A published asset as the relight and render tools read it.
-
-    root:          the root layer (``NAME/NAME.usd``); ``directory`` its folder
-    name, version: from assetInfo
-    field_path, mesh_path: the prims (the mesh bound to the field)
-    files:         every :data:`FILES` key -> the resolved absolute path (None: not in the
-                   asset, or not found; ``asset_paths`` has what the layer says)
-    preview:       the preview material's textures (``normal``, ``roughness``) -> path
-    cameras:       the source cameras; ``capture`` the provenance dict
-    stage:         the open ``Usd.Stage`` (payload loaded)
-    layers:        the per-camera layers of a layered field (:class:`LayerView`, in the
-                   order of the field's ``lightStage:layers``); empty otherwise
-    """
-
-    root: Path
-    directory: Path
-    name: str
-    version: str
-    field_path: str
-    mesh_path: str | None
-    uv_primvar: str
-    schema_version: int
-    texel_resolution: tuple[int, int]
-    basis: LightBasis | None
-    light_color: np.ndarray
-    color_space: str
-    eta: float
-    compression: str
-    k: int
-    tile_size: int
-    files: dict[str, Path | None]
-    asset_paths: dict[str, str]
-    preview: dict[str, Path]
-    cameras: list[Camera]
-    capture: dict
-    stage: object = field(repr=False, default=None)
-    layers: list["LayerView"] = field(default_factory=list)
-
-    @property
-    def n_lights(self) -> int:
-        return 0 if self.basis is None else len(self.basis)
-
-    def image(self, key: str) -> np.ndarray:
-        """Pixels ``float32 (H, W, C)`` of the image ``key`` (e.g. ``albedo``)."""
-        return imageio.read_image(self._file(key), AssetError)[0]
-
-    def shadow_bits(self) -> np.ndarray:
-        """The packed shadow map, ``uint32 (H, W, ceil(n / 32))`` (see
-        :func:`unpack_shadow_bits`)."""
-        return imageio.read_image(self._file("shadow_maps"), AssetError, dtype="uint32")[0]
-
-    def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
-        """``(bases, mean or None)`` of the ``diffuse`` or ``specular`` component."""
-        return read_bases(self._file(f"{component}_bases"))
-
-    def mesh(self) -> Mesh:
-        """The bound mesh, as written (stage frame, per-vertex UVs and normals)."""
-        from pxr import UsdGeom
-        if self.mesh_path is None:
-            raise AssetError(self.root, "no mesh is bound to the field")
-        m = UsdGeom.Mesh(self.stage.GetPrimAtPath(self.mesh_path))
-        counts = np.asarray(m.GetFaceVertexCountsAttr().Get())
-        if np.any(counts != 3):
-            raise AssetError(self.root, f"{self.mesh_path} is not a triangle mesh")
-        st = UsdGeom.PrimvarsAPI(m).GetPrimvar(self.uv_primvar)
-        return Mesh(np.asarray(m.GetPointsAttr().Get()),
-                    np.asarray(m.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3),
-                    np.asarray(st.ComputeFlattened()) if st else None,
-                    np.asarray(m.GetNormalsAttr().Get()), m.GetPrim().GetName())
-
-    def _file(self, key: str) -> Path:
-        p = self.files.get(key)
-        if p is None:
-            raise AssetError(self.root, f"the asset has no {FILES[key].attribute} file"
-                             + (f" ({self.asset_paths[key]} not found)"
-                                if key in self.asset_paths else ""))
-        return p
-
-
-@dataclass
-class LayerView:
-    """One layer (a LightStageFieldLayer prim) of a published layered field.
-
-    name, prim_path:  the prim's name and path
-    camera_name:      ``lightStage:layer:camera``; ``camera`` its model from the field's
-                      provenance (None if the field has none of that name)
-    files:            every :data:`LAYER_FILES` key -> the resolved absolute path (None: not
-                      set or not found; ``asset_paths`` has what the layer says)
-    """
-
-    root: Path
-    name: str
-    prim_path: str
-    camera_name: str
-    camera: Camera | None
-    files: dict[str, Path | None]
-    asset_paths: dict[str, str]
-
-    def image(self, key: str) -> np.ndarray:
-        """Pixels ``float32 (H, W, C)`` of the layer's image ``key`` (e.g. ``coverage``)."""
-        return imageio.read_image(self._file(key), AssetError)[0]
-
-    def shadow_bits(self) -> np.ndarray:
-        """The layer's packed shadow map, ``uint32 (H, W, ceil(n / 32))``."""
-        return imageio.read_image(self._file("shadow_maps"), AssetError, dtype="uint32")[0]
-
-    def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
-        """``(bases, mean or None)`` of the layer's ``diffuse`` or ``specular`` component."""
-        return read_bases(self._file(f"{component}_bases"))
-
-    def _file(self, key: str) -> Path:
-        p = self.files.get(key)
-        if p is None:
-            raise AssetError(self.root, f"layer {self.prim_path} has no "
-                             f"{LAYER_FILES[key].attribute} file"
-                             + (f" ({self.asset_paths[key]} not found)"
-                                if key in self.asset_paths else ""))
-        return p
-
-
-def _asset_files(prim, roles: dict[str, FileRole]) -> tuple[dict, dict]:
-    """``(key -> resolved path or None, key -> authored asset path)`` of a prim's files."""
-    files, asset_paths = {}, {}
-    for key, role in roles.items():
-        value = prim.GetAttribute(role.attribute).Get()
-        if value is None or not value.path:
-            files[key] = None
-            continue
-        asset_paths[key] = value.path
-        files[key] = Path(value.resolvedPath) if value.resolvedPath else None
-    return files, asset_paths
-
-
-def layer_prims(field_prim) -> list:
-    """The field's layer prims, in the order of its ``lightStage:layers`` targets."""
-    rel = field_prim.GetRelationship("lightStage:layers")
-    if not rel:
-        return []
-    stage = field_prim.GetStage()
-    return [stage.GetPrimAtPath(t) for t in rel.GetTargets()]
-
-
-def read_bases(path) -> tuple[np.ndarray, np.ndarray | None]:
-    """``(bases, mean or None)`` from a ``.npy`` or ``.npz`` bases file."""
-    path = Path(path)
-    try:
-        if path.suffix.lower() == ".npz":
-            with np.load(path) as z:
-                if "bases" not in z:
-                    raise AssetError(path, "the .npz has no 'bases' array")
-                return z["bases"], (z["mean"] if "mean" in z else None)
-        return np.load(path), None
-    except (OSError, ValueError) as e:
-        raise AssetError(path, f"cannot read bases: {e}") from None
-
-
-def find_field(stage):
-    """The asset's LightStageReflectanceField prim and the mesh bound to it (or None)."""
-    fields = [p for p in stage.Traverse() if p.GetTypeName() == FIELD_TYPE]
-    meshes = [p for p in stage.Traverse() if p.HasAPI(BINDING_API)]
-    return fields, meshes
-
 
 def _publish_date() -> str:
     """When the asset was published: now, or ``$SOURCE_DATE_EPOCH`` (reproducible assets)."""
@@ -1108,107 +705,3 @@ def _publish_date() -> str:
     when = (datetime.datetime.fromtimestamp(int(epoch), datetime.timezone.utc) if epoch
             else datetime.datetime.now(datetime.timezone.utc))
     return when.isoformat(timespec="seconds")
-
-
-def asset_root(path) -> Path:
-    """The root layer of an asset given as its folder or its ``.usd`` (also as the
-    ``NAME.usd`` beside the folder that ``lightstage publish --out NAME.usd`` made)."""
-    path = Path(path)
-    if path.is_dir():
-        return path / f"{path.name}.usd"
-    inside = path.with_suffix("") / path.name
-    if not path.exists() and path.suffix and inside.is_file():
-        return inside
-    return path
-
-
-def open_stage(root: Path, load_payloads: bool = True):
-    """The asset's ``Usd.Stage``, re-reading layers this process had open from earlier
-    versions of the files (USD keeps one copy of each layer per process)."""
-    from pxr import Usd
-    root = Path(root)
-    if not root.is_file():
-        raise AssetError(root, "asset not found")
-    _reload_cached_layers(root.parent, root.stem, force=False)
-    stage = Usd.Stage.Open(os.fspath(root),
-                           Usd.Stage.LoadAll if load_payloads else Usd.Stage.LoadNone)
-    if stage is None:
-        raise AssetError(root, "cannot open the USD stage")
-    return stage
-
-
-def open_asset(path) -> AssetView:
-    """Open a published asset (its folder or root layer) and read the field's metadata and
-    files; raises :class:`~lightstage.core.errors.AssetError` when it cannot."""
-    plugin_path.require(AssetError)
-    from pxr import Usd
-    root = asset_root(path)
-    stage = open_stage(root)
-    fields, meshes = find_field(stage)
-    if len(fields) != 1:
-        raise AssetError(root, f"expected one {FIELD_TYPE} prim, found {len(fields)}")
-    prim = fields[0]
-    version = int(prim.GetAttribute("lightStage:schemaVersion").Get() or 0)
-    if version > SCHEMA_VERSION:
-        raise AssetError(root, f"written with lightStage:schemaVersion {version}; this "
-                               f"lightstage reads up to {SCHEMA_VERSION}")
-    bound = [m for m in meshes
-             if prim.GetPath() in m.GetRelationship("lightStage:field").GetTargets()]
-    mesh = bound[0] if bound else None
-    get = lambda name: prim.GetAttribute(name).Get()  # noqa: E731
-    files, asset_paths = _asset_files(prim, FILES)
-    preview = {}
-    for name, rel in PREVIEW_FILES.items():
-        p = root.parent / rel
-        if p.is_file():
-            preview[name] = p
-    basis = None
-    directions = get("lightStage:basis:directions")
-    solid_angles = get("lightStage:basis:solidAngles")
-    grid = tuple(get("lightStage:basis:grid") or (0, 0))
-    n = len(directions) if directions is not None else 0
-    if n and solid_angles is not None and len(solid_angles) == n \
-            and (grid == (0, 0) or grid[0] * grid[1] == n):
-        basis = LightBasis(np.asarray(directions, dtype=np.float64),
-                           np.asarray(solid_angles, dtype=np.float64),
-                           None if grid == (0, 0) else grid)
-    names = list(get("lightStage:provenance:cameras") or [])
-    models = list(get("lightStage:provenance:cameraModels") or [])
-    cameras = []
-    for cam_name, model in zip(names, models):
-        with contextlib.suppress(ValueError, KeyError, TypeError):
-            d = json.loads(model)
-            cameras.append(Camera(cam_name, int(d["size"][0]), int(d["size"][1]), d["K"],
-                                  d["world_to_camera"], d.get("distortion"),
-                                  d.get("projection", "pinhole")))
-    try:
-        capture = json.loads(get("lightStage:provenance:capture") or "{}")
-    except ValueError:
-        capture = {}
-    by_name = {c.name: c for c in cameras}
-    layers = []
-    for layer in layer_prims(prim):
-        if not layer or layer.GetTypeName() != LAYER_TYPE:
-            raise AssetError(root, f"{prim.GetPath()}: lightStage:layers targets "
-                             f"{layer.GetPath() if layer else 'a missing prim'}, which is not "
-                             f"a {LAYER_TYPE}")
-        camera_name = layer.GetAttribute("lightStage:layer:camera").Get() or ""
-        layer_files, layer_paths = _asset_files(layer, LAYER_FILES)
-        layers.append(LayerView(root, layer.GetName(), str(layer.GetPath()), camera_name,
-                                by_name.get(camera_name), layer_files, layer_paths))
-    info = Usd.ModelAPI(stage.GetDefaultPrim()) if stage.GetDefaultPrim() else None
-    return AssetView(
-        root=root, directory=root.parent,
-        name=(info.GetAssetName() if info else None) or root.stem,
-        version=(info.GetAssetVersion() if info else None) or "",
-        field_path=str(prim.GetPath()), mesh_path=str(mesh.GetPath()) if mesh else None,
-        uv_primvar=(mesh.GetAttribute("lightStage:uvPrimvar").Get() if mesh else None) or "st",
-        schema_version=version,
-        texel_resolution=tuple(int(x) for x in get("lightStage:texelResolution")),
-        basis=basis, light_color=np.asarray(get("lightStage:lightColor"), dtype=np.float64),
-        color_space=get("lightStage:colorSpace"), eta=float(get("lightStage:eta")),
-        compression=str(get("lightStage:compression:method")),
-        k=int(get("lightStage:compression:k")),
-        tile_size=int(get("lightStage:compression:tileSize")),
-        files=files, asset_paths=asset_paths, preview=preview, cameras=cameras, capture=capture,
-        stage=stage, layers=layers)

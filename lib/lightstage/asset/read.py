@@ -1,0 +1,293 @@
+"""Reading a lightstage asset: :func:`open_asset_view` gives an :class:`AssetView`, the
+field's metadata and the resolved paths of its files, as the relight and render tools read it
+(:func:`lightstage.asset.texel_field.open_texel_asset` builds the decoded texel field on it).
+
+Assets in every layout :mod:`lightstage.asset.layout` knows open, given their root layer (or,
+for the old ``NAME/NAME.usd`` layout, their folder).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lightstage.asset import layout, plugin_path
+from lightstage.asset.names import (BINDING_API, FIELD_TYPE, FILES, LAYER_FILES, LAYER_TYPE,
+                                    PREVIEW_FILES, SCHEMA_VERSION, FileRole, Tokens,
+                                    camera_from_model)
+from lightstage.core import imageio
+from lightstage.core.basis import LightBasis
+from lightstage.core.camera import Camera
+from lightstage.core.errors import AssetError
+from lightstage.core.mesh import Mesh
+
+
+@dataclass
+class AssetView:
+    """A published asset as the relight and render tools read it.
+
+    root:          the root layer (``NAME/NAME.usd``); ``directory`` its folder
+    name, version: from assetInfo
+    field_path, mesh_path: the prims (the mesh bound to the field)
+    files:         every :data:`FILES` key -> the resolved absolute path (None: not in the
+                   asset, or not found; ``asset_paths`` has what the layer says)
+    preview:       the preview material's textures (``normal``, ``roughness``) -> path
+    cameras:       the source cameras; ``capture`` the provenance dict
+    stage:         the open ``Usd.Stage`` (payload loaded)
+    layers:        the per-camera layers of a layered field (:class:`LayerView`, in the
+                   order of the field's ``lightStage:layers``); empty otherwise
+    """
+
+    root: Path
+    directory: Path
+    name: str
+    version: str
+    field_path: str
+    mesh_path: str | None
+    uv_primvar: str
+    schema_version: int
+    texel_resolution: tuple[int, int]
+    basis: LightBasis | None
+    light_color: np.ndarray
+    color_space: str
+    eta: float
+    compression: str
+    k: int
+    tile_size: int
+    files: dict[str, Path | None]
+    asset_paths: dict[str, str]
+    preview: dict[str, Path]
+    cameras: list[Camera]
+    capture: dict
+    stage: object = field(repr=False, default=None)
+    layers: list["LayerView"] = field(default_factory=list)
+
+    @property
+    def n_lights(self) -> int:
+        return 0 if self.basis is None else len(self.basis)
+
+    def image(self, key: str) -> np.ndarray:
+        """Pixels ``float32 (H, W, C)`` of the image ``key`` (e.g. ``albedo``)."""
+        return imageio.read_image(self._file(key), AssetError)[0]
+
+    def shadow_bits(self) -> np.ndarray:
+        """The packed shadow map, ``uint32 (H, W, ceil(n / 32))`` (see
+        :func:`unpack_shadow_bits`)."""
+        return imageio.read_image(self._file("shadow_maps"), AssetError, dtype="uint32")[0]
+
+    def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(bases, mean or None)`` of the ``diffuse`` or ``specular`` component."""
+        return read_bases(self._file(f"{component}_bases"))
+
+    def mesh(self) -> Mesh:
+        """The bound mesh, as written (stage frame, per-vertex UVs and normals)."""
+        from pxr import UsdGeom
+        if self.mesh_path is None:
+            raise AssetError(self.root, "no mesh is bound to the field")
+        m = UsdGeom.Mesh(self.stage.GetPrimAtPath(self.mesh_path))
+        counts = np.asarray(m.GetFaceVertexCountsAttr().Get())
+        if np.any(counts != 3):
+            raise AssetError(self.root, f"{self.mesh_path} is not a triangle mesh")
+        st = UsdGeom.PrimvarsAPI(m).GetPrimvar(self.uv_primvar)
+        return Mesh(np.asarray(m.GetPointsAttr().Get()),
+                    np.asarray(m.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3),
+                    np.asarray(st.ComputeFlattened()) if st else None,
+                    np.asarray(m.GetNormalsAttr().Get()), m.GetPrim().GetName())
+
+    def _file(self, key: str) -> Path:
+        p = self.files.get(key)
+        if p is None:
+            raise AssetError(self.root, f"the asset has no {FILES[key].attribute} file"
+                             + (f" ({self.asset_paths[key]} not found)"
+                                if key in self.asset_paths else ""))
+        return p
+
+
+@dataclass
+class LayerView:
+    """One layer (a LightStageFieldLayer prim) of a published layered field.
+
+    name, prim_path:  the prim's name and path
+    camera_name:      ``lightStage:layer:camera``; ``camera`` its model from the field's
+                      provenance (None if the field has none of that name)
+    files:            every :data:`LAYER_FILES` key -> the resolved absolute path (None: not
+                      set or not found; ``asset_paths`` has what the layer says)
+    """
+
+    root: Path
+    name: str
+    prim_path: str
+    camera_name: str
+    camera: Camera | None
+    files: dict[str, Path | None]
+    asset_paths: dict[str, str]
+
+    def image(self, key: str) -> np.ndarray:
+        """Pixels ``float32 (H, W, C)`` of the layer's image ``key`` (e.g. ``coverage``)."""
+        return imageio.read_image(self._file(key), AssetError)[0]
+
+    def shadow_bits(self) -> np.ndarray:
+        """The layer's packed shadow map, ``uint32 (H, W, ceil(n / 32))``."""
+        return imageio.read_image(self._file("shadow_maps"), AssetError, dtype="uint32")[0]
+
+    def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(bases, mean or None)`` of the layer's ``diffuse`` or ``specular`` component."""
+        return read_bases(self._file(f"{component}_bases"))
+
+    def _file(self, key: str) -> Path:
+        p = self.files.get(key)
+        if p is None:
+            raise AssetError(self.root, f"layer {self.prim_path} has no "
+                             f"{LAYER_FILES[key].attribute} file"
+                             + (f" ({self.asset_paths[key]} not found)"
+                                if key in self.asset_paths else ""))
+        return p
+
+
+def _asset_files(prim, roles: dict[str, FileRole]) -> tuple[dict, dict]:
+    """``(key -> resolved path or None, key -> authored asset path)`` of a prim's files."""
+    files, asset_paths = {}, {}
+    for key, role in roles.items():
+        value = prim.GetAttribute(role.attribute).Get()
+        if value is None or not value.path:
+            files[key] = None
+            continue
+        asset_paths[key] = value.path
+        files[key] = Path(value.resolvedPath) if value.resolvedPath else None
+    return files, asset_paths
+
+
+def layer_prims(field_prim) -> list:
+    """The field's layer prims, in the order of its ``lightStage:layers`` targets."""
+    rel = field_prim.GetRelationship(Tokens.layers)
+    if not rel:
+        return []
+    stage = field_prim.GetStage()
+    return [stage.GetPrimAtPath(t) for t in rel.GetTargets()]
+
+
+def read_bases(path) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(bases, mean or None)`` from a ``.npy`` or ``.npz`` bases file."""
+    path = Path(path)
+    try:
+        if path.suffix.lower() == ".npz":
+            with np.load(path) as z:
+                if "bases" not in z:
+                    raise AssetError(path, "the .npz has no 'bases' array")
+                return z["bases"], (z["mean"] if "mean" in z else None)
+        return np.load(path), None
+    except (OSError, ValueError) as e:
+        raise AssetError(path, f"cannot read bases: {e}") from None
+
+
+def find_field(stage):
+    """The asset's LightStageReflectanceField prim and the mesh bound to it (or None)."""
+    fields = [p for p in stage.Traverse() if p.GetTypeName() == FIELD_TYPE]
+    meshes = [p for p in stage.Traverse() if p.HasAPI(BINDING_API)]
+    return fields, meshes
+
+
+def open_stage(root: Path, load_payloads: bool = True):
+    """The asset's ``Usd.Stage``, re-reading layers this process had open from earlier
+    versions of the files (USD keeps one copy of each layer per process)."""
+    from pxr import Usd
+    root = Path(root)
+    if not root.is_file():
+        raise AssetError(root, "asset not found")
+    reload_cached_layers(root.parent, root.stem, force=False)
+    stage = Usd.Stage.Open(os.fspath(root),
+                           Usd.Stage.LoadAll if load_payloads else Usd.Stage.LoadNone)
+    if stage is None:
+        raise AssetError(root, "cannot open the USD stage")
+    return stage
+
+
+def open_asset_view(path) -> AssetView:
+    """Open a published asset (its folder or root layer) and read the field's metadata and
+    files; raises :class:`~lightstage.core.errors.AssetError` when it cannot."""
+    plugin_path.require(AssetError)
+    from pxr import Usd
+    root = layout.asset_root(path)
+    stage = open_stage(root)
+    fields, meshes = find_field(stage)
+    if len(fields) != 1:
+        raise AssetError(root, f"expected one {FIELD_TYPE} prim, found {len(fields)}")
+    prim = fields[0]
+    version = int(prim.GetAttribute(Tokens.schemaVersion).Get() or 0)
+    if version > SCHEMA_VERSION:
+        raise AssetError(root, f"written with lightStage:schemaVersion {version}; this "
+                               f"lightstage reads up to {SCHEMA_VERSION}")
+    bound = [m for m in meshes
+             if prim.GetPath() in m.GetRelationship(Tokens.field).GetTargets()]
+    mesh = bound[0] if bound else None
+    get = lambda name: prim.GetAttribute(name).Get()  # noqa: E731
+    files, asset_paths = _asset_files(prim, FILES)
+    preview = {}
+    for name, rel in PREVIEW_FILES.items():
+        p = root.parent / rel
+        if p.is_file():
+            preview[name] = p
+    basis = None
+    directions = get(Tokens.basisDirections)
+    solid_angles = get(Tokens.basisSolidAngles)
+    grid = tuple(get(Tokens.basisGrid) or (0, 0))
+    n = len(directions) if directions is not None else 0
+    if n and solid_angles is not None and len(solid_angles) == n \
+            and (grid == (0, 0) or grid[0] * grid[1] == n):
+        basis = LightBasis(np.asarray(directions, dtype=np.float64),
+                           np.asarray(solid_angles, dtype=np.float64),
+                           None if grid == (0, 0) else grid)
+    names = list(get(Tokens.provenanceCameras) or [])
+    models = list(get(Tokens.provenanceCameraModels) or [])
+    cameras = []
+    for cam_name, model in zip(names, models):
+        with contextlib.suppress(ValueError, KeyError, TypeError):
+            cameras.append(camera_from_model(cam_name, json.loads(model)))
+    try:
+        capture = json.loads(get(Tokens.provenanceCapture) or "{}")
+    except ValueError:
+        capture = {}
+    by_name = {c.name: c for c in cameras}
+    layers = []
+    for layer in layer_prims(prim):
+        if not layer or layer.GetTypeName() != LAYER_TYPE:
+            raise AssetError(root, f"{prim.GetPath()}: lightStage:layers targets "
+                             f"{layer.GetPath() if layer else 'a missing prim'}, which is not "
+                             f"a {LAYER_TYPE}")
+        camera_name = layer.GetAttribute(Tokens.layerCamera).Get() or ""
+        layer_files, layer_paths = _asset_files(layer, LAYER_FILES)
+        layers.append(LayerView(root, layer.GetName(), str(layer.GetPath()), camera_name,
+                                by_name.get(camera_name), layer_files, layer_paths))
+    info = Usd.ModelAPI(stage.GetDefaultPrim()) if stage.GetDefaultPrim() else None
+    return AssetView(
+        root=root, directory=root.parent,
+        name=(info.GetAssetName() if info else None) or root.stem,
+        version=(info.GetAssetVersion() if info else None) or "",
+        field_path=str(prim.GetPath()), mesh_path=str(mesh.GetPath()) if mesh else None,
+        uv_primvar=(mesh.GetAttribute(Tokens.uvPrimvar).Get() if mesh else None) or "st",
+        schema_version=version,
+        texel_resolution=tuple(int(x) for x in get(Tokens.texelResolution)),
+        basis=basis, light_color=np.asarray(get(Tokens.lightColor), dtype=np.float64),
+        color_space=get(Tokens.colorSpace), eta=float(get(Tokens.eta)),
+        compression=str(get(Tokens.compressionMethod)),
+        k=int(get(Tokens.compressionK)),
+        tile_size=int(get(Tokens.compressionTileSize)),
+        files=files, asset_paths=asset_paths, preview=preview, cameras=cameras, capture=capture,
+        stage=stage, layers=layers)
+
+
+def reload_cached_layers(out: Path, name: str, force: bool = True) -> None:
+    """Layers of the asset still open in this process re-read the files on disk (after a
+    publish, or when another process published since); layers with unsaved edits are left
+    alone unless ``force``."""
+    from pxr import Sdf
+    for path in (out / f"{name}.usd", out / f"{name}_payload.usd"):
+        layer = Sdf.Layer.Find(os.fspath(path))
+        if layer is not None and (force or not layer.dirty):
+            with contextlib.suppress(Exception):
+                layer.Reload(force=True)
