@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from lightstage.capture import manifest as capture, photometric
-from lightstage.core import imageio
+from lightstage.core import imageio, writer
 from lightstage.core.errors import LightstageError
 from lightstage_tools import cli
 
@@ -116,6 +116,7 @@ def test_seitz_bad_input_names_the_file(tmp_path, damage, where, words):
     elif damage == "unreadable":
         (root / "buddha" / "buddha.3.png").write_bytes(b"not a png at all")
     elif damage == "size":
+        (root / "buddha" / "buddha.5.png").unlink()        # the set's own file: not ours
         imageio.write_png(root / "buddha" / "buddha.5.png", np.zeros((170, 256, 3)))
     elif damage == "entry":
         (root / "buddha" / "buddha.3.png").unlink()
@@ -137,8 +138,8 @@ def test_cli_error_exit_status(tmp_path):
     root = _seitz_copy(tmp_path)
     (root / "buddha" / "buddha.3.png").write_bytes(b"junk")
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "keep.txt").write_text("previous")
+    with writer.folder_output(out, kind="capture", format_version=1) as previous:
+        (previous / "keep.txt").write_text("previous")       # an earlier output of ours
     run = subprocess.run([sys.executable, "-m", "lightstage_tools.cli", "import-ps",
                           str(root / "buddha"), "--out", str(out)], capture_output=True, text=True)
     assert run.returncode == 2

@@ -48,6 +48,7 @@ def add_arguments(p):
 def run(args):
     import numpy as np
     from lightstage.capture import lightcal, photometric
+    from lightstage.core import writer
     images, mask = list(args.images), args.mask
     if len(images) == 1 and (images[0].is_dir() or images[0].suffix.lower() == ".txt"):
         pset = photometric.find_set(images[0])
@@ -66,13 +67,18 @@ def run(args):
                                         args.sphere_radius)
     elif args.sphere_center is not None or args.sphere_radius is not None:
         raise LightstageError(None, "--sphere-center and --sphere-radius go with --pinhole")
+    inputs = [*args.images, mask, args.reference]
+    writer.check_file_output(args.out, inputs=inputs)       # before any work
+    if args.picture:
+        writer.check_file_output(args.picture, inputs=inputs)
     calibration = lightcal.calibrate(images, mask=mask, sphere=sphere)
     if args.reference:
         diff = calibration.compare(photometric.read_directions(args.reference), args.reference)
         print(f"angular difference from {args.reference}: mean {diff.mean():.2f} deg, "
               f"median {np.median(diff):.2f}, max {diff.max():.2f} "
               f"(per light: {' '.join(f'{d:.2f}' for d in diff)})", file=sys.stdout)
-    calibration.write(args.out)
+    calibration.write(args.out, inputs=inputs)
     if args.picture:
-        lightcal.write_picture(args.picture, lightcal.read_images(images), calibration)
+        lightcal.write_picture(args.picture, lightcal.read_images(images), calibration,
+                               inputs=inputs)
     return 0

@@ -22,6 +22,7 @@ def add_arguments(p):
 
 def run(args):
     from lightstage.capture import response
+    from lightstage.core import writer
     from lightstage.core.log import get_logger
     try:
         times = [float(t) for t in args.exposures.split(",")]
@@ -31,8 +32,9 @@ def run(args):
         raise LightstageError(None, f"{len(args.images)} images but {len(times)} exposure times")
     if len(times) < 2 or min(times) <= 0:
         raise LightstageError(None, "need at least two positive exposure times")
+    writer.check_file_output(args.out, inputs=args.images)  # before any work
     curve = response.calibrate(response.read_images(args.images), times, args.samples,
                                args.smoothness)
-    response.write_csv(args.out, curve)
+    response.write_csv(args.out, curve, inputs=args.images)
     get_logger("calibrate").info("wrote %s (256 codes x 3 channels)", args.out)
     return 0

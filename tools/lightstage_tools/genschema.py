@@ -26,6 +26,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from lightstage.core import writer
+
 REPO = Path(__file__).resolve().parents[2]
 SCHEMA = REPO / "schemas" / "schema.usda"
 #: where the generated files go; the first is the one --check compares against
@@ -91,11 +93,9 @@ def generate(out_dir: Path, schema: Path = SCHEMA) -> None:
 
 def install(generated: Path, target: Path) -> None:
     """Copy the generated files into ``target``, each replaced atomically."""
-    target.mkdir(parents=True, exist_ok=True)
     for name in GENERATED:
-        tmp = target / f".{name}.tmp"
-        shutil.copyfile(generated / name, tmp)
-        os.replace(tmp, target / name)
+        with writer.replace_piece(target / name) as tmp:
+            shutil.copyfile(generated / name, tmp)
 
 
 def differences(generated: Path, target: Path) -> str:

@@ -19,6 +19,8 @@ def add_arguments(p):
 
 
 def run(args):
+    from lightstage.core import writer
     from lightstage.relight import matte
-    matte.extract(args.capture, args.camera).write(args.out)
+    writer.check_file_output(args.out, inputs=[args.capture])      # before any work
+    matte.extract(args.capture, args.camera).write(args.out, inputs=[args.capture])
     return 0

@@ -29,11 +29,18 @@ def add_arguments(p):
 
 
 def run(args):
-    from lightstage.core import colour, imageio
+    from lightstage.core import colour, imageio, writer
     from lightstage.relight import matte
     from lightstage.core.errors import LightstageError
     from lightstage.field.store import ReflectanceField
     from lightstage.relight.lighting import Lighting, exr_attributes
+    inputs = [args.matte, args.field, args.env, args.background]
+    outs = [args.out, args.display]
+    if args.parts:
+        outs += [_part(args.out, name) for name in ("foreground", "matte")]
+    for out in outs:
+        if out is not None:
+            writer.check_file_output(out, inputs=inputs)       # before any work
     m = matte.EnvironmentMatte.read(args.matte)
     field = ReflectanceField.open(args.field)
     space = field.color_space(m.camera)
@@ -44,11 +51,15 @@ def run(args):
         background, _ = imageio.read_image(args.background, LightstageError, channels=3)
     result = matte.composite(m, field, lighting.lit, background, path=args.matte)
     attrs = exr_attributes(space)
-    imageio.write_image(args.out, result.image, attributes=attrs)
+    imageio.write_image(args.out, result.image, attributes=attrs, inputs=inputs)
     if args.parts:
         for name, img in (("foreground", result.foreground), ("matte", result.matte)):
-            imageio.write_image(args.out.with_name(f"{args.out.stem}_{name}{args.out.suffix}"),
-                                img, attributes=attrs)
+            imageio.write_image(_part(args.out, name), img, attributes=attrs, inputs=inputs)
     if args.display is not None:
-        imageio.write_png(args.display, colour.display(result.image, space))
+        imageio.write_png(args.display, colour.display(result.image, space), inputs=inputs)
     return 0
+
+
+def _part(out: Path, name: str) -> Path:
+    """Where ``--parts`` writes a part: ``OUT_<name>.exr``."""
+    return out.with_name(f"{out.stem}_{name}{out.suffix}")

@@ -64,5 +64,5 @@ def run(args):
                                colorspace=args.env_colorspace, config=job.config)
                  for env in args.env for r in rotations]
     job.run(lightings, args.out, display=args.display, display_name=args.display_name,
-            view=args.view, looks=args.looks)
+            view=args.view, looks=args.looks, inputs=[Path(e) for e in args.env])
     return 0

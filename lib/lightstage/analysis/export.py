@@ -9,6 +9,10 @@ Per camera, into ``DIR/<camera>/``:
   of the valid lights in shadow), ``confidence.exr``; 0 outside the subject mask;
 - ``normal.png`` (RGB = 0.5 + 0.5 n, fig. 14(b)), ``albedo.png`` (sRGB-encoded, fig. 14(c)),
   ``specular.png`` (specular energy scaled so its 99.5th percentile is 0.9, fig. 14(d)).
+
+``DIR`` is one output (:func:`lightstage.core.writer.folder_output`, kind
+:data:`OUTPUT_KIND`): written aside and swapped in whole, it may replace only maps this tool
+wrote there before, never the field or a folder of the user's.
 """
 
 from __future__ import annotations
@@ -17,11 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage.core import imageio, pictures
+from lightstage.core import imageio, pictures, writer
 from lightstage.field.store import ReflectanceField
 from lightstage.core.log import get_logger
 
 log = get_logger(__name__)
+
+#: core.writer's marker kind of a folder of exported maps, and its layout's version.
+OUTPUT_KIND = "analysis-maps"
+OUTPUT_VERSION = 1
 
 #: EXR maps written, and the field map each comes from.
 EXR_MAPS = {"normal": "normal", "albedo": "albedo", "specular": "specular_energy",
@@ -45,12 +53,20 @@ def shadow_fraction(field: ReflectanceField, camera: str) -> np.ndarray:
 
 def write_maps(field: ReflectanceField, out_dir, cameras=None) -> list[Path]:
     """Write the EXR maps and pictures of every analysed camera (or ``cameras``) under
-    ``out_dir/<camera>/``. Returns the files written."""
+    ``out_dir/<camera>/`` (replacing an earlier ``out_dir`` of ours whole). Returns the
+    files written."""
     out_dir = Path(out_dir)
+    with writer.folder_output(out_dir, inputs=[field.path], kind=OUTPUT_KIND,
+                              format_version=OUTPUT_VERSION) as tmp:
+        written = [out_dir / p.relative_to(tmp) for p in _write_cameras(field, tmp, cameras)]
+    return written
+
+
+def _write_cameras(field: ReflectanceField, out_dir: Path, cameras) -> list[Path]:
     written = []
     for name in (cameras or field.cameras):
         d = out_dir / name
-        d.mkdir(parents=True, exist_ok=True)
+        d.mkdir(parents=True)
         mask = field.mask(name)
         space = field.color_space(name)
         colour = {"oiio:ColorSpace": space, "colorSpace": space}
@@ -72,5 +88,5 @@ def write_maps(field: ReflectanceField, out_dir, cameras=None) -> list[Path]:
         imageio.write_png(d / "specular.png",
                           np.repeat((pictures.srgb(energy * scale) * mask)[..., None], 3, -1))
         written += [d / "normal.png", d / "albedo.png", d / "specular.png"]
-        log.info("wrote %d maps of camera %s to %s", 11, name, d)
+        log.info("wrote %d maps of camera %s", 11, name)
     return written

@@ -37,7 +37,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lightstage.core import imageio
+from lightstage.core import imageio, writer
 from lightstage.core.errors import LightstageError
 from lightstage.core.log import get_logger
 from lightstage.core.sphere import normalize
@@ -438,15 +438,16 @@ class LightCalibration:
                           "max_deg": float(diff.max())}
         return diff
 
-    def write(self, path) -> None:
-        """Write the calibration as JSON (atomically)."""
+    def write(self, path, inputs=()) -> None:
+        """Write the calibration as JSON (atomically; never over one of ``inputs`` or a file
+        this tool did not write), stamped by the writer."""
         path = Path(path)
-        text = json.dumps(self.to_dict(), indent=1)
+        text = json.dumps({**self.to_dict(), **writer.json_stamp()}, indent=1)
         # one line per vector: collapse the innermost arrays of numbers
         text = re.sub(r"\[\s*([-+0-9.eE]+(?:,\s*[-+0-9.eE]+)*)\s*\]",
                       lambda m: "[" + ", ".join(x.strip() for x in m.group(1).split(",")) + "]",
                       text)
-        with imageio.atomic_path(path) as tmp:
+        with writer.file_output(path, inputs=inputs) as tmp:
             Path(tmp).write_text(text + "\n")
         log.info("wrote %s: %d light directions", path, len(self.directions))
 
@@ -529,7 +530,8 @@ def angular_differences(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)))
 
 
-def write_picture(path, luminance: np.ndarray, calibration: LightCalibration) -> None:
+def write_picture(path, luminance: np.ndarray, calibration: LightCalibration,
+                  inputs=()) -> None:
     """A PNG of the brightest of the images (tone-mapped), the sphere's outline (green) and each
     highlight (a cross with its light index; yellow when confident, red below 0.5)."""
     stack = np.asarray(luminance, dtype=np.float32)
@@ -552,7 +554,7 @@ def write_picture(path, luminance: np.ndarray, calibration: LightCalibration) ->
                        cv2.MARKER_CROSS, 7, 1, cv2.LINE_AA)
         cv2.putText(canvas, str(i), (int(h.pixel[0]) + 4, int(h.pixel[1]) - 4),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.3, colour, 1, cv2.LINE_AA)
-    imageio.write_png(path, canvas[..., ::-1].astype(np.float32) / 255.0)
+    imageio.write_png(path, canvas[..., ::-1].astype(np.float32) / 255.0, inputs=inputs)
     log.info("wrote %s", path)
 
 

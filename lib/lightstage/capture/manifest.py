@@ -37,6 +37,7 @@ log = get_logger(__name__)
 FORMAT = "lightstage-capture"
 VERSION = 1
 MANIFEST = "capture.json"
+OUTPUT_KIND = "capture"   # core.writer's marker kind for a capture this tool wrote
 DEFAULT_COLOR_SPACE = "Linear Rec.709 (sRGB)"
 #: A warning is logged when more than this share of the subject mask is saturated in a frame.
 SATURATION_WARN_FRACTION = 0.02

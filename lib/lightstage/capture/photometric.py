@@ -30,14 +30,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from lightstage.capture import manifest as capture
-from lightstage.core import imageio
+from lightstage.core import imageio, writer
 from lightstage.core.camera import Camera
 from lightstage.core.errors import LightstageError
 from lightstage.core.log import get_logger, progress
@@ -454,6 +453,9 @@ def import_set(pset: PhotometricSet, out, *, camera: str = DEFAULT_CAMERA,
     """
     out = Path(out)
     n = len(pset)
+    inputs = [*pset.images, pset.mask, pset.normals, *pset.sources.values(),
+              directions if isinstance(directions, (str, os.PathLike)) else None]
+    writer.check_output(out, inputs=inputs, kind=capture.OUTPUT_KIND)     # before any work
     lights_file = None
     if directions is None:
         directions = pset.directions
@@ -483,10 +485,8 @@ def import_set(pset: PhotometricSet, out, *, camera: str = DEFAULT_CAMERA,
     if mask is not None and not mask.any():
         raise PhotometricSetError(pset.mask, "mask is empty (no pixel at or above half scale)")
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    os.chmod(tmp, 0o755)  # mkdtemp makes it private; a capture is an ordinary folder
-    try:
+    with writer.folder_output(out, inputs=inputs, kind=capture.OUTPUT_KIND,
+                              format_version=capture.VERSION) as tmp:
         (tmp / camera).mkdir()
         clipped = []
         for i, src in enumerate(progress(pset.images, desc=f"import {pset.name}", unit="frame")):
@@ -538,22 +538,6 @@ def import_set(pset: PhotometricSet, out, *, camera: str = DEFAULT_CAMERA,
             manifest["lights"]["intensity"] = pset.intensity.tolist()
         (tmp / capture.MANIFEST).write_text(json.dumps(manifest, indent=1))
         capture.load(tmp).check_frames_exist()
-        _replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     log.info("wrote capture %s: %s set %r, %d lights, %dx%d orthographic (%.4g px/m)", out,
              pset.layout, pset.name, n, size[0], size[1], cam.K[0, 0])
     return out
-
-
-def _replace_dir(tmp: Path, out: Path) -> None:
-    """Put the finished directory ``tmp`` at ``out``, replacing what was there."""
-    if out.exists():
-        old = out.with_name(f".{out.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)

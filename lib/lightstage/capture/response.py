@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lightstage.core import imageio
+from lightstage.core import imageio, writer
 from lightstage.core.errors import LightstageError
 from lightstage.core.log import get_logger
 
@@ -38,11 +38,12 @@ def calibrate(images: list[np.ndarray], exposures: list[float], samples: int = 2
     return curve / top
 
 
-def write_csv(path, curve: np.ndarray) -> None:
-    """Write ``code, r, g, b`` rows (codes 0..255) atomically."""
+def write_csv(path, curve: np.ndarray, inputs=()) -> None:
+    """Write ``code, r, g, b`` rows (codes 0..255) atomically, after the writer's stamp line
+    (never over one of ``inputs`` or a file this tool did not write)."""
     lines = ["code,r,g,b"] + [f"{c},{r:.8g},{g:.8g},{b:.8g}" for c, (r, g, b) in enumerate(curve)]
-    with imageio.atomic_path(path) as tmp:
-        Path(tmp).write_text("\n".join(lines) + "\n")
+    with writer.file_output(path, inputs=inputs) as tmp:
+        Path(tmp).write_text(writer.csv_stamp() + "\n".join(lines) + "\n")
 
 
 def read_images(paths) -> list[np.ndarray]:

@@ -3,13 +3,16 @@
 Every reader returns ``float32 (H, W, C)`` arrays with the file's own values (no colour
 conversion: that is OCIO's job, in ``lightstage.core.colour``). Integer files are normalised to
 [0, 1] by OpenImageIO. Failures raise :class:`~lightstage.core.errors.LightstageError` naming the file.
+
+Every image written here goes through :func:`lightstage.core.writer.file_output` (written aside,
+renamed in; never over an input or over an image this tool did not write) and carries the
+writer's stamp, ``Software = "lightstage <version>"``, which is how a later run knows it may
+replace it.
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
+from lightstage.core import writer
 from lightstage.core.errors import LightstageError
 
 
@@ -85,38 +89,14 @@ def read_image(path, error=LightstageError, channels: int | None = None, *,
     return pixels, info
 
 
-@contextlib.contextmanager
-def atomic_path(path):
-    """Yield a temporary path beside ``path``; on success rename it onto ``path``.
-
-    A failure (or a kill) leaves any previous ``path`` untouched and no partial file under its
-    name. The temporary keeps ``path``'s extension so that writers choose the right format.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
-                               dir=path.parent)
-    os.close(fd)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o666 & ~_umask())      # mkstemp makes 0600; files are for everyone
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
                 attributes: dict | None = None, compression: str | None = None,
-                tile: int | None = None, channel_names: list[str] | None = None) -> None:
+                tile: int | None = None, channel_names: list[str] | None = None,
+                inputs=()) -> None:
     """Write ``pixels (H, W[, C])`` to ``path`` atomically; the format follows the extension.
+
+    ``path`` may replace an image this tool wrote, never one of ``inputs`` (the command's
+    inputs: files or folders) nor a file of the user's (:class:`~lightstage.core.writer.OutputRefused`).
 
     dtype:        pixel type in the file: ``float``, ``half``, ``uint16`` or ``uint8``. Integer
                   types take values in [0, 1] (clipped and rounded by OpenImageIO).
@@ -143,7 +123,7 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
         spec.attribute("compression", compression)
     if tile:
         spec.tile_width = spec.tile_height = int(tile)
-    attributes = dict(attributes or {})
+    attributes = {**writer.image_stamp(), **(attributes or {})}
     if "DateTime" not in attributes and os.environ.get("SOURCE_DATE_EPOCH"):
         # reproducible files (the reproducible-builds convention): OpenImageIO would stamp now
         stamp = time.gmtime(int(os.environ["SOURCE_DATE_EPOCH"]))
@@ -151,7 +131,8 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
     for key, value in attributes.items():
         spec.attribute(key, value)
     src = pixels.astype(np.uint32) if dtype == "uint32" else pixels.astype(np.float32)
-    with atomic_path(path) as tmp:
+    with writer.file_output(path, inputs=inputs) as tmp:
+        tmp = os.fspath(tmp)
         out = oiio.ImageOutput.create(tmp)
         if out is None or not out.open(tmp, spec):
             raise LightstageError(path, f"cannot write image: {oiio.geterror()}")
@@ -162,6 +143,7 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
             out.close()
 
 
-def write_png(path, pixels: np.ndarray, bits: int = 8) -> None:
+def write_png(path, pixels: np.ndarray, bits: int = 8, inputs=()) -> None:
     """Write a display-referred image with values in [0, 1] as an 8- or 16-bit PNG."""
-    write_image(path, np.clip(pixels, 0.0, 1.0), dtype="uint8" if bits == 8 else "uint16")
+    write_image(path, np.clip(pixels, 0.0, 1.0), dtype="uint8" if bits == 8 else "uint16",
+                inputs=inputs)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lightstage.core import writer
 from lightstage.core.errors import LightstageError
 from lightstage.core.sphere import normalize
 
@@ -70,10 +71,9 @@ class Mesh:
                 + bary_v[..., None] * values[f[..., 2]])
 
     def write_obj(self, path) -> None:
-        """Write the mesh as Wavefront OBJ (positions, UVs, normals) atomically."""
-        import trimesh
-
-        from lightstage.core.imageio import atomic_path
+        """Write the mesh as Wavefront OBJ (positions, UVs, normals) atomically, as a piece of
+        an output the caller owns (:func:`lightstage.core.writer.replace_piece`)."""
+        import trimesh  # here, not at the top: 0.7 s to import, only mesh files need it
         visual = None
         if self.uvs is not None:
             visual = trimesh.visual.TextureVisuals(uv=self.uvs)
@@ -82,7 +82,7 @@ class Mesh:
         text = trimesh.exchange.obj.export_obj(tm, include_normals=True,
                                                include_texture=self.uvs is not None,
                                                write_texture=False, mtl_name=None, digits=12)
-        with atomic_path(path) as tmp:
+        with writer.replace_piece(path) as tmp:
             with open(tmp, "w", encoding="utf-8") as f:
                 f.write(text)
 
@@ -108,7 +108,7 @@ def load(path, error=LightstageError) -> Mesh:
         return _load_usd(path, error)
     if ext not in (".obj", ".ply", ".glb", ".gltf", ".stl", ".off"):
         raise error(path, f"unsupported mesh format {ext!r} (OBJ, PLY, glTF/GLB or USD)")
-    import trimesh
+    import trimesh  # here, not at the top: 0.7 s to import, only mesh files need it
     try:
         loaded = trimesh.load(os.fspath(path), process=False, maintain_order=True)
     except Exception as e:  # trimesh raises many types for malformed files
@@ -151,7 +151,7 @@ def _concatenate(meshes: list[Mesh], name: str) -> Mesh:
 
 
 def _load_usd(path: Path, error) -> Mesh:
-    from pxr import Usd, UsdGeom
+    from pxr import Usd, UsdGeom  # here: USD takes 0.2 s to load, only USD meshes need it
     stage = Usd.Stage.Open(os.fspath(path))
     if stage is None:
         raise error(path, "cannot open USD stage")

@@ -358,6 +358,21 @@ def clean_stale(parent) -> list[Path]:
     return removed
 
 
+
+def remove_aside(path) -> None:
+    """Remove a file or folder this command owns (e.g. an output's superseded part) so that a
+    kill midway never leaves half of it under its own name: it is renamed to a temporary name
+    first (with no lock, so the next :func:`clean_stale` there removes what a kill left)."""
+    path = Path(path)
+    while True:
+        aside = path.with_name(f".{path.name}{TMP_TAG}{secrets.token_hex(4)}")
+        try:
+            move_new(path, aside)
+        except FileExistsError:
+            continue
+        break
+    _remove(aside)
+
 # -- the writers ------------------------------------------------------------------------------
 def _finish(temporary: _Temporary, out: Path, recheck: Callable[[], object]) -> None:
     """Swap a finished temporary in (after checking ``out`` once more), drop the old output."""
@@ -368,27 +383,62 @@ def _finish(temporary: _Temporary, out: Path, recheck: Callable[[], object]) -> 
         temporary.release()
 
 
-@contextlib.contextmanager
-def folder_output(out, *, inputs: Iterable = (), kind: str, format_version: int):
-    """Write a folder output aside; yields the temporary folder to fill (see the module's rules).
+class FolderOutput:
+    """A folder output being written aside (see the module's rules); make one with
+    :func:`folder_output`.
 
-    ``out`` is checked (:func:`check_output`) before anything is written; on success the
-    folder gets its marker and is swapped in at ``out`` atomically, and the old one removed.
+    ``path`` is the temporary folder to fill. :meth:`commit` writes the marker and swaps the
+    folder in at ``out`` (returns ``out``); :meth:`discard` removes it. As a context manager it
+    yields ``path``, commits on success and discards on an exception.
     """
-    inputs = list(inputs)
-    out_resolved = check_output(out, inputs=inputs, kind=kind)
-    out_resolved.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale(out_resolved.parent)
-    temporary = _Temporary(out_resolved)
-    try:
-        os.mkdir(temporary.path, 0o777)            # the umask applies, as to any folder
-        yield temporary.path
-        (temporary.path / MARKER).write_text(json.dumps(folder_marker(kind, format_version)))
-        _finish(temporary, out_resolved,
-                lambda: check_output(out, inputs=inputs, kind=kind))
-    except BaseException:
-        temporary.remove()
-        raise
+
+    def __init__(self, out, *, inputs: Iterable = (), kind: str, format_version: int):
+        self._given = out
+        self._inputs = list(inputs)
+        self.kind = kind
+        self.format_version = int(format_version)
+        self.out = check_output(out, inputs=self._inputs, kind=kind)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        clean_stale(self.out.parent)
+        self._temporary = _Temporary(self.out)
+        try:
+            os.mkdir(self._temporary.path, 0o777)    # the umask applies, as to any folder
+        except BaseException:
+            self._temporary.release()
+            raise
+        self.path = self._temporary.path
+
+    def commit(self) -> Path:
+        try:
+            (self.path / MARKER).write_text(json.dumps(folder_marker(self.kind,
+                                                                     self.format_version)))
+            _finish(self._temporary, self.out,
+                    lambda: check_output(self._given, inputs=self._inputs, kind=self.kind))
+        except BaseException:
+            self.discard()
+            raise
+        return self.out
+
+    def discard(self) -> None:
+        self._temporary.remove()
+
+    def __enter__(self) -> Path:
+        return self.path
+
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is None:
+            self.commit()
+        else:
+            self.discard()
+
+
+def folder_output(out, *, inputs: Iterable = (), kind: str, format_version: int) -> FolderOutput:
+    """Start writing a folder output ``out`` aside: ``with folder_output(...) as tmp:`` fill
+    ``tmp``; on success it gets its marker and is swapped in at ``out`` atomically (the old one
+    removed), on an exception removed. ``out`` is checked (:func:`check_output`) before
+    anything is written, and once more just before the swap.
+    """
+    return FolderOutput(out, inputs=inputs, kind=kind, format_version=format_version)
 
 
 @contextlib.contextmanager

@@ -22,21 +22,25 @@ camera's scene-linear colour space, with the spec's radiometric convention.
 
 from __future__ import annotations
 
-import os
+import mmap
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zarr
 
+from lightstage.core import writer
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.core.errors import FieldError
 
 FORMAT = "lightstage-field"
+#: The field's format version, in its ``zarr.json`` attributes (``version``) and its writer
+#: marker; a reader refuses another version, naming both.
 VERSION = 1
+#: core.writer's marker kind of an ingested field (a clothing field has its own).
+OUTPUT_KIND = "field"
 DEFAULT_TILE = 32
 
 
@@ -76,14 +80,15 @@ def tile_grid(height: int, width: int, tile: int) -> list[Tile]:
 class ReflectanceField:
     """A reflectance field store opened for reading or being written.
 
-    Use :meth:`open` to read one, :meth:`create` to write one (written aside and moved into
-    place by :meth:`commit`, so that a failure leaves any previous field untouched).
+    Use :meth:`open` to read one, :meth:`create` to write one (written aside by
+    :mod:`lightstage.core.writer` and swapped in by :meth:`commit`, so that a failure leaves any
+    previous field untouched).
     """
 
-    def __init__(self, path: Path, group: zarr.Group, final_path: Path | None = None):
+    def __init__(self, path: Path, group: zarr.Group, output: writer.FolderOutput | None = None):
         self.path = Path(path)
         self._group = group
-        self._final = final_path
+        self._output = output
         attrs = dict(group.attrs)
         self.basis = LightBasis.from_dict(attrs["basis"])
         self.tile = int(attrs["tile"])
@@ -107,7 +112,8 @@ class ReflectanceField:
         if attrs.get("format") != FORMAT:
             raise FieldError(path, f"format is {attrs.get('format')!r}, not {FORMAT!r}")
         if attrs.get("version") != VERSION:
-            raise FieldError(path, f"field version {attrs.get('version')} is not supported")
+            raise FieldError(path, f"field format version {attrs.get('version')}; this "
+                             f"lightstage reads version {VERSION} (ingest the capture again)")
         if not attrs.get("complete", False):
             raise FieldError(path, "field is incomplete (an interrupted ingest?)")
         return cls(path, group)
@@ -115,20 +121,24 @@ class ReflectanceField:
     @classmethod
     def create(cls, path, basis: LightBasis, *, tile: int = DEFAULT_TILE,
                light_color=(1.0, 1.0, 1.0), provenance: dict | None = None,
-               in_place: bool = False) -> "ReflectanceField":
+               in_place: bool = False, inputs=(), kind: str = OUTPUT_KIND
+               ) -> "ReflectanceField":
         """Start writing a new field for ``path``.
 
-        Unless ``in_place``, it is written into a hidden directory beside ``path`` and only
-        :meth:`commit` moves it into place (replacing any previous field there).
+        Unless ``in_place``, it is written aside (:func:`lightstage.core.writer.folder_output`:
+        ``path`` must be absent or a field of this ``kind`` this tool wrote, and neither one of
+        ``inputs`` nor around one) and only :meth:`commit` swaps it in.
         ``in_place`` writes at ``path`` directly (the pipeline's resumable work store).
         """
         final = Path(path)
-        final.parent.mkdir(parents=True, exist_ok=True)
+        output = None
         if in_place:
+            final.parent.mkdir(parents=True, exist_ok=True)
             target = final
         else:
-            target = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp",
-                                           dir=final.parent))
+            output = writer.folder_output(final, inputs=inputs, kind=kind,
+                                          format_version=VERSION)
+            target = output.path
         group = zarr.open_group(str(target), mode="a" if in_place else "w", zarr_format=3)
         if "format" not in group.attrs:
             group.attrs.update({
@@ -137,31 +147,25 @@ class ReflectanceField:
                 "light_color_divided": [float(c) for c in light_color],
                 "provenance": provenance or {}, "cameras": [], "geometry": None,
             })
-        return cls(target, group, None if in_place else final)
+        return cls(target, group, output)
 
     def commit(self) -> Path:
-        """Mark the field complete and move it into place; returns its final path."""
+        """Mark the field complete and swap it in; returns its final path."""
+        # re-read first: other handles (the plan's steps) may have written attributes since
+        self._group = zarr.open_group(str(self.path), mode="r+", zarr_format=3)
         self._group.attrs["complete"] = True
-        if self._final is None:
+        if self._output is None:
             return self.path
-        final = self._final
-        old = None
-        if final.exists():
-            old = final.with_name(f".{final.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            final.rename(old)
-        os.rename(self.path, final)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        final = self._output.commit()
         self.path = final
-        self._final = None
+        self._output = None
         self._group = zarr.open_group(str(final), mode="r+", zarr_format=3)
         return final
 
     def discard(self) -> None:
         """Remove a field that is being written aside (after a failure)."""
-        if self._final is not None:
-            shutil.rmtree(self.path, ignore_errors=True)
+        if self._output is not None:
+            self._output.discard()
 
     # -- cameras -------------------------------------------------------------------------------
     def add_camera(self, camera: Camera, *, color_space: str, declared_invalid=(),
@@ -359,7 +363,6 @@ class ReflectanceField:
 def _map_chunk(path: Path, shape) -> np.ndarray:
     """A read-only float32 view of a raw chunk file, its pages read in at once (MAP_POPULATE,
     faster than faulting them in one by one) where the platform has it."""
-    import mmap
     flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
     with open(path, "rb") as f:
         m = mmap.mmap(f.fileno(), 0, flags=flags, prot=mmap.PROT_READ)

@@ -41,6 +41,8 @@ from lightstage.relight.lighting import Relightable
 log = get_logger(__name__)
 
 KIND = "clothing"
+#: core.writer's marker kind of a clothing field (not a plain field's: neither replaces the other)
+OUTPUT_KIND = "clothing-field"
 #: The map holding the indirect light per unit of cloth albedo.
 MAP_INDIRECT = "clothing_indirect"
 WHITE_ALBEDO = (0.85, 0.85, 0.85)
@@ -64,7 +66,8 @@ def make_clothing_field(white_path, black_path, out_path, white_albedo=WHITE_ALB
     Parameters
     ----------
     white_path, black_path : the two reflectance fields (``lightstage ingest``).
-    out_path : the clothing field to write (atomically; replaces one that is there).
+    out_path : the clothing field to write (aside, then swapped in; it may replace only a
+        clothing field this tool wrote, never one of the two inputs).
     white_albedo, black_albedo : RGB (or grey) diffuse albedo of the two garments; white must
         exceed black in every channel.
     """
@@ -76,6 +79,7 @@ def make_clothing_field(white_path, black_path, out_path, white_albedo=WHITE_ALB
     _check_same(white, black)
     per_unit = (1.0 / (a_w - a_b)).astype(np.float32)
     out = ReflectanceField.create(out_path, black.basis, tile=black.tile,
+                                  inputs=(white_path, black_path), kind=OUTPUT_KIND,
                                   light_color=black.attrs.get("light_color_divided", [1, 1, 1]),
                                   provenance={"white": str(Path(white_path).resolve()),
                                               "black": str(Path(black_path).resolve()),

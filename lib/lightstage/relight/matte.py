@@ -55,7 +55,7 @@ import numpy as np
 
 from lightstage.capture import manifest as capmod
 from lightstage.relight import environment
-from lightstage.core import imageio
+from lightstage.core import imageio, sphere
 from lightstage.core.basis import LightBasis
 from lightstage.relight.environment import Environment
 from lightstage.core.errors import CaptureError, LightstageError
@@ -94,7 +94,6 @@ class Region:
 
     def directions(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Unit directions ``(..., 3)`` of backdrop coordinates ``x, y``."""
-        from lightstage.core import sphere
         theta = np.radians(self.theta1 - np.asarray(x) * (self.theta1 - self.theta0))
         phi = np.radians(self.phi0 + np.asarray(y) * (self.phi1 - self.phi0))
         return sphere.direction(theta, phi)
@@ -102,7 +101,6 @@ class Region:
     def lights(self, basis: LightBasis, path=None) -> np.ndarray:
         """``(n,)`` bool: the lights whose cells make up the region (the "background lighting
         directions"). On a grid the region must fall on cell boundaries."""
-        from lightstage.core import sphere
         theta, phi = sphere.angles(basis.directions)
         theta, phi = np.degrees(theta), np.degrees(phi)
         inside = ((theta > self.theta0) & (theta < self.theta1) & (phi > self.phi0)
@@ -139,11 +137,12 @@ class EnvironmentMatte:
         """``(H, W)`` bool: the pixels that see the backdrop."""
         return self.rho @ LUMA > COVERAGE_THRESHOLD
 
-    def write(self, path) -> None:
+    def write(self, path, inputs=()) -> None:
         """An EXR with channels ``x0 x1 y0 y1 rho.R rho.G rho.B`` and the region, bits and
-        camera in the header (``lightstage:matte:*``), written atomically."""
+        camera in the header (``lightstage:matte:*``), written atomically (never over one of
+        ``inputs``, e.g. the capture, or a file this tool did not write)."""
         img = np.dstack([self.x0, self.x1, self.y0, self.y1, self.rho]).astype(np.float32)
-        imageio.write_image(path, img, channel_names=CHANNELS, attributes={
+        imageio.write_image(path, img, channel_names=CHANNELS, inputs=inputs, attributes={
             "lightstage:matte:camera": self.camera,
             "lightstage:matte:region": "%r,%r,%r,%r" % (self.region.theta0, self.region.theta1,
                                                          self.region.phi0, self.region.phi1),
@@ -256,7 +255,7 @@ def matte_spec(cap: capmod.Capture) -> dict:
 def extract(capture_path, camera: str | None = None) -> EnvironmentMatte:
     """The environment matte of one camera (default the first) of a capture with coded
     backdrop passes (see the module docstring)."""
-    from lightstage.field.ingest import FrameDecoder
+    from lightstage.field.decode import FrameDecoder
     cap = capmod.load(capture_path)
     spec = matte_spec(cap)
     cam_spec = cap.camera(camera) if camera else cap.cameras[0]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage.core import colour, imageio
+from lightstage.core import colour, imageio, writer
 from lightstage.core.log import get_logger, progress
 from lightstage.relight.lighting import exr_attributes
 from lightstage.render.renderer import Renderer
@@ -47,6 +47,7 @@ def stage_config(stage, ocio=None):
 
 class RenderJob:
     def __init__(self, stage_path, camera: str | None = None, resolution=None, ocio=None):
+        self.inputs = [stage_path]
         self.reader = SceneReader(stage_path)
         self.config = stage_config(self.reader.stage, ocio)
         self.reader.config = self.config
@@ -66,7 +67,13 @@ class RenderJob:
 
     def run(self, out: Path, display: Path | None = None, frames: tuple[int, int] | None = None,
             display_name=None, view=None, looks=None) -> list[Path]:
+        """Render each frame to ``out`` (and ``display``); every file is checked before the
+        first frame renders (never the stage itself, nor a file this tool did not write)."""
         times = [None] if frames is None else list(range(frames[0], frames[1] + 1))
+        for t in times:
+            for path in (out, display):
+                if path is not None:
+                    writer.check_file_output(frame_path(path, t), inputs=self.inputs)
         written = []
         space = self.color_space
         for t in progress(times, desc="render", unit="frame") if len(times) > 1 else times:
@@ -74,7 +81,7 @@ class RenderJob:
             rgba = np.concatenate([result.rgb, result.alpha[..., None]], axis=-1)
             path = frame_path(out, t)
             imageio.write_image(path, rgba, attributes=exr_attributes(space),
-                                channel_names=["R", "G", "B", "A"])
+                                channel_names=["R", "G", "B", "A"], inputs=self.inputs)
             written.append(path)
             log.info("wrote %s (%dx%d, %d face texels%s)", path, rgba.shape[1], rgba.shape[0],
                      result.stats.get("texels", 0), "" if t is None else f", time {t}")
@@ -82,6 +89,6 @@ class RenderJob:
                 png = frame_path(display, t)
                 shown = colour.display(result.rgb, space, display_name, view, looks,
                                        config=self.config)
-                imageio.write_png(png, shown)
+                imageio.write_png(png, shown, inputs=self.inputs)
                 written.append(png)
         return written

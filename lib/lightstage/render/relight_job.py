@@ -3,16 +3,19 @@
 A :class:`RelightJob` opens what is to be relit once (a reflectance field, a clothing field, or a
 published asset's compressed texel field), turns each :class:`Lighting` into eq. 4 weights on
 the light basis, relights everything in one pass over the data, and writes scene-linear EXRs,
-OCIO display images and the filtered light maps.
+OCIO display images and the filtered light maps. Every file it would write is checked
+(:func:`lightstage.core.writer.check_file_output`) before the first is written: none may be one
+of the inputs, lie inside one (``--out FIELD/zarr.json``), or be a file this tool did not write.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from lightstage.core import colour, imageio
+from lightstage.core import colour, imageio, writer
 from lightstage.relight import environment
 from lightstage.relight.clothing import ClothingRelightable
 from lightstage.field.store import ReflectanceField
@@ -41,22 +44,38 @@ class RelightJob:
 
     def __init__(self, path, camera=None, ocio=None, clothing_color=None, local_light=None):
         self.config = colour.config(ocio)
+        self.inputs = [path, local_light]
         self.target = open_relightable(path, camera, clothing_color)
         self.color_space = self.target.color_space
         #: a per-pixel modulation image (lightstage.relight.local_light; not physically valid)
         self.local_light = local_light
 
     def run(self, lightings: list[Lighting], out: Path, display: Path | None = None,
-            display_name: str | None = None, view: str | None = None, looks: str | None = None
-            ) -> list[Path]:
+            display_name: str | None = None, view: str | None = None, looks: str | None = None,
+            inputs=()) -> list[Path]:
+        """Relight under each of ``lightings``; writes ``out`` (its stem extended per view and
+        lighting), the light maps and, with ``display``, the display images. ``inputs``: the
+        files the lightings were read from (never written over)."""
+        inputs = [*self.inputs, *inputs]
+        names = _output_names(self.target.views, lightings)
+        targets = []
+        for (v, k), stem in names.items():
+            if v is None:
+                base = _with_stem(out, stem + "_lightmap")
+                targets += [base] + ([base.with_suffix(".png")] if display is not None else [])
+            else:
+                targets += [_with_stem(out, stem)] + ([_with_stem(display, stem)]
+                                                      if display is not None else [])
+        for path in targets:
+            writer.check_file_output(path, inputs=inputs)       # before any work
         basis = self.target.basis
         maps = np.stack([l.light_map(basis) for l in lightings])            # (K, n, 3)
         weights = eq4_weights(basis, maps)
         written = []
-        names = _output_names(self.target.views, lightings)
         for k, lighting in enumerate(lightings):
             stem = names[(None, k)]
-            self._write_light_map(out, stem + "_lightmap", basis, maps[k], display is not None)
+            self._write_light_map(out, stem + "_lightmap", basis, maps[k], display is not None,
+                                  inputs)
         for v in self.target.views:
             images = self.target.relight(v, weights)
             if self.local_light is not None:
@@ -65,7 +84,8 @@ class RelightJob:
             for k, lighting in enumerate(lightings):
                 stem = names[(v, k)]
                 exr = _with_stem(out, stem)
-                imageio.write_image(exr, images[k], attributes=exr_attributes(self.color_space))
+                imageio.write_image(exr, images[k], attributes=exr_attributes(self.color_space),
+                                    inputs=inputs)
                 written.append(exr)
                 log.info("wrote %s (%s, %s, rotation %g, exposure %+g)", exr, v,
                          lighting.label, lighting.rotation, lighting.exposure)
@@ -73,22 +93,22 @@ class RelightJob:
                     png = _with_stem(display, stem)
                     shown = colour.display(images[k], self.color_space, display_name, view, looks,
                                            config=self.config)
-                    imageio.write_png(png, shown)
+                    imageio.write_png(png, shown, inputs=inputs)
                     written.append(png)
                     log.info("wrote %s (display %s)", png, display_name or "default")
         return written
 
-    def _write_light_map(self, out, stem, basis, light_map, png):
+    def _write_light_map(self, out, stem, basis, light_map, png, inputs):
         img = environment.light_map_image(basis, light_map)
         base = _with_stem(out, stem)
-        imageio.write_image(base, img, attributes=exr_attributes(self.color_space))
+        imageio.write_image(base, img, attributes=exr_attributes(self.color_space),
+                            inputs=inputs)
         if png:
-            import cv2
             scale = max(1, 256 // img.shape[1])
             big = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale),
                              interpolation=cv2.INTER_NEAREST)
             shown = colour.display(big, self.color_space, config=self.config)
-            imageio.write_png(base.with_suffix(".png"), shown)
+            imageio.write_png(base.with_suffix(".png"), shown, inputs=inputs)
 
 
 def _with_stem(path: Path, template: str) -> Path:

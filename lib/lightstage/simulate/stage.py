@@ -21,28 +21,28 @@ Options beyond the plain capture (the paper's section 3.4, fig. 9 and appendix):
 ``backdrop`` and ``object`` (the light stage seen behind the subject and through a glass or
 chrome sphere, .optics), ``polarized`` (cross- and parallel-polarised passes) and ``matte``.
 
-The capture is written into a temporary directory beside OUT and renamed into place, so an
-interrupted run leaves no half capture.
+The capture is written aside and swapped in whole by :mod:`lightstage.core.writer`, so an
+interrupted run leaves no half capture; OUT may only be absent or a capture this tool wrote.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 from concurrent.futures import ThreadPoolExecutor
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from lightstage.core import imageio, pictures
+from lightstage.capture import manifest as capture
+from lightstage.core import imageio, pictures, writer
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.core.errors import LightstageError
 from lightstage.core.log import get_logger, progress
+from lightstage.core.sphere import fibonacci_directions
 from lightstage.simulate import artifacts as art
 from lightstage.simulate import optics
 from lightstage.simulate.render import SurfaceSample, sample_camera, shade
@@ -121,7 +121,6 @@ def parse_cameras(spec: str) -> list[CameraPlacement]:
 def make_basis(options: SimulationOptions) -> LightBasis:
     if options.lights:
         # an LED dome: the upper 80% of the sphere, as domes leave room for the floor
-        from lightstage.core.sphere import fibonacci_directions
         return LightBasis.scattered(fibonacci_directions(options.lights, 0.0, np.radians(150)))
     return LightBasis.from_grid(*options.grid)
 
@@ -138,9 +137,8 @@ def make_camera(p: CameraPlacement, options: SimulationOptions) -> Camera:
 def simulate(options: SimulationOptions) -> Path:
     """Write a capture to ``options.out``; returns its path."""
     out = Path(options.out)
-    if out.exists() and any(out.iterdir()):
-        if not (out / "capture.json").is_file():
-            raise LightstageError(out, "exists and is not a capture; refusing to overwrite it")
+    inputs = [Path(options.mesh)] if Path(options.mesh).exists() else []
+    writer.check_output(out, inputs=inputs, kind=capture.OUTPUT_KIND)     # before any work
     rng = np.random.default_rng(options.seed)
     desc = scene_description(options)
     scene = Scene(desc)
@@ -163,11 +161,10 @@ def simulate(options: SimulationOptions) -> Path:
     # (an integer capture of one pass is exposed so that even grazing highlights do not clip)
     gain = 6.0 if len(stops) > 1 else 3.0 if options.artifacts else 0.25 if ext == "png" else 1.0
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with writer.folder_output(out, inputs=inputs, kind=capture.OUTPUT_KIND,
+                              format_version=capture.VERSION) as tmp:
         manifest = {
-            "format": "lightstage-capture", "version": 1,
+            "format": capture.FORMAT, "version": capture.VERSION,
             "subject": f"lightstage simulate (seed {options.seed})",
             "lights": {"grid": list(basis.grid) if basis.grid else None,
                        "directions": basis.directions.round(12).tolist(),
@@ -215,17 +212,6 @@ def simulate(options: SimulationOptions) -> Path:
         pictures.write_contact_sheet(tmp / "contact_sheet.png", sheets, basis)
         for name, m in mosaics.items():
             imageio.write_png(tmp / f"mosaic_{name}.png", m)
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     log.info("wrote capture %s: %d camera(s) x %d lights, %dx%d", out, len(cameras),
              len(basis), *options.size)
     return out
@@ -254,17 +240,17 @@ def _render_camera(scene, cam: Camera, basis, color, intensity, options, rng, tm
                    ext, encoding, gain):
     """Render, degrade and write one camera's frames; returns its manifest entry, its frames
     for the contact sheet, its reflectance-function mosaic and its artifact truth."""
-    with ThreadPoolExecutor(2) as writer:  # OpenImageIO encodes files off the GIL
+    with ThreadPoolExecutor(2) as encoders:  # OpenImageIO encodes files off the GIL
         pending = []
         result = _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp,
-                                       stops, ext, encoding, gain, writer, pending)
+                                       stops, ext, encoding, gain, encoders, pending)
         for job in pending:
             job.result()
     return result
 
 
 def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp, stops, ext,
-                          encoding, gain, writer, pending):
+                          encoding, gain, encoders, pending):
     (tmp / cam.name).mkdir()
     arts = art.camera_artifacts(basis, cam, rng, gain) if options.artifacts else None
     # the ideal (undistorted) camera gives the truth; a distorting lens sees other rays
@@ -335,7 +321,7 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
                 if backdrop is not None:
                     parallel = parallel + backdrop[b]
                 for kind, img in (("cross", half), ("parallel", parallel)):
-                    pending.extend(_write_polarized(writer, tmp, cam, i, kind, img, color,
+                    pending.extend(_write_polarized(encoders, tmp, cam, i, kind, img, color,
                                                     intensity[i], flat, arts, ext, encode, rng))
             if arts is None:
                 linear = frame * color * (1.0 if flat is None else flat[..., None])
@@ -343,11 +329,11 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
                     sensor = linear * 2.0 ** stop
                     if ext != "exr":
                         sensor = np.clip(sensor, 0, 1)
-                    pending.append(writer.submit(_write_pass, tmp, cam.name, i, stop, sensor,
+                    pending.append(encoders.submit(_write_pass, tmp, cam.name, i, stop, sensor,
                                                  ext, encode))
             else:
                 for stop, codes in _degrade(cam, i, frame, color, intensity[i], arts, stops, rng):
-                    pending.append(writer.submit(_write_pass, tmp, cam.name, i, stop, codes, ext,
+                    pending.append(encoders.submit(_write_pass, tmp, cam.name, i, stop, codes, ext,
                                                  encode))
             if i in sheet_lights:
                 sheet[int(i)] = frame * color
@@ -370,7 +356,7 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
     return entry, {"camera": cam.name, "frames": sheet}, mosaic, truth_art
 
 
-def _write_polarized(writer, tmp, cam, i, kind, radiance, color, intensity, flat, arts,
+def _write_polarized(encoders, tmp, cam, i, kind, radiance, color, intensity, flat, arts,
                      ext, encode, rng):
     """Queue one polarised frame (base exposure only); returns the pending writes."""
     path = tmp / cam.name / kind / f"{i:04d}.{ext}"
@@ -383,7 +369,7 @@ def _write_polarized(writer, tmp, cam, i, kind, radiance, color, intensity, flat
         sensor = next(_degrade(cam, i, radiance, color, intensity, arts, [0.0], rng))[1]
     if encode is not None:
         sensor = encode(sensor)
-    return [writer.submit(imageio.write_image, path, sensor,
+    return [encoders.submit(imageio.write_image, path, sensor,
                           dtype="uint16" if ext == "png" else "float")]
 
 

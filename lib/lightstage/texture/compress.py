@@ -51,8 +51,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft
 
+from lightstage.core import writer
 from lightstage.core.basis import LightBasis
 from lightstage.core.errors import LightstageError
+from lightstage.core.skin import WHITE
 
 METHODS = ("pca", "dct")
 #: the defaults of `lightstage publish` (chosen from the table in docs/compression.md)
@@ -488,7 +490,7 @@ class CompressedLayer:
     specular:         the ``S`` component (C = 1, colour ``s``)
     view_directions:  ``(H, W, 3)`` ``v0`` (0 where empty)
     shadow_bits:      ``uint32 (H, W, ceil(n / 32))`` packed shadow maps
-                      (:func:`lightstage.asset.usdio.pack_shadow_bits` layout)
+                      (:func:`lightstage.asset.names.pack_shadow_bits` layout)
     """
 
     camera: str
@@ -527,7 +529,8 @@ class CompressedLayer:
                    total(lambda p: p.shadow_bits))
 
     def save(self, path) -> None:
-        """Write the layer (or a piece of it) to an ``.npz``, atomically."""
+        """Write the layer (or a piece of it) to an ``.npz``, atomically, as a piece of an
+        output the caller owns (:func:`lightstage.core.writer.replace_piece`)."""
         arrays = {"weight": self.weight, "views": self.view_directions, "bits": self.shadow_bits}
         for name, c in (("diffuse", self.diffuse), ("specular", self.specular)):
             arrays[f"{name}_coefficients"] = c.coefficients
@@ -537,8 +540,7 @@ class CompressedLayer:
             arrays[f"{name}_tile"] = np.array(c.tile)
             if c.colour is not None:
                 arrays[f"{name}_colour"] = c.colour
-        from lightstage.core.imageio import atomic_path
-        with atomic_path(path) as tmp:
+        with writer.replace_piece(path) as tmp:
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, camera=np.array(self.camera), **arrays)
 
@@ -579,7 +581,6 @@ def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DE
     tiles: only these texel tiles (the others stay empty): a share of the work, the pieces
     added up by :meth:`CompressedLayer.merge` (their texels and tiles are disjoint, so the sum
     is exactly the whole layer's)."""
-    from lightstage.texture.bake import WHITE
     codec = make_codec(method, baker.basis, k)
     if codec.tile and codec.tile != baker.tile:
         raise ValueError(f"the bake's tile ({baker.tile}) must be the PCA tile ({codec.tile})")
