@@ -30,6 +30,7 @@ client is already waiting (only the latest drag position matters).
 from __future__ import annotations
 
 import dataclasses
+import filecmp
 import math
 import os
 import shutil
@@ -42,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage.core import colour, imageio
+from lightstage.core import colour, imageio, writer
 from lightstage.relight import environment
 from lightstage.asset import plugin_path
 from lightstage.core.camera import Camera
@@ -208,6 +209,18 @@ def impulse_lights(basis, index: int, world_from_asset: np.ndarray):
 
 
 # --- the session ----------------------------------------------------------------------------------
+
+def _is_our_layer(path: Path) -> bool:
+    """Whether a USD layer carries this tool's stamp (``customLayerData``, as
+    :func:`lightstage.core.writer.json_stamp` writes it)."""
+    from pxr import Sdf
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    except Exception:              # pxr's Tf.ErrorException: not a layer at all, so not ours
+        return False
+    stamp = (layer.customLayerData if layer else {}).get("lightstage_output") or {}
+    return stamp.get("tool") == writer.TOOL
+
 
 class ViewSession:
     """The viewer's one stage, scene reader and renderer (see the module doc).
@@ -445,17 +458,22 @@ class ViewSession:
     def export_view(self, state: ViewState, exr: Path | None = None,
                     png: Path | None = None) -> list[Path]:
         """Write the view: ``exr`` scene-linear RGBA (the asset's colour space in the header),
-        ``png`` the display image as shown."""
+        ``png`` the display image as shown. Neither may be the asset or a file this tool did
+        not write (checked before rendering)."""
         from lightstage.relight.lighting import exr_attributes
+        inputs = [self.asset_path]
+        for path in (exr, png):
+            if path is not None:
+                writer.check_file_output(path, inputs=inputs)
         frame = self.render(state)
         written = []
         if exr is not None:
             rgba = np.concatenate([frame.rgb, frame.alpha[..., None]], axis=-1)
             imageio.write_image(exr, rgba, attributes=exr_attributes(self.color_space),
-                                channel_names=["R", "G", "B", "A"])
+                                channel_names=["R", "G", "B", "A"], inputs=inputs)
             written.append(Path(exr))
         if png is not None:
-            imageio.write_png(png, frame.shown)
+            imageio.write_png(png, frame.shown, inputs=inputs)
             written.append(Path(png))
         for p in written:
             log.info("wrote %s", p)
@@ -466,11 +484,15 @@ class ViewSession:
         rotation, exposure, intensity), the camera, the render settings and the reference to
         the asset, so that ``lightstage render LAYER.usda --camera /cam --res WxH`` renders
         this view. An uploaded environment is copied beside the layer (relative path); other
-        files are referenced by absolute path."""
+        files are referenced by absolute path. The layer carries the writer's stamp in its
+        ``customLayerData``; it may replace only a layer this tool wrote, the copy only an
+        identical file."""
         from pxr import Sdf
         path = Path(path)
         if path.suffix.lower() not in (".usda", ".usd", ".usdc"):
             raise LightstageError(path, "a lighting layer is .usda (or .usd, .usdc)")
+        inputs = [self.asset_path]
+        writer.check_file_output(path, inputs=inputs, ours=_is_our_layer)
         with self.lock:
             self.author(state)
             layer = Sdf.Layer.CreateAnonymous(".usda")
@@ -479,16 +501,17 @@ class ViewSession:
         copied = None
         if self.upload_dir in env.parents:
             copied = path.parent / env.name
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with imageio.atomic_path(copied) as tmp:
+            same = lambda p: filecmp.cmp(p, env, shallow=False)  # noqa: E731
+            with writer.file_output(copied, inputs=inputs, ours=same) as tmp:
                 shutil.copyfile(env, tmp)
             attr = layer.GetAttributeAtPath(f"{DOME_PRIM}.inputs:texture:file")
             attr.default = Sdf.AssetPath(f"./{env.name}")
         layer.documentation = (f"Lighting from 'lightstage view' for {self.asset_path.name}: "
                                f"lightstage render {path.name} --camera {CAMERA_PRIM} --res "
                                f"{self.resolution[0]}x{self.resolution[1]}")
-        with imageio.atomic_path(path) as tmp:
-            if not layer.Export(tmp):
+        layer.customLayerData = {**layer.customLayerData, **writer.json_stamp()}
+        with writer.file_output(path, inputs=inputs, ours=_is_our_layer) as tmp:
+            if not layer.Export(str(tmp)):
                 raise LightstageError(path, "cannot write the USD layer")
         log.info("wrote lighting layer %s%s", path, f" (and {copied.name})" if copied else "")
         return path
