@@ -58,8 +58,8 @@ class RelightJob:
         files the lightings were read from (never written over)."""
         inputs = [*self.inputs, *inputs]
         names = _output_names(self.target.views, lightings)
-        targets = []
-        for (v, k), stem in names.items():
+        targets = []                                    # the images, then the light maps
+        for (v, k), stem in sorted(names.items(), key=lambda item: item[0][0] is None):
             if v is None:
                 base = _with_stem(out, stem + "_lightmap")
                 targets += [base] + ([base.with_suffix(".png")] if display is not None else [])
