@@ -41,7 +41,8 @@ def _floats(text: str, what: str, n: int | None = None) -> list[float]:
 
 
 def add_arguments(p):
-    p.add_argument("out", type=Path, help="capture directory to write (replaced atomically)")
+    p.add_argument("out", type=Path, help="capture directory to write (swapped in whole; it may replace "
+                   "only a capture lightstage wrote)")
     p.add_argument("--mesh", default="default",
                    help="head mesh: OBJ, PLY, glTF/GLB or USD (default: the shipped scan)")
     g = p.add_mutually_exclusive_group()
