@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,7 +24,9 @@ from lightstage.field.store import VERSION, ReflectanceField
 from lightstage.core.errors import FieldError
 from lightstage_tools import cli
 
-ENV = Path(__file__).parents[1] / "lib" / "lightstage" / "data" / "envmaps" / "venice_sunset_1k.hdr"
+DATA = Path(__file__).parents[1] / "lib" / "lightstage" / "data"
+ENV = DATA / "envmaps" / "venice_sunset_1k.hdr"
+SEITZ = DATA / "multilight" / "seitz"
 TINY = ["--grid", "8x4", "--size", "32x24", "--cameras", "left:0"]
 
 
@@ -54,7 +57,6 @@ def tiny(tmp_path_factory):
 @pytest.fixture
 def work(tiny, tmp_path):
     """A fresh copy of the tiny capture and field, beside a user's folder and a user's files."""
-    import shutil
     for name in ("cap", "field"):
         shutil.copytree(tiny / name, tmp_path / name, symlinks=True)
     (tmp_path / "user").mkdir()
@@ -77,6 +79,13 @@ COMMANDS = {
     "analyze --maps": (["analyze", "{field}", "--maps", "{out}"], "field", False),
     "relight": (["relight", "{field}", "--env", str(ENV), "--out", "{out}"], "field", True),
     "matte": (["matte", "{cap}", "--out", "{out}"], "cap", True),
+    "matte-composite": (["matte-composite", "{cap}/matte.exr", "--field", "{field}", "--env",
+                         str(ENV), "--out", "{out}"], "field", True),
+    "import-ps": (["import-ps", "{seitz}", "--out", "{out}"], "seitz/buddha", False),
+    "calibrate-response": (["calibrate-response", "{frame}0.exr", "{frame}1.exr", "--exposures",
+                            "1,2", "--out", "{out}"], "cap/left/0000.exr", True),
+    "calibrate-lights": (["calibrate-lights", "{frame}0.exr", "{frame}1.exr", "--out", "{out}"],
+                         "cap/left/0000.exr", True),
 }
 
 #: where --out points: name -> path relative to the work folder ({input} is the command's input)
@@ -92,7 +101,10 @@ REFUSED = {
 
 def _argv(command: str, work: Path, out: Path) -> list[str]:
     argv, _, _ = COMMANDS[command]
-    return [a.format(out=out, cap=work / "cap", field=work / "field") for a in argv]
+    if command == "import-ps" and not (work / "seitz").exists():
+        shutil.copytree(SEITZ, work / "seitz")
+    return [a.format(out=out, cap=work / "cap", field=work / "field", seitz=work / "seitz" /
+                     "buddha", frame=work / "cap" / "left" / "000") for a in argv]
 
 
 CASES = [(c, r) for c in COMMANDS for r in REFUSED
@@ -104,8 +116,9 @@ CASES = [(c, r) for c in COMMANDS for r in REFUSED
 def test_out_over_inputs_or_what_is_not_ours_is_refused(work, capsys, command, where):
     _, given, _ = COMMANDS[command]
     out = work / REFUSED[where].format(input=given)
+    argv = _argv(command, work, out)
     before = digest(work)
-    assert cli.main(_argv(command, work, out)) == 2
+    assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert f"lightstage {command.split()[0]}: error: " in err and str(out) in err, err
     assert digest(work) == before
