@@ -298,15 +298,18 @@ class ReflectanceField:
     def create_map(self, name: str, key: str, channels: tuple[int, ...] = (),
                    dtype: str = "float32", fill_value=0, compress: bool = True) -> None:
         """A per-pixel array ``(H, W, *channels)`` under ``<camera>/maps/<key>``, tiled like the
-        reflectance (replaced if it exists)."""
+        reflectance. An earlier map of that name is replaced in one step (the new, empty array
+        made aside and swapped in by :func:`lightstage.core.writer.replace_piece`): a reader
+        sees the old map or the new one, never none."""
         cam = self.camera(name)
         g = self._group[name]
-        maps = g["maps"] if "maps" in g else g.create_group("maps")
-        if key in maps:
-            del maps[key]
-        maps.create_array(key, shape=(cam.height, cam.width) + tuple(channels),
-                          chunks=(self.tile, self.tile) + tuple(channels), dtype=dtype,
-                          fill_value=fill_value, compressors="auto" if compress else None)
+        if "maps" not in g:
+            g.create_group("maps")
+        with writer.replace_piece(self.path / name / "maps" / key) as tmp:
+            zarr.create_array(str(tmp), shape=(cam.height, cam.width) + tuple(channels),
+                              chunks=(self.tile, self.tile) + tuple(channels), dtype=dtype,
+                              fill_value=fill_value, compressors="auto" if compress else None,
+                              zarr_format=3)
 
     def has_map(self, name: str, key: str) -> bool:
         g = self._group[name]
