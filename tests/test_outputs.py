@@ -128,7 +128,9 @@ RERUN = ["simulate", "ingest", "clothing", "relight"]
 
 
 @pytest.mark.parametrize("command", RERUN)
-def test_a_rerun_replaces_the_commands_own_output_with_normal_permissions(work, command):
+def test_a_rerun_replaces_the_commands_own_output_with_normal_permissions(work, command,
+                                                                          monkeypatch):
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")      # images without today's date
     _, _, single = COMMANDS[command]
     out = work / ("out.exr" if single else "out")
     assert cli.main(_argv(command, work, out)) == 0
@@ -206,3 +208,39 @@ def test_a_killed_ingest_leaves_a_whole_field_and_the_next_run_no_temporary(work
     assert cli.main(["ingest", str(work / "cap"), "--out", str(out)]) == 0
     assert temporaries(work) == []                      # ... the next run removes them
     assert "generation" not in ReflectanceField.open(out).attrs
+
+
+FILE_KILL_SCRIPT = """
+    import sys, time
+    from lightstage.core import writer
+    from lightstage_tools import cli
+    check = writer.check_file_output
+    def check_then_pause(out, **kw):
+        written = list(writer.Path(out).parent.glob(f".{writer.Path(out).name}*.lock"))
+        if written and writer.Path(out).name == "out.exr":  # its check just before the rename
+            print("rename", flush=True)
+            time.sleep(60)
+        return check(out, **kw)
+    writer.check_file_output = check_then_pause
+    cli.main(sys.argv[1:])
+"""
+
+
+def test_a_killed_relight_leaves_the_old_image_and_the_next_run_no_temporary(work,
+                                                                            monkeypatch):
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")      # the same bytes from each run
+    out = work / "out.exr"
+    argv = _argv("relight", work, out)
+    assert cli.main(argv) == 0
+    old = out.read_bytes()
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(FILE_KILL_SCRIPT), *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "rename"
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    assert out.read_bytes() == old
+    assert temporaries(work)
+    assert cli.main(argv) == 0
+    assert temporaries(work) == [] and out.read_bytes() == old
