@@ -212,12 +212,13 @@ def test_a_killed_ingest_leaves_a_whole_field_and_the_next_run_no_temporary(work
 
 FILE_KILL_SCRIPT = """
     import sys, time
+    from pathlib import Path
     from lightstage.core import writer
     from lightstage_tools import cli
     check = writer.check_file_output
     def check_then_pause(out, **kw):
-        written = list(writer.Path(out).parent.glob(f".{writer.Path(out).name}*.lock"))
-        if written and writer.Path(out).name == "out.exr":  # its check just before the rename
+        locked = list(Path(out).parent.glob(f".{Path(out).name}*.lock"))
+        if locked and Path(out).name == "out.exr":  # its check just before the rename
             print("rename", flush=True)
             time.sleep(60)
         return check(out, **kw)

@@ -3,6 +3,7 @@ and stale temporaries left by a really killed writer versus a live one."""
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -239,3 +240,18 @@ def test_clean_stale_removes_a_killed_writers_temporary_never_a_live_ones(tmp_pa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     assert (tmp_path / "out" / "data").read_text() == "new"
 
+
+
+def test_without_exchange_or_unnamed_files_two_renames_still_replace_our_output(tmp_path,
+                                                                              monkeypatch):
+    """File systems without renameat2's flags or O_TMPFILE (NFS): the fallbacks."""
+    write_ours(tmp_path / "out", content="old")
+
+    def unsupported(*args):
+        raise OSError(errno.EINVAL, "not here")
+    monkeypatch.setattr(writer, "_renameat2", unsupported)
+    monkeypatch.setattr(writer, "_unnamed_file", lambda folder: None)
+    write_ours(tmp_path / "out", content="new")
+    write_ours(tmp_path / "other", content="first")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other", "out"]
+    assert (tmp_path / "out" / "data").read_text() == "new"

@@ -230,13 +230,34 @@ def move_new(src, dst) -> None:
     _renameat2(Path(src), Path(dst), _RENAME_NOREPLACE)
 
 
+#: what renameat2 answers on a file system without its flags (e.g. NFS)
+_UNSUPPORTED = (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP)
+
+
 def _swap_in(tmp: Path, out: Path) -> bool:
-    """Put ``tmp`` at ``out`` in one step; True when an old ``out`` now sits at ``tmp``."""
-    if os.path.lexists(out):
+    """Put ``tmp`` at ``out`` in one step; True when an old ``out`` now sits at ``tmp``.
+
+    Where the file system cannot exchange (NFS), two renames: for a moment ``out`` is
+    missing, the old output then sitting at ``tmp``'s name + ``.old`` (a temporary's name:
+    removed by :func:`clean_stale` if the writer dies there)."""
+    if not os.path.lexists(out):
+        try:
+            move_new(tmp, out)
+        except OSError as e:
+            if e.errno not in _UNSUPPORTED:
+                raise
+            os.rename(tmp, out)
+        return False
+    try:
         exchange(tmp, out)
-        return True
-    move_new(tmp, out)
-    return False
+    except OSError as e:
+        if e.errno not in _UNSUPPORTED:
+            raise
+        aside = tmp.with_name(tmp.name + ".old")
+        os.rename(out, aside)
+        os.rename(tmp, out)
+        os.rename(aside, tmp)
+    return True
 
 
 # -- temporaries and their locks --------------------------------------------------------------
@@ -255,29 +276,52 @@ def _process_start(pid: int) -> str | None:
     return stat.rsplit(")", 1)[1].split()[19]
 
 
+def _unnamed_file(folder: Path) -> int | None:
+    """An unnamed file in ``folder`` (``O_TMPFILE``), or None where the file system has none."""
+    try:
+        fd = os.open(folder, os.O_TMPFILE | os.O_RDWR, 0o666)
+    except OSError as e:
+        if e.errno in (errno.EOPNOTSUPP, errno.EISDIR, errno.EINVAL):
+            return None
+        raise
+    os.fchmod(fd, 0o666 & ~_umask())
+    return fd
+
+
+def _own(fd: int) -> None:
+    """Lock a temporary's lock file and write its writer into it: host, pid, start time."""
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    pid = os.getpid()
+    os.write(fd, json.dumps({"tool": TOOL, "host": socket.gethostname(), "pid": pid,
+                             "start": _process_start(pid)}).encode())
+
+
 class _Temporary:
     """A temporary path ``token[suffix]`` beside ``out`` and its lock file ``token.lock``."""
 
     def __init__(self, out: Path, suffix: str = ""):
         # the lock is made unnamed (O_TMPFILE), locked, filled, and only then linked under its
-        # name, so that no other writer's clean_stale ever finds it unlocked while we live
-        fd = os.open(out.parent, os.O_TMPFILE | os.O_RDWR, 0o644)
+        # name, so that no other writer's clean_stale ever finds it unlocked while we live;
+        # where the file system has no O_TMPFILE (NFS) it is created under its name instead
+        fd = _unnamed_file(out.parent)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
-            pid = os.getpid()
-            os.write(fd, json.dumps({"tool": TOOL, "host": socket.gethostname(), "pid": pid,
-                                     "start": _process_start(pid)}).encode())
-            os.fchmod(fd, 0o666 & ~_umask())
+            if fd is not None:
+                _own(fd)
             while True:
                 token = out.parent / f".{out.name}{TMP_TAG}{secrets.token_hex(4)}"
                 lock_path = token.with_name(token.name + LOCK_SUFFIX)
                 try:
-                    _link_open_file(fd, lock_path)
+                    if fd is None:
+                        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o666)
+                        _own(fd)
+                    else:
+                        _link_open_file(fd, lock_path)
                 except FileExistsError:
                     continue
                 break
         except BaseException:
-            os.close(fd)
+            if fd is not None:
+                os.close(fd)
             raise
         self.fd = fd
         self.lock_path = lock_path
