@@ -203,6 +203,8 @@ _AT_FDCWD = -100
 _RENAME_NOREPLACE = 1
 _RENAME_EXCHANGE = 2
 _AT_SYMLINK_FOLLOW = 0x400
+#: what renameat2 answers on a file system without its flags (e.g. NFS)
+_UNSUPPORTED = (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP)
 _libc = ctypes.CDLL(None, use_errno=True)
 
 
@@ -226,12 +228,16 @@ def exchange(a, b) -> None:
 
 
 def move_new(src, dst) -> None:
-    """Rename ``src`` to ``dst``, failing (``FileExistsError``) if ``dst`` appeared meanwhile."""
-    _renameat2(Path(src), Path(dst), _RENAME_NOREPLACE)
-
-
-#: what renameat2 answers on a file system without its flags (e.g. NFS)
-_UNSUPPORTED = (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP)
+    """Rename ``src`` to ``dst``, failing (``FileExistsError``) if ``dst`` exists (atomically
+    checked where the file system has ``RENAME_NOREPLACE``; NFS has not)."""
+    try:
+        _renameat2(Path(src), Path(dst), _RENAME_NOREPLACE)
+    except OSError as e:
+        if e.errno not in _UNSUPPORTED:
+            raise
+        if os.path.lexists(dst):
+            raise FileExistsError(errno.EEXIST, "exists", os.fspath(dst)) from None
+        os.rename(src, dst)
 
 
 def _swap_in(tmp: Path, out: Path) -> bool:
@@ -241,12 +247,7 @@ def _swap_in(tmp: Path, out: Path) -> bool:
     missing, the old output then sitting at ``tmp``'s name + ``.old`` (a temporary's name:
     removed by :func:`clean_stale` if the writer dies there)."""
     if not os.path.lexists(out):
-        try:
-            move_new(tmp, out)
-        except OSError as e:
-            if e.errno not in _UNSUPPORTED:
-                raise
-            os.rename(tmp, out)
+        move_new(tmp, out)
         return False
     try:
         exchange(tmp, out)
@@ -402,7 +403,6 @@ def clean_stale(parent) -> list[Path]:
     return removed
 
 
-
 def remove_aside(path) -> None:
     """Remove a file or folder this command owns (e.g. an output's superseded part) so that a
     kill midway never leaves half of it under its own name: it is renamed to a temporary name
@@ -416,6 +416,7 @@ def remove_aside(path) -> None:
             continue
         break
     _remove(aside)
+
 
 # -- the writers ------------------------------------------------------------------------------
 def _finish(temporary: _Temporary, out: Path, recheck: Callable[[], object]) -> None:
