@@ -44,7 +44,9 @@ Temporaries and their lock.  Beside each temporary lies ``.NAME.lightstage-tmp-<
     is held.
 
 Updating in place.  A command that updates what it owns (``analyze`` adding maps to a field,
-    the pipeline's work store) writes each piece aside and swaps it in: :func:`replace_piece`.
+    the pipeline's work store) writes each piece aside and swaps it in: :func:`replace_piece`;
+    it removes a superseded piece with :func:`remove_aside` (renamed to a temporary's name
+    first, so that a kill never leaves half of it under its own name).
 
 The stages each keep their format version beside their data (the field store's ``VERSION``,
 the asset's); this module only records it in the folder marker.
