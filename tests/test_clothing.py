@@ -15,7 +15,7 @@ from lightstage.core.basis import LightBasis
 from lightstage.relight.clothing import ClothingRelightable, make_clothing_field
 from lightstage.core.errors import LightstageError
 from lightstage.field.store import ReflectanceField
-from lightstage.field.ingest import ingest
+from lightstage.plan import ingest
 from lightstage.core.metrics import psnr
 from lightstage.relight.lighting import FieldRelightable
 from lightstage.render.relight_job import open_relightable

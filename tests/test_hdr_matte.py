@@ -15,7 +15,7 @@ from lightstage.relight import environment, matte
 from lightstage.core import imageio, sphere
 from lightstage.core.errors import LightstageError
 from lightstage.field.store import ReflectanceField
-from lightstage.field.ingest import IngestOptions, ingest
+from lightstage.plan import PlanOptions, ingest
 from lightstage.core.metrics import psnr
 from lightstage.relight.weighted_sum import eq4_weights, relight_field, relight_functions
 from lightstage.simulate import optics, truth
@@ -54,7 +54,7 @@ def hdr(tmp_path_factory):
                                      cameras=[CameraPlacement("left", -30)], backdrop=True,
                                      exposures=STOPS))
     # the lights seen directly are not lens flare: no artifact detection
-    return cap, ingest(cap, root / "field", IngestOptions(detect_artifacts=False))
+    return cap, ingest(cap, root / "field", PlanOptions(detect_artifacts=False))
 
 
 def test_hdr_merge_recovers_the_lights_seen_directly(hdr):
@@ -132,7 +132,7 @@ def glass(tmp_path_factory):
                                      cameras=[CameraPlacement("front", 0)], object="glass",
                                      object_center=OBJECT, object_radius=0.055, matte=True,
                                      target=OBJECT, field_height=0.16))
-    field = ingest(cap, root / "field", IngestOptions(detect_artifacts=False))
+    field = ingest(cap, root / "field", PlanOptions(detect_artifacts=False))
     return cap, field, matte.extract(cap)
 
 

@@ -13,7 +13,7 @@ import pytest
 from lightstage.capture import manifest as capture
 from lightstage.core import imageio
 from lightstage.field.store import ReflectanceField
-from lightstage.field.ingest import ingest
+from lightstage.plan import ingest
 from lightstage.core.metrics import psnr
 from lightstage.relight.weighted_sum import eq4_weights, relight_field
 from lightstage.simulate.render import sample_camera

@@ -12,7 +12,7 @@ from lightstage.relight import environment
 from lightstage.core import imageio, sphere
 from lightstage.core.errors import LightstageError
 from lightstage.field.store import ReflectanceField
-from lightstage.field.ingest import ingest
+from lightstage.plan import ingest
 from lightstage.relight.local_light import combine, load_modulation, modulate, relight_local
 from lightstage.relight.weighted_sum import eq4_weights, relight_field
 

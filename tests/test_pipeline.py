@@ -1,5 +1,6 @@
-"""The distributed pipeline on a real dask.distributed cluster on loopback: identical results
-whatever the workers, a worker killed mid-run, a whole run interrupted and resumed."""
+"""The distributed pipeline (the plan's Dask executor) on a real dask.distributed cluster on
+loopback: identical results whatever the workers, a worker killed mid-run, a whole run
+interrupted and resumed. (That its asset equals the in-process commands': tests/test_plan.py.)"""
 
 from __future__ import annotations
 
@@ -25,16 +26,25 @@ def capture(tmp_path_factory):
                                       size=(96, 64), seed=3))
 
 
-def options(**kw):
+def options(workers=None, **kw):
+    from lightstage.plan import PlanOptions
     from lightstage_pipeline import PipelineOptions
-    base = dict(tile=16, batch=64, tiles_per_task=1)
-    base.update(kw)
-    return PipelineOptions(**base)
+    plan = dict(tile=16, batch=64, tiles_per_task=1)
+    if workers is not None:
+        plan["workers"] = workers
+    return PipelineOptions(plan=PlanOptions(**plan), **kw)
+
+
+def done_pieces(work: Path, step: str) -> list[Path]:
+    """The pieces of ``step`` whose results the work store holds (not a temporary)."""
+    return [p for p in (work / "done" / step).glob("*/*.pkl") if not p.name.startswith(".")]
 
 
 def same_tree(a: Path, b: Path) -> list[str]:
-    """Files that differ (or exist on one side only) between two asset folders."""
-    diff = []
+    """Files that differ (or exist on one side only) between two assets (root layers ``a``,
+    ``b``: the layers and their data folders)."""
+    diff = [a.name] if not filecmp.cmp(a, b, shallow=False) else []
+    a, b = a.with_suffix(".data"), b.with_suffix(".data")
     cmp = filecmp.dircmp(a, b)
 
     def walk(c, prefix=""):
@@ -63,8 +73,8 @@ def test_two_workers_identical_to_single_process(capture, reference, tmp_path):
                       dashboard_address=None) as cluster:
         report = run_pipeline(capture, tmp_path / "face.usd",
                               options(scheduler=cluster.scheduler_address))
-    assert report.counts["ingest"]["done"] > 0
-    assert same_tree(reference.asset.parent, report.asset.parent) == []
+    assert report.counts["assemble"]["done"] > 0
+    assert same_tree(reference.asset, report.asset) == []
 
 
 def test_killed_worker_still_gives_the_identical_asset(capture, reference, tmp_path):
@@ -80,7 +90,7 @@ def test_killed_worker_still_gives_the_identical_asset(capture, reference, tmp_p
             # wait until the run is under way (some pixel tiles assembled), then kill a worker
             deadline = time.time() + 120
             while time.time() < deadline:
-                if len(list((work / "field").glob("*/done/ingest/*"))) >= 3:
+                if len(done_pieces(work, "assemble")) >= 3:
                     pids = client.run(os.getpid)
                     pid = sorted(pids.values())[0]
                     os.kill(pid, signal.SIGKILL)
@@ -95,41 +105,43 @@ def test_killed_worker_still_gives_the_identical_asset(capture, reference, tmp_p
         t.join()
         client.close()
     assert killed, "the run finished before a worker could be killed"
-    assert same_tree(reference.asset.parent, report.asset.parent) == []
+    assert same_tree(reference.asset, report.asset) == []
 
 
 def test_interrupted_run_resumes_with_only_the_remaining_tiles(capture, reference, tmp_path):
     out, work = tmp_path / "face.usd", tmp_path / "face.work"
-    code = ("import sys; from lightstage_pipeline import PipelineOptions, run_pipeline; "
+    code = ("import sys; from lightstage.plan import PlanOptions; "
+            "from lightstage_pipeline import PipelineOptions, run_pipeline; "
             "run_pipeline(sys.argv[1], sys.argv[2], PipelineOptions(work=sys.argv[3], "
-            "workers=0, tile=16, batch=64, tiles_per_task=1))")
+            "plan=PlanOptions(workers=0, tile=16, batch=64, tiles_per_task=1)))")
     env = dict(os.environ, LIGHTSTAGE_PROGRESS="0")
     proc = subprocess.Popen([sys.executable, "-c", code, str(capture), str(out), str(work)],
                             env=env, start_new_session=True, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     deadline = time.time() + 180
     while time.time() < deadline and proc.poll() is None:
-        if len(list((work / "field").glob("*/done/ingest/*"))) >= 5:
+        if len(done_pieces(work, "assemble")) >= 5:
             os.killpg(proc.pid, signal.SIGKILL)
             break
         time.sleep(0.01)
     proc.wait()
     assert proc.returncode != 0, "the run finished before it could be interrupted"
-    assert not (out.parent / "face").exists()            # nothing published
-    done_before = len(list((work / "field").glob("*/done/ingest/*")))
-    batches_before = len(list((work / "done" / "decode").glob("*/*")))
+    assert not out.exists()                              # nothing published
+    done_before = len(done_pieces(work, "assemble"))
+    batches_before = len(done_pieces(work, "decode"))
     from lightstage.field.store import tile_grid
     total = 2 * len(tile_grid(64, 96, 16))
     from lightstage_pipeline import run_pipeline
     report = run_pipeline(capture, out, options(workers=0, work=work))
     print(f"interrupted after {done_before} of {total} tiles; the rerun assembled "
-          f"{report.counts['ingest']['done']} and skipped {report.counts['ingest']['skipped']}")
-    assert report.counts["ingest"]["skipped"] == done_before
-    assert report.counts["ingest"]["done"] == total - done_before
+          f"{report.counts['assemble']['done']} and skipped "
+          f"{report.counts['assemble']['skipped']}")
+    assert report.counts["assemble"]["skipped"] == done_before
+    assert report.counts["assemble"]["done"] == total - done_before
     # frames decoded before the interruption are not decoded again (batches of 64 lights)
     assert report.counts["decode"]["skipped"] == 64 * batches_before
     assert report.counts["decode"]["done"] + report.counts["decode"]["skipped"] == 2 * 512
-    assert same_tree(reference.asset.parent, report.asset.parent) == []
+    assert same_tree(reference.asset, report.asset) == []
 
 
 def test_work_of_another_capture_is_refused(capture, reference, tmp_path):

@@ -12,7 +12,7 @@ from lightstage.core import imageio
 from lightstage.field import polarized
 from lightstage.core.errors import CaptureError
 from lightstage.field.store import ReflectanceField
-from lightstage.field.ingest import IngestOptions, ingest
+from lightstage.plan import PlanOptions, ingest
 from lightstage.simulate.render import sample_camera, shade
 from lightstage.simulate.scene import HEAD, Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
@@ -32,7 +32,7 @@ def pol(tmp_path_factory):
     cap = simulate(SimulationOptions(out=root / "cap", grid=(16, 8), size=(96, 64),
                                      cameras=[CameraPlacement("left", -30)], polarized=True,
                                      light_color=(1.0, 0.9, 0.8)))
-    field_path = ingest(cap, root / "field", IngestOptions(detect_artifacts=False))
+    field_path = ingest(cap, root / "field", PlanOptions(detect_artifacts=False))
     field = ReflectanceField.open(field_path)
     R = full(field, "left", lambda t: field.read_tile("left", t))
     parts = [full(field, "left", lambda t: polarized.separation(field, "left", t)[k])
@@ -67,7 +67,7 @@ def test_polarised_separation_is_the_true_diffuse_and_specular(pol):
     np.testing.assert_allclose(pol["S"], pol["S_true"], atol=1e-5 * scale)
     np.testing.assert_allclose(pol["D"] + pol["S"], pol["R"], atol=1e-5 * scale)
     # S is white after ingest (the light colour divided out); its coefficient along s
-    coeff = polarized.specular_coefficient(pol["S"])
+    coeff = pol["S"] @ np.full(3, 1 / np.sqrt(3))
     white = np.repeat(coeff[..., None] / np.sqrt(3), 3, axis=-1)
     np.testing.assert_allclose(white, pol["S"], atol=1e-5 * scale)
 
@@ -145,11 +145,11 @@ def test_analyze_uses_the_polarised_separation(pol, tmp_path):
     subject pixel is marked so, the per-light specular part is the passes' own, and the
     specular energy follows the truth closely."""
     import shutil
-    from lightstage.analysis.field_analysis import analyze_field
+    from lightstage.plan import PlanOptions, analyze_field
     from lightstage.analysis.functions import METHOD_POLARIZED
     path = tmp_path / "field"
     shutil.copytree(pol["field"].path, path)
-    analyze_field(path, workers=1)
+    analyze_field(path, PlanOptions(workers=1))
     field = ReflectanceField.open(path)
     mask = field.mask("left")
     method = field.read_map("left", "method")

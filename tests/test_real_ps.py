@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from lightstage.core import brdf, imageio, sphere
-from lightstage.analysis.field_analysis import analyze_field
+from lightstage.plan import PlanOptions, analyze_field
 from lightstage.field.store import ReflectanceField
-from lightstage.field.ingest import ingest
+from lightstage.plan import ingest
 from lightstage.core.metrics import angular_error_deg
 from lightstage.capture.photometric import find_set, import_set
 
@@ -63,7 +63,7 @@ def test_normals_beat_least_squares_where_ground_truth_exists(tmp_path):
     truth = write_shiny_sphere(tmp_path / "shinyPNG")
     cap = import_set(find_set(tmp_path / "shinyPNG"), tmp_path / "cap")
     field_path = ingest(cap, tmp_path / "field")
-    analyze_field(field_path, workers=1)
+    analyze_field(field_path, PlanOptions(workers=1))
     field = ReflectanceField.open(field_path)
     ours = field.read_map("front", "normal")
     ls = least_squares_normals(field, "front")
@@ -80,7 +80,7 @@ def test_seitz_buddha_analyses_into_plausible_maps(tmp_path):
     seitz = Path(str(resources.files("lightstage") / "data" / "multilight" / "seitz"))
     cap = import_set(find_set(seitz / "buddha"), tmp_path / "buddha")
     field_path = ingest(cap, tmp_path / "field", )
-    analyze_field(field_path, workers=1)
+    analyze_field(field_path, PlanOptions(workers=1))
     field = ReflectanceField.open(field_path)
     mask = field.mask("front")
     n = field.read_map("front", "normal")[mask]

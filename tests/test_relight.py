@@ -12,7 +12,7 @@ from lightstage.capture import manifest as capture
 from lightstage.relight import environment
 from lightstage.core import imageio, sphere
 from lightstage.field.store import ReflectanceField
-from lightstage.field.ingest import ingest
+from lightstage.plan import ingest
 from lightstage.core.metrics import psnr
 from lightstage.relight.weighted_sum import eq4_weights, relight_field
 from lightstage.simulate.render import sample_camera

@@ -12,7 +12,7 @@ from lightstage.texture.bake import WHITE, Baker, PixelGather
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.field.store import ReflectanceField
-from lightstage.field.ingest import ingest
+from lightstage.plan import ingest
 from lightstage.core.mesh import Mesh
 from lightstage.core.metrics import psnr
 from lightstage.core.raytrace import Tracer

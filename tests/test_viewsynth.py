@@ -86,9 +86,9 @@ def test_fig12_left_resynthesised_for_right(tmp_path):
     separated by the analysis, resynthesised for the right camera's view, against the right
     camera's actual functions at the same surface points."""
     from lightstage.core import mesh as meshio
-    from lightstage.analysis.field_analysis import analyze_field
+    from lightstage.plan import PlanOptions, analyze_field
     from lightstage.field.store import ReflectanceField
-    from lightstage.field.ingest import ingest
+    from lightstage.plan import ingest
     from lightstage.core.raytrace import Tracer
     from lightstage.simulate.stage import simulate
     cap = simulate(SimulationOptions(out=tmp_path / "cap", grid=(64, 32), size=(96, 64), seed=2))

@@ -1,41 +1,40 @@
 """Analyse a reflectance field's skin reflectance: normals, albedo, specular, shadow maps.
 
 For every camera of FIELD and every pixel of its subject mask (paper sections 4.2-4.4): the
-shadow map by brightness thresholding, the specular/diffuse colour-space separation with the
-fitted chromaticity ramp (alpha0, alpha1 of eq. 7), the surface normal and diffuse albedo of a
-Lambertian lobe, the specular energy, specular normal and an approximate roughness. The
-results are written into FIELD as maps (FIELD/<camera>/maps/...); with --maps DIR also as EXR
-images and fig. 14-style pictures in DIR/<camera>/.
+shadow map by brightness thresholding, the specular/diffuse separation (the polarised passes'
+where the field has them, else the colour-space separation with the fitted chromaticity ramp,
+alpha0 and alpha1 of eq. 7), the surface normal and diffuse albedo of a Lambertian lobe, the
+specular energy, specular normal and an approximate roughness. The results are written into
+FIELD as maps (FIELD/<camera>/maps/...), and what the analysis decided (eta, the separation,
+the methods used) into the camera's attributes, where 'lightstage publish' reads them; with
+--maps DIR also as EXR images and fig. 14-style pictures in DIR/<camera>/.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from lightstage.core.errors import LightstageError
+from lightstage_tools.plan_args import add_plan_arguments, plan_options
+
+STAGES = ("analyze",)
 
 
 def add_arguments(p):
     p.add_argument("field", type=Path, help="reflectance field (made by 'lightstage ingest')")
     p.add_argument("--maps", type=Path, metavar="DIR",
                    help="also write EXR maps and PNG pictures to DIR/<camera>/")
-    p.add_argument("--camera", action="append", help="only this camera (repeat for several)")
-    p.add_argument("--workers", type=int, help="worker processes (default 2)")
-    p.add_argument("--eta", type=float, default=1.4,
-                   help="index of refraction of the specular reflection (default 1.4, skin)")
-    p.add_argument("--backend", choices=["numba", "numpy"], default="numba",
-                   help="compiled loops (default) or the numpy reference implementation")
+    add_plan_arguments(p, STAGES)
 
 
 def run(args):
-    from lightstage.analysis import AnalysisOptions
-    from lightstage.analysis.export import write_maps
-    from lightstage.analysis.field_analysis import analyze_field, worker_count
+    from lightstage.analysis.export import OUTPUT_KIND, write_maps
+    from lightstage.core import writer
     from lightstage.field.store import ReflectanceField
-    if not 1.0 < args.eta < 3.0:
-        raise LightstageError(None, f"--eta {args.eta} is not an index of refraction in (1, 3)")
-    analyze_field(args.field, cameras=args.camera, workers=worker_count(args.workers),
-                  eta=args.eta, options=AnalysisOptions(backend=args.backend))
+    from lightstage.plan import analyze_field
+    options = plan_options(args, STAGES)
+    if args.maps:                                      # refused before the analysis runs
+        writer.check_output(args.maps, inputs=[args.field], kind=OUTPUT_KIND)
+    analyze_field(args.field, options)
     if args.maps:
-        write_maps(ReflectanceField.open(args.field), args.maps, args.camera)
+        write_maps(ReflectanceField.open(args.field), args.maps, options.cameras)
     return 0

@@ -40,7 +40,7 @@ def clothing(work: Path, images: Path, grid, size):
     from lightstage.relight.clothing import (
         BLACK_ALBEDO, WHITE_ALBEDO, ClothingRelightable, make_clothing_field, relight_map,
     )
-    from lightstage.field.ingest import ingest
+    from lightstage.plan import ingest
     from lightstage.core.metrics import psnr
     from lightstage.relight.weighted_sum import eq4_weights
     from lightstage.relight.lighting import FieldRelightable
@@ -76,7 +76,7 @@ def clothing(work: Path, images: Path, grid, size):
 
 
 def backdrop(work: Path, images: Path, grid, size):
-    from lightstage.field.ingest import IngestOptions, ingest
+    from lightstage.plan import PlanOptions, ingest
     from lightstage.field.store import ReflectanceField
     from lightstage.relight.weighted_sum import eq4_weights, relight_field, relight_functions
     from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
@@ -84,7 +84,7 @@ def backdrop(work: Path, images: Path, grid, size):
     cap = simulate(SimulationOptions(out=work / "backdrop", grid=grid, size=size, backdrop=True,
                                      exposures=stops, cameras=[CameraPlacement("left", -30)]))
     field = ReflectanceField.open(ingest(cap, work / "backdrop.field",
-                                         IngestOptions(detect_artifacts=False)))
+                                         PlanOptions(detect_artifacts=False)))
     env = environment.load(env_file("venice_sunset_1k.hdr")).rotated(150)
     Lbar = environment.project(env, field.basis)
     relit = relight_field(field, "left", eq4_weights(field.basis, Lbar))[0]
@@ -111,7 +111,7 @@ def backdrop(work: Path, images: Path, grid, size):
 def matting(work: Path, images: Path, grid, size):
     from lightstage.relight import matte
     from lightstage.field.store import ReflectanceField
-    from lightstage.field.ingest import IngestOptions, ingest
+    from lightstage.plan import PlanOptions, ingest
     from lightstage.core.metrics import psnr
     from lightstage.simulate import optics, truth
     from lightstage.simulate.scene import Scene, SceneDescription
@@ -123,7 +123,7 @@ def matting(work: Path, images: Path, grid, size):
                                      cameras=[CameraPlacement("front", 0)], target=centre,
                                      field_height=0.16))
     field = ReflectanceField.open(ingest(cap, work / "glass.field",
-                                         IngestOptions(detect_artifacts=False)))
+                                         PlanOptions(detect_artifacts=False)))
     t1 = time.perf_counter()
     m = matte.extract(cap)
     t2 = time.perf_counter()
@@ -178,7 +178,7 @@ def polarisation(work: Path, images: Path, grid, size):
     from lightstage import analysis
     from lightstage.field import polarized
     from lightstage.field.store import ReflectanceField
-    from lightstage.field.ingest import ingest
+    from lightstage.plan import ingest
     from lightstage.simulate.render import sample_camera, shade
     from lightstage.simulate.scene import HEAD, Scene, SceneDescription
     from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate

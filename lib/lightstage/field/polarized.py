@@ -19,9 +19,10 @@ non-trivial pattern", section 4.2), so that the specular part in the parallel pa
 light delivers unit irradiance through its polariser), so ``D + S`` is the unpolarised frame.
 
 A capture declares the passes in its manifest, ``"polarized": {"cross": PATTERN, "parallel":
-PATTERN}``. :func:`ingest_polarized` (run by ``lightstage ingest``) decodes them with the
-camera's calibration (linearise, dark frame, flat field, undistort, light intensity and colour)
-and stores ``D`` and ``S`` as per-camera maps ``polarized_diffuse`` and ``polarized_specular``,
+PATTERN}``. :func:`ingest_polarized` (the plan's ``polarized`` step of ``lightstage ingest``
+and ``lightstage pipeline``) decodes them with the camera's calibration (linearise, dark
+frame, flat field, undistort, light intensity and colour) and stores ``D`` and ``S`` as
+per-camera maps ``polarized_diffuse`` and ``polarized_specular``,
 ``(H, W, n_lights, 3)`` like the reflectance, unusable lights filled the same way.
 :func:`separation` hands them to the analysis per tile instead of the colour-space separation.
 """
@@ -37,9 +38,9 @@ import numpy as np
 
 from lightstage.field import artifacts
 from lightstage.capture.manifest import Capture, CameraSpec, ExposurePass
+from lightstage.field.decode import FrameDecoder
 from lightstage.field.store import ReflectanceField, Tile
 from lightstage.core.log import get_logger, progress
-from lightstage.core.sphere import normalize
 
 log = get_logger(__name__)
 
@@ -65,25 +66,19 @@ def separation(field: ReflectanceField, camera: str, tile: Tile
     """The polarisation-separated diffuse and specular parts of a tile, ``(D, S)`` each
     float32 ``(h, w, n_lights, 3)``: what the analysis uses in place of the colour-space
     separation of section 4.2 when :func:`has_polarized` is true. ``S`` is RGB (white after
-    ingest, up to noise); :func:`specular_coefficient` gives the analysis' scalar form."""
+    ingest, up to noise); the analysis takes its coefficient along the light's chromaticity,
+    ``S . s`` (:func:`lightstage.analysis.tile.analyze_polarized_tile`)."""
     return (field.read_map(camera, MAP_DIFFUSE, tile), field.read_map(camera, MAP_SPECULAR, tile))
-
-
-def specular_coefficient(S: np.ndarray, light_color=None) -> np.ndarray:
-    """``S (..., 3)`` as the coefficient along the unit light chromaticity ``s`` (white
-    unless ``light_color``), the convention of ``lightstage.analysis``: ``S . s``."""
-    s = normalize(np.ones(3) if light_color is None else np.asarray(light_color, np.float64))
-    return np.asarray(S) @ s.astype(np.asarray(S).dtype)
 
 
 # --- ingest ----------------------------------------------------------------------------------
 
 def ingest_polarized(cap: Capture, spec: CameraSpec, field: ReflectanceField,
-                     threads: int = 1) -> None:
+                     scratch_dir, threads: int = 1) -> None:
     """Decode one camera's cross- and parallel-polarised passes into the field's
     ``polarized_diffuse`` and ``polarized_specular`` maps (after the camera's reflectance is
-    in the field: its valid lights say which to fill)."""
-    from lightstage.field.ingest import FrameDecoder
+    in the field: its valid lights say which to fill), through a scratch file in
+    ``scratch_dir``."""
     if not cap.polarized:
         return
     name = spec.name
@@ -93,7 +88,8 @@ def ingest_polarized(cap: Capture, spec: CameraSpec, field: ReflectanceField,
         cap, exposures=[ExposurePass(0.0, cap.polarized[kind])]), spec)
         for kind in ("cross", "parallel")}
     n_ty, n_tx = -(-cam.height // T), -(-cam.width // T)
-    scratch_path = Path(field.path) / name / ".polarized.scratch"
+    scratch_path = Path(scratch_dir) / f".{name}.polarized.scratch.npy"
+    scratch_path.parent.mkdir(parents=True, exist_ok=True)
     # light-major, tiled: part (D, S), light, tile row, tile column, T, T, RGB
     scratch = np.lib.format.open_memmap(scratch_path, mode="w+", dtype=np.float32,
                                         shape=(2, n, n_ty, n_tx, T, T, 3))

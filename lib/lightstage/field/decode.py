@@ -1,0 +1,99 @@
+"""One light's frame from a capture's files, in the field's units (the paper's section 3.2).
+
+:class:`FrameDecoder` is the radiometric calibration every frame of a camera goes through,
+whatever it is decoded for (the reflectance field in :mod:`lightstage.field.ingest`, the
+polarised passes in :mod:`lightstage.field.polarized`, a matte): read every exposure pass,
+linearise (the camera's ``encoding``), subtract the dark frame, divide by the flat field as it
+is, merge the passes to HDR (clipped pixels of a pass ignored; each pass divided by 2^stop),
+undistort with OpenCV, divide by the light's intensity and by the light colour.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from lightstage.capture import manifest as capmod
+from lightstage.capture.manifest import Capture, CameraSpec
+from lightstage.core.errors import CaptureError
+
+
+class FrameDecoder:
+    """Turns one light's files into a radiometrically calibrated, undistorted frame."""
+
+    def __init__(self, cap: Capture, spec: CameraSpec):
+        self.cap, self.spec = cap, spec
+        cam = spec.camera
+        self.shape = (cam.height, cam.width)
+        self.dark = self._calibration(spec.dark_frame, "dark frame", linearise=True)
+        self.flat = self._calibration(spec.flat_field, "flat field", linearise=False)
+        if self.flat is not None:
+            if np.any(self.flat <= 0):
+                raise CaptureError(spec.flat_field, "flat field has zero or negative pixels")
+        self.maps = None
+        if cam.distortion is not None:
+            self.maps = cv2.initUndistortRectifyMap(cam.K, cam.distortion, None, cam.K,
+                                                    (cam.width, cam.height), cv2.CV_32FC1)
+        self.capture_mask = cap.read_mask(spec.name)   # in the captured (distorted) image
+        self.mask = self.capture_mask
+        if self.mask is not None and self.maps is not None:
+            self.mask = self.undistort(self.mask.astype(np.float32)[..., None],
+                                       cv2.INTER_NEAREST)[..., 0] > 0.5
+        self.clipped_pixels = 0
+
+    def _calibration(self, path, what, linearise):
+        if path is None:
+            return None
+        pixels, is_int = self.cap.read_camera_image(self.spec.name, path, what)
+        if linearise and is_int:
+            pixels = self.spec.encoding.to_linear(pixels)
+        return pixels
+
+    def undistort(self, img: np.ndarray, interpolation=cv2.INTER_LINEAR) -> np.ndarray:
+        if self.maps is None:
+            return img
+        out = cv2.remap(img, self.maps[0], self.maps[1], interpolation,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return out.reshape(img.shape)
+
+    def linear(self, codes: np.ndarray) -> np.ndarray:
+        """Linearise, subtract the dark frame, divide by the flat field."""
+        x = self.spec.encoding.to_linear(codes)
+        if self.dark is not None:
+            x = x - self.dark
+        if self.flat is not None:
+            x = x / self.flat
+        return x
+
+    def frame(self, light: int) -> np.ndarray:
+        """Light ``light``'s frame in the field's units (HDR-merged, undistorted, white)."""
+        total = np.zeros(self.shape + (3,), np.float64)
+        weight = np.zeros(self.shape + (1,), np.float64)
+        shortest = None
+        shortest_stop = min(e.stop for e in self.cap.exposures)
+        for ex in self.cap.exposures:
+            codes, is_int = self.cap.read_frame(self.spec.name, light, ex.frames)
+            if ex.stop == shortest_stop:  # clipped here, the value is lost in every pass
+                self.cap.check_saturation(self.cap.frame_path(self.spec.name, light, ex.frames),
+                                          codes, is_int, self.capture_mask)
+            estimate = self.linear(codes) / (2.0 ** ex.stop)
+            if len(self.cap.exposures) == 1:
+                total, weight = estimate.astype(np.float64), None
+                break
+            ok = np.ones(self.shape + (1,), bool) if not is_int else \
+                ~np.any(codes >= capmod.SATURATION_LEVEL, axis=-1, keepdims=True)
+            w = ok * (2.0 ** ex.stop)  # longer exposures carry less noise
+            total += w * estimate
+            weight += w
+            if shortest is None or ex.stop < shortest[0]:
+                shortest = (ex.stop, estimate)
+        if weight is not None:
+            none = weight[..., 0] == 0
+            self.clipped_pixels += int(none.sum())
+            merged = total / np.maximum(weight, 1e-30)
+            merged[none] = shortest[1][none]
+            total = merged
+        frame = self.undistort(total.astype(np.float32))
+        frame /= (self.cap.intensity[light] * self.cap.color).astype(np.float32)
+        return frame
+
