@@ -10,6 +10,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -25,7 +26,8 @@ import pytest
 
 from lightstage.relight import environment
 from lightstage.core import imageio
-from lightstage.asset import read, texel_field as texrelight
+from lightstage.asset import layout, read, texel_field as texrelight
+from lightstage.core import writer
 from lightstage.analysis.field_analysis import analyze_field
 from lightstage.texture.bake import WHITE, Baker
 from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD
@@ -45,6 +47,18 @@ def cli(*args, **kwargs):
                           capture_output=True, text=True, timeout=600, **kwargs)
 
 
+def temporaries(folder: Path) -> list[Path]:
+    """What writers left under ``folder``: temporaries and their locks."""
+    return [p for p in folder.rglob("*") if writer.TMP_TAG in p.name]
+
+
+def copy_asset(root: Path, folder: Path) -> Path:
+    """A copy of the asset at ``root`` (root layer and data folder) in ``folder``."""
+    shutil.copy2(root, folder / root.name)
+    shutil.copytree(layout.data_folder(root), folder / layout.data_folder(root).name)
+    return folder / root.name
+
+
 def folder_digest(folder: Path) -> dict[str, str]:
     """Every file under ``folder`` (hidden ones too) -> sha256."""
     return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
@@ -60,7 +74,7 @@ def published(tmp_path_factory):
         base = base.parent                        # the session's folder, above the workers'
     root = base / "publish-e2e"
     root.mkdir(exist_ok=True)
-    field, asset = root / "field", root / "assets" / "head" / "head.usd"
+    field, asset = root / "field", root / "assets" / "head.usd"
     with open(root / ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not (root / ".done").is_file():
@@ -68,7 +82,7 @@ def published(tmp_path_factory):
                                              seed=3))
             ingest(cap, field)
             analyze_field(field, workers=2)
-            assert publish_field(field, root / "assets" / "head.usd") == asset
+            assert publish_field(field, asset) == asset
             (root / ".done").touch()
     return field, asset
 
@@ -79,8 +93,7 @@ def test_the_asset_is_20x_smaller_than_the_raw_field(published):
     field = ReflectanceField.open(field_path)
     n = len(field.basis)
     raw = sum(field.camera(c).width * field.camera(c).height * n * 3 * 2 for c in field.cameras)
-    folder = asset.parent
-    size = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+    size = sum(p.stat().st_size for p in layout.data_folder(asset).rglob("*") if p.is_file())
     assert raw / size >= 20, f"{raw / size:.1f}x ({size / 1e6:.1f} MB for {raw / 1e6:.0f} MB)"
 
 
@@ -204,7 +217,7 @@ def test_relight_command_writes_the_asset_texture(published, tmp_path):
 
 def _kill_publish(field, out: Path, when: str) -> subprocess.CompletedProcess:
     """Start a publish of ``field`` onto ``out`` and SIGKILL it ``when`` = ``baking`` (once a
-    camera is baked) or ``writing`` (once its hidden temporary folder exists)."""
+    camera is baked) or ``writing`` (once its version's temporary folder exists)."""
     env = dict(os.environ, LIGHTSTAGE_PROGRESS="0")
     proc = subprocess.Popen([sys.executable, "-m", "lightstage_tools.cli", "publish", str(field),
                              "--out", str(out), "--k", "8", "--resolution", "96"],
@@ -220,7 +233,7 @@ def _kill_publish(field, out: Path, when: str) -> subprocess.CompletedProcess:
     while proc.poll() is None and time.monotonic() < deadline:
         if when == "baking" and seen.is_set():
             break
-        if when == "writing" and any(out.parent.glob(f".{out.name}.publish-*")):
+        if when == "writing" and temporaries(layout.data_folder(out)):
             break
         time.sleep(0.002)
     assert proc.poll() is None, "the publish finished before it could be killed"
@@ -233,21 +246,20 @@ def _kill_publish(field, out: Path, when: str) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 @pytest.mark.parametrize("when", ["baking", "writing"])
 def test_a_kill_during_publish_leaves_the_previous_asset(published, tmp_path, when):
-    import shutil
     field, asset = published
-    out = tmp_path / "head"
-    shutil.copytree(asset.parent, out)
-    before = folder_digest(out)
+    out = copy_asset(asset, tmp_path)
+    before = folder_digest(tmp_path)
     _kill_publish(field, out, when)
-    assert folder_digest(out) == before                  # untouched, nothing stray inside
-    assert cli("validate", out / "head.usd").returncode == 0
+    # untouched, but for the killed publish's temporary (once it was writing)
+    assert {k: v for k, v in folder_digest(tmp_path).items() if writer.TMP_TAG not in k} == before
+    assert bool(temporaries(tmp_path)) == (when == "writing")
+    assert cli("validate", out).returncode == 0
     assert texrelight.open_texel_asset(out).k == DEFAULT_K
-    leftovers = list(tmp_path.glob(".head.publish-*"))
-    assert len(leftovers) == (1 if when == "writing" else 0)
     # the next publish replaces the asset and clears what the killed one left
     proc = cli("publish", field, "--out", out, "--k", "8", "--resolution", "96")
     assert proc.returncode == 0, proc.stderr
-    assert not list(tmp_path.glob(".head.publish-*"))
+    assert temporaries(tmp_path) == []
+    assert [p.name for p in layout.data_folder(out).iterdir()] == ["v0002"]
     assert texrelight.open_texel_asset(out).k == 8
 
 
@@ -263,7 +275,7 @@ def test_publish_refuses_dct_on_a_scattered_basis(scattered_field, tmp_path):
     proc = cli("publish", scattered_field, "--out", tmp_path / "a.usd", "--compression", "dct")
     assert proc.returncode == 2
     assert "dct needs a grid basis" in proc.stderr
-    assert not (tmp_path / "a").exists()
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_publish_takes_any_basis_with_pca_and_relights(scattered_field, tmp_path):
@@ -289,7 +301,8 @@ def test_the_asset_has_the_permissions_of_ordinary_files(published):
     _, asset = published
     umask = os.umask(0)
     os.umask(umask)
-    for p in [asset.parent, *asset.parent.rglob("*")]:
+    data = layout.data_folder(asset)
+    for p in [asset, data, *data.rglob("*")]:
         want = (0o777 if p.is_dir() else 0o666) & ~umask
         assert p.stat().st_mode & 0o777 == want, p
 
@@ -316,3 +329,60 @@ def test_a_dct_asset_relights_by_the_cosine_coefficients(published, tmp_path):
     a_s = specular.coefficients[rows, cols]
     dots = np.einsum("mck,kc->mc", a_d, light) + np.einsum("mk,kc->mc", a_s, light) * WHITE
     assert np.allclose(layer.relight(weights)[0, rows, cols], dots, rtol=2e-3, atol=1e-4)
+
+
+# -- what publish may replace ------------------------------------------------------------------
+def _user_shot(root: Path) -> Path:
+    """``proj/shot/``: the user's own shot.usd (no lightstage marker), notes and textures."""
+    from pxr import Usd, UsdGeom
+    shot = root / "proj" / "shot"
+    (shot / "textures").mkdir(parents=True)
+    stage = Usd.Stage.CreateNew(str(shot / "shot.usd"))
+    UsdGeom.Xform.Define(stage, "/shot")
+    stage.GetRootLayer().Save()
+    (shot / "notes.txt").write_text("precious")
+    (shot / "textures" / "skin.exr").write_bytes(b"not really an image")
+    return shot
+
+
+@pytest.mark.parametrize("case", ["the input", "the input's parent", "inside the input",
+                                  "a folder of user files", "the user's shot.usd",
+                                  "an unrelated file"])
+def test_publish_refuses_what_it_did_not_write(scattered_field, tmp_path, case):
+    # the field and the user's files under one root, hashed before and after
+    root = scattered_field.parent
+    shot = root / "proj" / "shot"
+    if not shot.exists():
+        _user_shot(root)
+    out = {"the input": scattered_field, "the input's parent": root,
+           "inside the input": scattered_field / "face.usd", "a folder of user files": shot,
+           "the user's shot.usd": shot / "shot.usd", "an unrelated file": shot / "notes.txt"}[case]
+    before = folder_digest(root)
+    proc = cli("publish", scattered_field, "--out", out)
+    assert proc.returncode == 2, proc.stderr
+    assert str(out) in proc.stderr and "Traceback" not in proc.stderr
+    assert folder_digest(root) == before                 # nothing changed, nothing added
+    assert sorted(p.name for p in root.iterdir()) == ["cap", "field", "proj"]
+
+
+def test_publish_beside_the_users_files_and_over_its_own_output(scattered_field, tmp_path):
+    shot = _user_shot(tmp_path)
+    users = folder_digest(shot)
+    out = shot / "face.usd"
+    for run in (1, 2):
+        proc = cli("publish", scattered_field, "--out", out, "--resolution", "32")
+        assert proc.returncode == 0, proc.stderr
+        # the user's files untouched; the root layer at exactly --out, one version beside it
+        assert {k: v for k, v in folder_digest(shot).items() if k in users} == users
+        assert sorted(p.name for p in shot.iterdir()) == ["face.data", "face.usd", "notes.txt",
+                                                          "shot.usd", "textures"]
+        assert [p.name for p in layout.data_folder(out).iterdir()] == [f"v000{run}"]
+        from pxr import Usd
+        stage = Usd.Stage.Open(str(out))
+        assert stage.GetPrimAtPath("/face/field").GetTypeName() == "LightStageReflectanceField"
+        view = read.open_asset_view(out)
+        assert view.directory == layout.data_folder(out) / f"v000{run}"
+        assert all(p is None or view.directory in p.parents for p in view.files.values())
+        assert all(view.directory in p.parents for layer in view.layers
+                   for p in layer.files.values() if p is not None)
+    assert temporaries(shot) == []

@@ -61,7 +61,7 @@ def shot(root, camera, name="shot.usda", rotate=0.0, units=1.0, up="Y"):
     UsdGeom.SetStageMetersPerUnit(stage, units)
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if up == "Z" else UsdGeom.Tokens.y)
     face = stage.DefinePrim("/World/face")
-    face.GetReferences().AddReference(str(root / "face" / "face.usd"))
+    face.GetReferences().AddReference(str(root / "face.usd"))
     from lightstage.render.scene import stage_from_usd
     M = stage_from_usd(stage)
     if up == "Z" or units != 1.0:
@@ -135,7 +135,7 @@ def test_specular_highlight_moves_with_the_view(chain):
         stage = Usd.Stage.CreateNew(str(root / f"spec_{int(az)}.usda"))
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
         UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-        stage.DefinePrim("/face").GetReferences().AddReference(str(root / "face" / "face.usd"))
+        stage.DefinePrim("/face").GetReferences().AddReference(str(root / "face.usd"))
         define_camera(stage, "/cam", cam)
         dome = UsdLux.DomeLight.Define(stage, "/dome")
         dome.CreateTextureFileAttr(Sdf.AssetPath(str(root / "sun.exr")))

@@ -195,6 +195,25 @@ def test_the_registry_holds_every_property_with_fallback_and_doc(registry):
     assert api["lightStage:uvPrimvar"]["fallback"] == "st"
 
 
+def test_the_token_table_is_the_schema():
+    # every lightStage name the code uses comes from lightstage.asset.names.Tokens: it must
+    # hold exactly the properties schema.usda declares, each under its derived Python name
+    from lightstage.asset import names
+    declared = {prop for cls in schema_classes().values() for prop in cls["props"]}
+    tokens = names.Tokens.all()
+    assert set(tokens.values()) == declared
+    for key, value in tokens.items():
+        parts = value.split(":")[1:]
+        assert key == parts[0] + "".join(p[0].upper() + p[1:] for p in parts[1:]), value
+    for role in [*names.FILES.values(), *names.LAYER_FILES.values()]:
+        assert role.attribute in declared
+    # and no other module of the package spells one in a string literal of its own
+    for path in (REPO / "lib" / "lightstage").rglob("*.py"):
+        if path.name != "names.py":
+            spelled = re.findall(r"[\"']lightStage:[A-Za-z0-9:]+[\"']", path.read_text())
+            assert not spelled, f"{path.relative_to(REPO)} spells {spelled}: use names.Tokens"
+
+
 def test_without_the_plugin_path_the_types_are_unknown():
     # the negative control: the variable, not something else, makes USD see the schema
     out = run_python("""

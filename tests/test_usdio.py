@@ -1,4 +1,5 @@
-"""Writing and reading assets (lightstage.asset.write, .read), texel tangent frames, `lightstage validate`.
+"""Writing and reading assets (lightstage.asset.write, .read, .layout), texel tangent frames,
+`lightstage validate`.
 
 The synthetic asset is a UV sphere with analytic tangent frames, a small light grid, random
 coefficient images with k channels and bases, packed shadow bits; every check compares with
@@ -21,10 +22,11 @@ import numpy as np
 import pytest
 
 from lightstage.asset import layout, names, read, write
-from lightstage.core import imageio
+from lightstage.core import imageio, writer
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.core.errors import AssetError
+from lightstage.core.writer import OutputRefused
 from lightstage.core.mesh import Mesh
 from lightstage.texture import tangents
 
@@ -92,10 +94,37 @@ def listing(folder: Path) -> list[str]:
     return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
 
 
+def tree_digest(folder: Path) -> dict[str, str]:
+    """Every path under ``folder`` (hidden ones too) -> sha256 of a file, "dir" of a folder."""
+    import hashlib
+    return {str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest()
+                                         if p.is_file() else "dir")
+            for p in sorted(folder.rglob("*"))}
+
+
+def temporaries(folder: Path) -> list[Path]:
+    """What writers left: temporaries and their locks, anywhere under ``folder``."""
+    return [p for p in folder.rglob("*") if writer.TMP_TAG in p.name]
+
+
+def referenced_files(root: Path) -> list[Path]:
+    """Every file the asset at ``root`` references (payload, field, layers, preview)."""
+    from pxr import Sdf, Usd
+    stage = Usd.Stage.Open(str(root))
+    files = [Path(layer.realPath) for layer in stage.GetUsedLayers() if layer.realPath]
+    for prim in stage.Traverse():
+        for attr in prim.GetAttributes():
+            value = attr.Get()
+            if isinstance(value, Sdf.AssetPath) and value.path:
+                assert value.resolvedPath, (attr.GetPath(), value.path)
+                files.append(Path(value.resolvedPath))
+    return sorted(set(files))
+
+
 @pytest.fixture(scope="module")
 def published(tmp_path_factory):
     data = make_asset_data()
-    out = tmp_path_factory.mktemp("assets") / "head"
+    out = tmp_path_factory.mktemp("assets") / "head.usd"
     root = write.write_asset(out, data)
     return root, data
 
@@ -162,20 +191,30 @@ def test_shadow_bits_round_trip():
 # -- publish / open ------------------------------------------------------------------------------------
 def test_publish_writes_crate_layers_and_the_documented_layout(published):
     root, _ = published
-    folder = root.parent
-    assert root == folder / "head.usd"
+    assert root.name == "head.usd" and root.is_file()
+    folder = root.parent / "head.data" / "v0001"
+    # the root layer at exactly --out, its data in one version folder beside it, nothing else
+    assert sorted(p.name for p in root.parent.iterdir()) == ["head.data", "head.usd"]
+    assert [p.name for p in (root.parent / "head.data").iterdir()] == ["v0001"]
     from pxr import Sdf
-    for layer in ("head.usd", "head_payload.usd"):
-        assert (folder / layer).read_bytes()[:8] == b"PXR-USDC", layer
-        assert Sdf.FileFormat.FindById("usdc").CanRead(str(folder / layer))
-        assert not Sdf.FileFormat.FindById("usda").CanRead(str(folder / layer))
+    for layer in (root, folder / "head_payload.usd"):
+        assert layer.read_bytes()[:8] == b"PXR-USDC", layer
+        assert Sdf.FileFormat.FindById("usdc").CanRead(str(layer))
+        assert not Sdf.FileFormat.FindById("usda").CanRead(str(layer))
+    marker = dict(Sdf.Layer.OpenAsAnonymous(str(root)).customLayerData)["lightstage"]
+    assert marker["tool"] == "lightstage" and marker["kind"] == "asset"
+    assert marker["format"] == layout.FORMAT == 2 and marker["data"] == "head.data/v0001"
+    assert json.loads((folder / writer.MARKER).read_text())["kind"] == "asset-data"
     files = listing(folder)
     for rel in ("field/diffuse_coefficients.exr", "field/diffuse_bases.npz",
                 "field/specular_bases.npy", "field/shadow_maps.exr",
                 "field/specular_view_directions.exr", "maps/normal.exr", "maps/albedo.exr",
                 "maps/coverage.exr", "preview/normal_tangent.exr", "preview/roughness.exr"):
         assert rel in files
-    assert not [p for p in folder.parent.iterdir() if p.name.startswith(".head")]
+    # the root layer references nothing outside its own version's folder
+    for path in referenced_files(root):
+        assert path == root or folder in path.parents, path
+    assert temporaries(root.parent) == []
     import OpenImageIO as oiio
     inp = oiio.ImageInput.open(str(folder / "field/diffuse_coefficients.exr"))
     spec = inp.spec()
@@ -194,8 +233,9 @@ FRESH_PROCESS_CHECK = """
     unloaded = Usd.Stage.Open(root, Usd.Stage.LoadNone)
     head = unloaded.GetPrimAtPath("/head")
     out["unloaded"] = [bool(head), head.IsLoaded(), bool(unloaded.GetPrimAtPath("/head/field")),
-                       Sdf.Layer.Find(os.path.join(os.path.dirname(root), "head_payload.usd"))
-                       is not None, len(list(UsdGeom.ModelAPI(head).GetExtentsHint()))]
+                       any("head_payload" in layer.identifier
+                           for layer in Sdf.Layer.GetLoadedLayers()),
+                       len(list(UsdGeom.ModelAPI(head).GetExtentsHint()))]
     del unloaded, head
     stage = Usd.Stage.Open(root)
     field = stage.GetPrimAtPath("/head/field")
@@ -239,15 +279,22 @@ FRESH_PROCESS_CHECK = """
 """
 
 
+def _copy_asset(root: Path, folder: Path) -> Path:
+    """A copy of the asset at ``root`` (its root layer and data folder) in ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(root, folder / root.name)
+    shutil.copytree(layout.data_folder(root), folder / layout.data_folder(root).name)
+    return folder / root.name
+
+
 def test_a_plain_usd_process_opens_the_asset(published, tmp_path):
     root, data = published
     # the asset moved elsewhere still works: every path in it is relative
-    moved = tmp_path / "elsewhere" / "head"
-    shutil.copytree(root.parent, moved)
+    moved = _copy_asset(root, tmp_path / "elsewhere")
+    version = moved.parent / "head.data" / "v0001"
     env = {"PATH": os.environ.get("PATH", ""), "PXR_PLUGINPATH_NAME": str(PLUGIN)}
     proc = subprocess.run([sys.executable, "-c", textwrap.dedent(FRESH_PROCESS_CHECK),
-                           str(moved / "head.usd")], env=env, capture_output=True, text=True,
-                          timeout=120)
+                           str(moved)], env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["fieldType"] == out["fieldSchemaKnown"] == "LightStageReflectanceField"
@@ -260,7 +307,7 @@ def test_a_plain_usd_process_opens_the_asset(published, tmp_path):
     assert out["paths"]
     for attr, (authored, resolved) in out["paths"].items():
         assert authored.startswith("./"), (attr, authored)
-        assert Path(resolved) == moved / authored[2:] and Path(resolved).is_file(), attr
+        assert Path(resolved) == version / authored[2:] and Path(resolved).is_file(), attr
     assert out["material"] == "/head/Looks/preview" and out["surface"] == "UsdPreviewSurface"
     assert out["normalTexture"] == ["./preview/normal_tangent.exr", "raw", [2, 2, 2, 1],
                                     [-1, -1, -1, 0]]
@@ -270,8 +317,9 @@ def test_a_plain_usd_process_opens_the_asset(published, tmp_path):
 
 def test_open_asset_returns_what_was_published(published):
     root, data = published
-    view = read.open_asset_view(root.parent)
+    view = read.open_asset_view(root)
     assert view.root == root and view.name == "head" and view.version == "1"
+    assert view.format == 2 and view.directory == root.parent / "head.data" / "v0001"
     assert view.texel_resolution == (W, H) and view.k == K and view.compression == "pca"
     assert view.tile_size == 0 and view.eta == pytest.approx(1.4)
     assert view.color_space == names.DEFAULT_COLOR_SPACE
@@ -327,14 +375,15 @@ def test_head_mesh_publishes_and_validates(tmp_path):
     data.maps["normal"] = N
     data.maps["coverage"] = ok.astype(float)
     data.specular_view_directions = N
-    root = write.write_asset(tmp_path / "LeePerrySmith", data)
+    root = write.write_asset(tmp_path / "LeePerrySmith.usd", data)
     assert validate(root) == []
-    ts = 2.0 * imageio.read_image(root.parent / "preview/normal_tangent.exr")[0] - 1.0
+    folder = read.open_asset_view(root).directory
+    ts = 2.0 * imageio.read_image(folder / "preview/normal_tangent.exr")[0] - 1.0
     assert np.percentile(np.abs(ts[ok] - (0, 0, 1)).max(axis=1), 99) < 0.02
 
 
 def test_publish_refuses_bad_data_before_writing(tmp_path):
-    out = tmp_path / "head"
+    out = tmp_path / "head.usd"
     data = make_asset_data()
     data.diffuse_coefficients = np.zeros((H, W, K + 1))
     with pytest.raises(AssetError, match=r"diffuse_coefficients has 5 channel\(s\), expected 4"):
@@ -355,9 +404,12 @@ def test_publish_refuses_bad_data_before_writing(tmp_path):
     data.shadow_maps = np.ones((H, W, len(data.basis)), bool)
     with pytest.raises(AssetError, match="expected 1 .pack the per-light visibility"):
         write.write_asset(out, data)
-    assert not out.exists() and list(tmp_path.iterdir()) == []
-    with pytest.raises(AssetError, match="not a valid USD prim name"):
-        write.write_asset(tmp_path / "my head", make_asset_data())
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(OutputRefused, match="not a valid USD prim name"):
+        write.write_asset(tmp_path / "my head.usd", make_asset_data())
+    with pytest.raises(OutputRefused, match="names the asset's root layer NAME.usd"):
+        write.write_asset(tmp_path / "head", make_asset_data())
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_publish_takes_in_files_already_written(tmp_path):
@@ -369,54 +421,95 @@ def test_publish_takes_in_files_already_written(tmp_path):
     np.save(bases, np.ones((K, len(data.basis), 1), np.float32))
     data.diffuse_coefficients = write.TextureData(file=coeffs, move=True)
     data.diffuse_bases = bases
-    root = write.write_asset(tmp_path / "head", data)
+    root = write.write_asset(tmp_path / "head.usd", data)
     assert not coeffs.exists() and bases.exists()          # moved, copied
     view = read.open_asset_view(root)
     assert view.files["diffuse_coefficients"].name == "diffuse_coefficients.exr"
     assert view.bases("diffuse")[0].shape == (K, len(data.basis), 1)
 
 
-def test_a_failed_publish_keeps_the_previous_version_and_cleans_up(tmp_path, monkeypatch):
-    out = tmp_path / "head"
+@pytest.mark.parametrize("step", ["_write_payload", "_write_root", "validate"])
+def test_a_failed_publish_keeps_the_previous_version_and_cleans_up(tmp_path, monkeypatch, step):
+    out = tmp_path / "head.usd"
     write.write_asset(out, make_asset_data(version="1"))
-    before = listing(out)
+    before = tree_digest(tmp_path)
 
     def broken(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(write, "_write_layers", broken)
+    monkeypatch.setattr(write, step, broken)
     with pytest.raises(RuntimeError, match="disk full"):
         write.write_asset(out, make_asset_data(seed=1, version="2"))
-    assert listing(out) == before
+    assert tree_digest(tmp_path) == before               # not a file more or less
     assert read.open_asset_view(out).version == "1"
-    assert [p.name for p in tmp_path.iterdir()] == ["head"]
 
 
-def test_publish_without_an_atomic_exchange_still_replaces_the_asset(tmp_path, monkeypatch):
-    out = tmp_path / "head"
-    write.write_asset(out, make_asset_data(version="1"))
-    monkeypatch.setattr(layout, "exchange", lambda a, b: False)   # e.g. not Linux
-    write.write_asset(out, make_asset_data(seed=2, version="2"))
-    assert read.open_asset_view(out).version == "2"
-    assert [p.name for p in tmp_path.iterdir()] == ["head"]
-
-
-def test_publish_never_replaces_a_folder_that_is_not_an_asset(tmp_path):
-    out = tmp_path / "head"
-    out.mkdir()
-    (out / "notes.txt").write_text("precious")
-    with pytest.raises(AssetError, match="not a lightstage asset"):
-        write.write_asset(out, make_asset_data())
-    assert (out / "notes.txt").read_text() == "precious"
-
-
-def test_republishing_updates_layers_this_process_has_open(tmp_path):
-    out = tmp_path / "head"
-    write.write_asset(out, make_asset_data(version="1"))
-    view = read.open_asset_view(out)                       # holds the version-1 layers
+def test_republishing_replaces_the_version_and_removes_the_old_one(published, tmp_path):
+    out = _copy_asset(published[0], tmp_path)
+    view = read.open_asset_view(out)                    # holds the version-1 layers
     write.write_asset(out, make_asset_data(seed=5, version="2"))
-    assert read.open_asset_view(out).version == "2"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["head.data", "head.usd"]
+    assert [p.name for p in (tmp_path / "head.data").iterdir()] == ["v0002"]
+    assert temporaries(tmp_path) == []
+    from pxr import Usd
+    stage = Usd.Stage.Open(str(out))                     # exactly the --out path
+    assert stage.GetDefaultPrim().GetAssetInfoByKey("version") == "2"
+    for path in referenced_files(out):
+        assert path == out.resolve() or tmp_path / "head.data" / "v0002" in path.parents, path
+    new = read.open_asset_view(out)
+    assert new.version == "2" and new.directory == tmp_path / "head.data" / "v0002"
+    np.testing.assert_allclose(new.image("albedo"), make_asset_data(seed=5).maps["albedo"],
+                               atol=2e-3)
+    # a stage this process had open follows the new root layer
     assert view.stage.GetDefaultPrim().GetAssetInfoByKey("version") == "2"
+
+
+def test_publish_refuses_a_data_folder_holding_user_files(published, tmp_path):
+    out = _copy_asset(published[0], tmp_path)
+    (tmp_path / "head.data" / "notes.txt").write_text("precious")
+    before = tree_digest(tmp_path)
+    with pytest.raises(OutputRefused, match="holds notes.txt, which lightstage did not write"):
+        write.write_asset(out, make_asset_data(seed=2, version="2"))
+    assert tree_digest(tmp_path) == before
+
+
+def _old_layout_copy(root: Path, folder: Path) -> Path:
+    """The asset at ``root`` as lightstage wrote it before format 2: ``head/head.usd`` beside
+    its payload and files in one folder, no marker in the root layer."""
+    from pxr import Sdf
+    old = folder / "head"
+    shutil.copytree(root.parent / "head.data" / "v0001", old)
+    (old / writer.MARKER).unlink()
+    shutil.copy2(root, old / "head.usd")
+    layer = Sdf.Layer.FindOrOpen(str(old / "head.usd"))
+    layer.customLayerData = {}
+    prim = layer.GetPrimAtPath("/head")
+    prim.payloadList.explicitItems = [Sdf.Payload("./head_payload.usd")]
+    layer.Save()
+    return old
+
+
+def test_an_asset_in_the_old_layout_still_opens(published, tmp_path):
+    from lightstage.asset.validate import errors_of, validate
+    root, data = published
+    old = _old_layout_copy(root, tmp_path)
+    for given in (old, old / "head.usd", tmp_path / "head.usd"):
+        view = read.open_asset_view(given)
+        assert view.root == old / "head.usd" and view.format == 1 and view.directory == old
+        np.testing.assert_allclose(view.image("albedo"), data.maps["albedo"], atol=2e-3)
+        assert view.preview["normal"] == old / "preview/normal_tangent.exr"
+    assert errors_of(validate(old)) == []
+
+
+def test_a_future_format_is_refused_naming_both_versions(published, tmp_path):
+    from pxr import Sdf
+    copy = _copy_asset(published[0], tmp_path)
+    layer = Sdf.Layer.FindOrOpen(str(copy))
+    marker = dict(layer.customLayerData)["lightstage"]
+    layer.customLayerData = {"lightstage": dict(marker, format=3)}
+    layer.Save()
+    with pytest.raises(AssetError, match=r"format 3; this lightstage \(.*\) reads formats 1, 2"):
+        read.open_asset_view(copy)
 
 
 # -- a kill during publish -----------------------------------------------------------------------------
@@ -424,26 +517,37 @@ KILL_SCRIPT = """
     import sys, time
     sys.path.insert(0, {tests!r})
     from lightstage.asset import layout, write
-    from lightstage.core import imageio
+    from lightstage.core import imageio, writer
     from test_usdio import make_asset_data
     phase = sys.argv[2]
     def pause(where):
         print(where, flush=True)
         time.sleep(60)
-    if phase == "files":
+    if phase == "data":                     # while the new version's files are written aside
         write_image, count = imageio.write_image, [0]
         def slow_write(*a, **k):
             write_image(*a, **k)
             count[0] += 1
             if count[0] == 3:
-                pause("files")
+                pause(phase)
         imageio.write_image = slow_write
-    elif phase == "layers":
-        swap = layout.swap_into_place
-        layout.swap_into_place = lambda tmp, out: (pause("layers"), swap(tmp, out))
-    elif phase == "swapped":
-        discard = layout.discard
-        layout.discard = lambda tmp: (pause("swapped"), discard(tmp))
+    elif phase == "data written":           # the version folder in place, the old root layer
+        put = write._put_root_in_place
+        write._put_root_in_place = lambda *a: (pause(phase), put(*a))
+    elif phase == "root written":           # the new root layer aside, not renamed yet
+        validate = write.validate
+        write.validate = lambda *a: (pause(phase), validate(*a))[1]
+    elif phase == "root renamed":           # the new root layer in place, the old version kept
+        remove = layout.remove_superseded
+        layout.remove_superseded = lambda *a, **k: (pause(phase), remove(*a, **k))
+    elif phase == "cleanup":                # the old version renamed aside, not yet removed
+        move_new, count = writer.move_new, [0]
+        def slow_move(*a):
+            move_new(*a)
+            count[0] += 1
+            if count[0] == 2:
+                pause(phase)
+        writer.move_new = slow_move
     print("start", flush=True)
     write.write_asset(sys.argv[1], make_asset_data(seed=7, version="2"))
     print("done", flush=True)
@@ -464,12 +568,25 @@ def _wait_for(proc: subprocess.Popen, marker: str) -> None:
     raise AssertionError(f"child ended before {marker!r} (status {proc.wait()})")
 
 
-@pytest.mark.parametrize("phase, survivor", [("files", "1"), ("layers", "1"), ("swapped", "2")])
-def test_a_kill_during_publish_leaves_a_complete_asset(tmp_path, phase, survivor):
+def _assert_whole(out: Path, versions: dict[str, list[str]]) -> str:
+    """The asset at ``out`` opens whole: one complete version (of ``versions``, version ->
+    listing of its folder), every file it references inside that version's folder."""
     from lightstage.asset.validate import errors_of, validate
-    out = tmp_path / "head"
-    write.write_asset(out, make_asset_data(version="1"))
-    complete = listing(out)
+    view = read.open_asset_view(out)
+    assert errors_of(validate(out)) == []
+    assert listing(view.directory) == versions[view.version]
+    for path in referenced_files(out):
+        assert path == out.resolve() or view.directory in path.parents, path
+    return view.version
+
+
+@pytest.mark.parametrize("phase, survivor", [("data", "1"), ("data written", "1"),
+                                             ("root written", "1"), ("root renamed", "2"),
+                                             ("cleanup", "2")])
+def test_a_kill_during_publish_leaves_a_whole_asset(published, tmp_path, phase, survivor):
+    out = _copy_asset(published[0], tmp_path)
+    complete = {"1": listing(tmp_path / "head.data" / "v0001"),
+                "2": listing(tmp_path / "head.data" / "v0001")}   # same files, new bytes
     proc = _publish_in_child(out, phase)
     try:
         _wait_for(proc, phase)
@@ -477,24 +594,19 @@ def test_a_kill_during_publish_leaves_a_complete_asset(tmp_path, phase, survivor
     finally:
         proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
-    # the asset is one complete version, nothing stray inside it
-    assert listing(out) == complete
-    assert read.open_asset_view(out).version == survivor
-    assert errors_of(validate(out)) == []
-    leftovers = [p for p in tmp_path.iterdir() if p.name.startswith(".head.publish-")]
-    assert len(leftovers) == 1                           # the killed publish's hidden folder
-    # the next publish removes it
+    assert _assert_whole(out, complete) == survivor
+    # the next publish leaves its version alone, no temporary, no superseded version
     write.write_asset(out, make_asset_data(seed=9, version="3"))
-    assert [p.name for p in tmp_path.iterdir()] == ["head"]
-    assert read.open_asset_view(out).version == "3"
+    assert _assert_whole(out, {"3": complete["1"]}) == "3"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["head.data", "head.usd"]
+    assert len(list((tmp_path / "head.data").iterdir())) == 1
+    assert temporaries(tmp_path) == []
 
 
 @pytest.mark.slow
-def test_kills_at_random_times_never_break_the_asset(tmp_path):
-    from lightstage.asset.validate import errors_of, validate
-    out = tmp_path / "head"
-    write.write_asset(out, make_asset_data(version="1"))
-    complete = listing(out)
+def test_kills_at_random_times_never_break_the_asset(published, tmp_path):
+    out = _copy_asset(published[0], tmp_path)
+    complete = listing(tmp_path / "head.data" / "v0001")
     rng = np.random.default_rng(11)
     # time one whole child publish to spread the kills over it
     t0 = time.monotonic()
@@ -510,9 +622,7 @@ def test_kills_at_random_times_never_break_the_asset(tmp_path):
         time.sleep(delay)
         proc.kill()
         proc.wait(timeout=60)
-        assert listing(out) == complete
-        seen.add(read.open_asset_view(out).version)
-        assert errors_of(validate(out)) == []
+        seen.add(_assert_whole(out, {"1": complete, "2": complete}))
     assert seen <= {"1", "2"}
 
 
@@ -530,15 +640,15 @@ def test_validate_passes_on_a_good_asset(published, capsys):
     assert status == 0 and lines == []
 
 
-def _corrupt_copy(root: Path, tmp_path: Path) -> Path:
-    copy = tmp_path / "head"
-    shutil.copytree(root.parent, copy)
-    return copy
+def _corrupt_copy(root: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """A copy of the asset to damage: its root layer and the folder of its version."""
+    copy = _copy_asset(root, tmp_path)
+    return copy, read.open_asset_view(copy).directory
 
 
-def _edit_field(copy: Path, edit) -> None:
+def _edit_field(folder: Path, edit) -> None:
     from pxr import Sdf
-    layer = Sdf.Layer.FindOrOpen(str(copy / "head_payload.usd"))
+    layer = Sdf.Layer.FindOrOpen(str(folder / "head_payload.usd"))
     edit(layer.GetPrimAtPath("/head/field"), layer)
     layer.Save()
 
@@ -619,19 +729,19 @@ CORRUPTIONS = {
 @pytest.mark.parametrize("corruption", list(CORRUPTIONS))
 def test_validate_fails_on_a_broken_asset(published, tmp_path, capsys, corruption):
     root, _ = published
-    copy = _corrupt_copy(root, tmp_path)
+    copy, folder = _corrupt_copy(root, tmp_path)
     damage, message = CORRUPTIONS[corruption]
-    damage(copy)
-    status, lines = run_validate(copy / "head.usd", capsys)
+    damage(folder)
+    status, lines = run_validate(copy, capsys)
     assert status == 1
-    assert all(line.startswith(f"{copy / 'head.usd'}: ") for line in lines)
+    assert all(line.startswith(f"{copy}: ") for line in lines)
     assert any(message in line and ": error: " in line for line in lines), lines
 
 
-def test_open_asset_refuses_a_newer_layout(published, tmp_path):
+def test_open_asset_refuses_a_newer_schema(published, tmp_path):
     root, _ = published
-    copy = _corrupt_copy(root, tmp_path)
-    _edit_field(copy, _newer_version)
+    copy, folder = _corrupt_copy(root, tmp_path)
+    _edit_field(folder, _newer_version)
     with pytest.raises(AssetError, match="schemaVersion 2; this lightstage reads up to 1"):
         read.open_asset_view(copy)
 
@@ -639,11 +749,11 @@ def test_open_asset_refuses_a_newer_layout(published, tmp_path):
 def test_validate_reports_usd_rules_too(published, tmp_path, capsys):
     from pxr import Sdf
     root, _ = published
-    copy = _corrupt_copy(root, tmp_path)
-    layer = Sdf.Layer.FindOrOpen(str(copy / "head.usd"))
+    copy, _ = _corrupt_copy(root, tmp_path)
+    layer = Sdf.Layer.FindOrOpen(str(copy))
     layer.ClearDefaultPrim()
     layer.Save()
-    status, lines = run_validate(copy / "head.usd", capsys)
+    status, lines = run_validate(copy, capsys)
     assert status == 1
     assert any("MissingDefaultPrim" in line for line in lines), lines
 

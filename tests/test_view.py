@@ -56,7 +56,7 @@ def asset(tmp_path_factory) -> Path:
             analyze_field(root / "field", workers=2)
             publish_field(root / "field", root / "assets" / "head.usd")
             (root / ".done").touch()
-    return root / "assets" / "head" / "head.usd"
+    return root / "assets" / "head.usd"
 
 
 @pytest.fixture(scope="module")

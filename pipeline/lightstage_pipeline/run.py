@@ -32,7 +32,6 @@ from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 
 from lightstage.core.errors import LightstageError
-from lightstage.asset.publish import asset_folder
 from lightstage.core.log import get_logger
 
 from . import tasks
@@ -65,9 +64,8 @@ class PipelineReport:
 
 
 def work_dir_for(out: Path) -> Path:
-    """The default work directory: ``ASSET.work/`` beside the asset folder."""
-    folder = asset_folder(out)
-    return folder.with_name(folder.name + ".work")
+    """The default work directory: ``ASSET.work/`` beside the root layer ``ASSET.usd``."""
+    return Path(out).with_suffix(".work")
 
 
 def _identity(cap_path: Path, opts: PipelineOptions) -> dict:

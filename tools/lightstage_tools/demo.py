@@ -62,7 +62,7 @@ def new_view_stage(out: Path, asset: Path, env: Path) -> Path:
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.DefinePrim("/shot", "Xform")
     stage.DefinePrim("/shot/face").GetReferences().AddReference(
-        str(Path(asset).relative_to(out).with_suffix("") / Path(asset).name))
+        str(Path(asset).relative_to(out)))
     cam = make_camera(CameraPlacement("front", 0.0, 5.0), SimulationOptions(out=None, size=(w, h)))
     define_camera(stage, "/shot/camera", cam)
     dome = UsdLux.DomeLight.Define(stage, "/shot/dome")
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
           f"  relight_sheet.png                                    relit under two environments\n"
           f"  relit/                                               scene-linear EXRs, PNGs, light maps\n"
           f"  maps/<camera>/*.png                                  normals, albedo, specular (fig. 14)\n"
-          f"  asset/face/face.usd                                  the published USD asset\n"
+          f"  asset/face.usd, asset/face.data/                     the published USD asset\n"
           f"  texture/relit.png                                    the asset relit in texture space\n"
           f"  render/front.png                                     a new view between the cameras\n"
           f"  shot.usda                                            the stage it was rendered from")

@@ -94,20 +94,13 @@ def make_baker(field: ReflectanceField, options: PublishOptions) -> Baker:
     return Baker(field, options.mesh, options.resolution, tile=compress.PCA_TILE)
 
 
-def asset_folder(out) -> Path:
-    """The asset folder ``--out`` names (``NAME.usd`` names the folder ``NAME/`` beside it,
-    unless it already sits in a folder called ``NAME``)."""
-    out = Path(out)
-    if out.suffix.lower() in (".usd", ".usda", ".usdc"):
-        return out.parent if out.parent.name == out.stem else out.parent / out.stem
-    return out
-
-
 def publish_layers(field: ReflectanceField, baker: Baker, layers: list[compress.CompressedLayer],
                    out, options: PublishOptions) -> Path:
-    """Publish compressed layers (with the bake's maps) as the asset folder ``out``."""
-    return write.write_asset(asset_folder(out), asset_data(field, baker, layers, baker.maps(),
-                                                       options))
+    """Publish compressed layers (with the bake's maps) as the asset whose root layer is
+    ``out`` (``X.usd``, its data in ``X.data/``: :mod:`lightstage.asset.layout`); the field is
+    the input it may not replace."""
+    return write.write_asset(out, asset_data(field, baker, layers, baker.maps(), options),
+                             inputs=[field.path])
 
 
 def asset_data(field: ReflectanceField, baker: Baker, layers: list[compress.CompressedLayer],

@@ -31,7 +31,10 @@ from lightstage.core.mesh import Mesh
 class AssetView:
     """A published asset as the relight and render tools read it.
 
-    root:          the root layer (``NAME/NAME.usd``); ``directory`` its folder
+    root:          the root layer (``NAME.usd``, or ``NAME/NAME.usd`` in the old layout)
+    directory:     the folder of the version read (``NAME.data/vNNNN``; the old layout's
+                   ``NAME/``), where the payload and every file of the asset lie
+    format:        the asset's layout format (:data:`lightstage.asset.layout.FORMAT`)
     name, version: from assetInfo
     field_path, mesh_path: the prims (the mesh bound to the field)
     files:         every :data:`FILES` key -> the resolved absolute path (None: not in the
@@ -45,6 +48,7 @@ class AssetView:
 
     root: Path
     directory: Path
+    format: int
     name: str
     version: str
     field_path: str
@@ -117,6 +121,8 @@ class LayerView:
                       provenance (None if the field has none of that name)
     files:            every :data:`LAYER_FILES` key -> the resolved absolute path (None: not
                       set or not found; ``asset_paths`` has what the layer says)
+    analysis:         ``lightStage:layer:analysis``: what the steps decided for the camera
+                      (flagged lights, eta, separation, ...; empty if not recorded)
     """
 
     root: Path
@@ -126,6 +132,7 @@ class LayerView:
     camera: Camera | None
     files: dict[str, Path | None]
     asset_paths: dict[str, str]
+    analysis: dict
 
     def image(self, key: str) -> np.ndarray:
         """Pixels ``float32 (H, W, C)`` of the layer's image ``key`` (e.g. ``coverage``)."""
@@ -199,17 +206,19 @@ def open_stage(root: Path, load_payloads: bool = True):
     root = Path(root)
     if not root.is_file():
         raise AssetError(root, "asset not found")
-    reload_cached_layers(root.parent, root.stem, force=False)
+    reload_cached_layers(root, force=False)
     stage = Usd.Stage.Open(os.fspath(root),
                            Usd.Stage.LoadAll if load_payloads else Usd.Stage.LoadNone)
     if stage is None:
         raise AssetError(root, "cannot open the USD stage")
+    layout.check_format(root, stage.GetRootLayer())
     return stage
 
 
 def open_asset_view(path) -> AssetView:
-    """Open a published asset (its folder or root layer) and read the field's metadata and
-    files; raises :class:`~lightstage.core.errors.AssetError` when it cannot."""
+    """Open a published asset (its root layer; an old-layout asset also by its folder) and
+    read the field's metadata and files; raises :class:`~lightstage.core.errors.AssetError`
+    when it cannot (also for a layout format this lightstage does not read)."""
     plugin_path.require(AssetError)
     from pxr import Usd
     root = layout.asset_root(path)
@@ -227,9 +236,10 @@ def open_asset_view(path) -> AssetView:
     mesh = bound[0] if bound else None
     get = lambda name: prim.GetAttribute(name).Get()  # noqa: E731
     files, asset_paths = _asset_files(prim, FILES)
+    directory = layout.version_folder(root, stage.GetRootLayer())
     preview = {}
     for name, rel in PREVIEW_FILES.items():
-        p = root.parent / rel
+        p = directory / rel
         if p.is_file():
             preview[name] = p
     basis = None
@@ -261,11 +271,16 @@ def open_asset_view(path) -> AssetView:
                              f"a {LAYER_TYPE}")
         camera_name = layer.GetAttribute(Tokens.layerCamera).Get() or ""
         layer_files, layer_paths = _asset_files(layer, LAYER_FILES)
+        try:
+            analysis = json.loads(layer.GetAttribute(Tokens.layerAnalysis).Get() or "{}")
+        except ValueError:
+            raise AssetError(root, f"{layer.GetPath()}: {Tokens.layerAnalysis} is not "
+                                   "JSON") from None
         layers.append(LayerView(root, layer.GetName(), str(layer.GetPath()), camera_name,
-                                by_name.get(camera_name), layer_files, layer_paths))
+                                by_name.get(camera_name), layer_files, layer_paths, analysis))
     info = Usd.ModelAPI(stage.GetDefaultPrim()) if stage.GetDefaultPrim() else None
     return AssetView(
-        root=root, directory=root.parent,
+        root=root, directory=directory, format=layout.check_format(root, stage.GetRootLayer()),
         name=(info.GetAssetName() if info else None) or root.stem,
         version=(info.GetAssetVersion() if info else None) or "",
         field_path=str(prim.GetPath()), mesh_path=str(mesh.GetPath()) if mesh else None,
@@ -281,13 +296,18 @@ def open_asset_view(path) -> AssetView:
         stage=stage, layers=layers)
 
 
-def reload_cached_layers(out: Path, name: str, force: bool = True) -> None:
-    """Layers of the asset still open in this process re-read the files on disk (after a
-    publish, or when another process published since); layers with unsaved edits are left
-    alone unless ``force``."""
+def reload_cached_layers(root: Path, force: bool = True) -> None:
+    """The asset's root layer and its current payload, if this process has them open, re-read
+    from disk (after a publish, or when another process published since: USD keeps one copy
+    of each layer per process); layers with unsaved edits are left alone unless ``force``."""
     from pxr import Sdf
-    for path in (out / f"{name}.usd", out / f"{name}_payload.usd"):
-        layer = Sdf.Layer.Find(os.fspath(path))
-        if layer is not None and (force or not layer.dirty):
-            with contextlib.suppress(Exception):
-                layer.Reload(force=True)
+    root = Path(root)
+    layer = Sdf.Layer.Find(os.fspath(root))
+    if layer is not None and (force or not layer.dirty):
+        with contextlib.suppress(Exception):
+            layer.Reload(force=True)
+    folder = layout.version_folder(root, layer) if layer is not None else root.parent
+    payload = Sdf.Layer.Find(os.fspath(folder / layout.payload_name(root.stem)))
+    if payload is not None and (force or not payload.dirty):
+        with contextlib.suppress(Exception):
+            payload.Reload(force=True)

@@ -34,10 +34,9 @@ import datetime
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Union
+from typing import Iterable, Union
 
 import numpy as np
 
@@ -50,7 +49,7 @@ from lightstage.asset.names import (BINDING_API, COMPRESSION_METHODS, DEFAULT_CO
                                     expected_channels, layer_prim_name)
 from lightstage.asset.read import reload_cached_layers
 from lightstage.asset.validate import errors_of, validate
-from lightstage.core import imageio
+from lightstage.core import imageio, writer
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.core.errors import AssetError
@@ -135,6 +134,7 @@ class LayerData:
     specular_view_directions, shadow_maps:
                   as AssetData's, for this camera alone
     name:         the prim's name (default :func:`layer_prim_name` of the camera's)
+    analysis:     what the steps decided for this camera (``lightStage:layer:analysis``)
     """
 
     camera: Camera
@@ -146,6 +146,7 @@ class LayerData:
     specular_view_directions: "TextureLike | None" = None
     shadow_maps: "TextureLike | None" = None
     name: str | None = None
+    analysis: dict = field(default_factory=dict)
 
     @property
     def prim_name(self) -> str:
@@ -232,52 +233,55 @@ class AssetData:
         return out
 
 
-def write_asset(out, asset: AssetData) -> Path:
-    """Write ``asset`` as the asset folder ``out`` (its name is the asset's name); return the
-    root layer ``out/<name>.usd``.
+def write_asset(out, asset: AssetData, *, inputs: Iterable = ()) -> Path:
+    """Write ``asset`` as the asset whose root layer is ``out`` (``X.usd``; its name ``X`` is the
+    asset's name) and its data in a new version folder ``X.data/vNNNN/``; return the root layer.
 
-    Atomic: everything is written into a hidden sibling ``.<name>.publish-<pid>-*``, checked
-    with :func:`lightstage.asset.validate.validate`, and swapped into place in one step (Linux
-    ``renameat2(RENAME_EXCHANGE)``; elsewhere a rename aside, then a rename into place).
-    A previous version stays readable until that step; a failure removes the temporary
-    folder, a kill leaves it as a hidden sibling that the next publish of the same asset
-    removes. An existing ``out`` that is not a lightstage asset is never replaced.
+    The steps of :mod:`lightstage.asset.layout`: the data written aside and renamed into
+    ``X.data/``, the root layer written aside, checked with
+    :func:`lightstage.asset.validate.validate` and renamed over ``X.usd``, the superseded
+    versions removed. A failure removes what this call wrote; a kill at any point leaves an
+    asset that opens whole (the old version or the new) and the next write removes what it
+    left. ``out`` is refused before anything is written when it is not ours to replace, or is
+    (or lies in, or holds) one of ``inputs`` (:func:`lightstage.asset.layout.check_asset_output`).
     """
     plugin_path.require(AssetError)
-    out = Path(out)
-    name = out.name
-    from pxr import Sdf
-    if not Sdf.Path.IsValidIdentifier(name):
-        raise AssetError(out, f"the asset's folder name {name!r} is not a valid USD prim name "
-                              "(letters, digits and underscores, not starting with a digit)")
+    inputs = list(inputs)
+    root = layout.check_asset_output(out, inputs)
+    name = root.stem
     files = asset.files()
-    _check_asset_data(out, asset, files)
-    if out.exists():
-        layout.check_replaceable(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    layout.remove_stale_temporaries(out)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.publish-{os.getpid()}-", dir=out.parent))
-    try:
+    _check_asset_data(root, asset, files)
+    data = layout.data_folder(root)
+    version = layout.next_version(data)
+    with writer.folder_output(data / version, inputs=inputs, kind=layout.DATA_KIND,
+                              format_version=layout.FORMAT) as tmp:
         written = _write_files(tmp, asset, files)
         layer_files = _write_layer_files(tmp, asset)
-        _write_layers(tmp, name, asset, written, layer_files)
-        layout.share(tmp)
-        errors = errors_of(validate(tmp / f"{name}.usd"))
-        if errors:
-            raise AssetError(out, "refusing to publish an invalid asset:\n  "
-                             + "\n  ".join(f.problem for f in errors))
-        layout.swap_into_place(tmp, out)
+        _write_payload(tmp, name, asset, written, layer_files)
+    try:
+        _put_root_in_place(root, name, asset, f"{data.name}/{version}", inputs)
     except BaseException:
-        layout.discard(tmp)
+        writer.remove_aside(data / version)
         raise
-    layout.discard(tmp)                   # after the exchange it holds the previous version
-    reload_cached_layers(out, name)
-    root = out / f"{name}.usd"
-    log.info("published %s: %d x %d texels, %d lights, %s k=%d, %d file(s)%s", root,
-             *asset.texel_resolution, len(asset.basis), asset.compression, asset.k,
-             len(written) + sum(map(len, layer_files.values())),
+    layout.remove_superseded(data, keep=version)
+    reload_cached_layers(root)
+    log.info("published %s (data in %s/%s): %d x %d texels, %d lights, %s k=%d, %d file(s)%s",
+             root, data.name, version, *asset.texel_resolution, len(asset.basis),
+             asset.compression, asset.k, len(written) + sum(map(len, layer_files.values())),
              f" in {len(layer_files)} layer(s)" if layer_files else "")
     return root
+
+
+def _put_root_in_place(root: Path, name: str, asset: AssetData, data_version: str,
+                       inputs: list) -> None:
+    """The root layer of the version ``data_version`` (``X.data/vNNNN``, already in place):
+    written aside, validated as the whole asset, renamed over ``root``."""
+    with writer.file_output(root, inputs=inputs, ours=layout.is_our_root_layer) as tmp:
+        _write_root(tmp, name, asset, data_version)
+        errors = errors_of(validate(tmp))
+        if errors:
+            raise AssetError(root, "refusing to publish an invalid asset:\n  "
+                             + "\n  ".join(f.problem for f in errors))
 
 
 def _check_asset_data(out: Path, asset: AssetData, files: dict) -> None:
@@ -504,14 +508,12 @@ def _pixels(data: TextureData, channels: int) -> np.ndarray:
     return imageio.read_image(data.file, AssetError, channels=channels)[0].astype(np.float64)
 
 
-def _write_layers(tmp: Path, name: str, asset: AssetData, written: dict[str, str],
-                  layer_files: dict[str, dict[str, str]] | None = None) -> None:
-    """The payload layer (mesh, field, material), then the root layer."""
-    from pxr import Gf, Kind, Sdf, Usd, UsdGeom, Vt
+def _write_payload(folder: Path, name: str, asset: AssetData, written: dict[str, str],
+                   layer_files: dict[str, dict[str, str]] | None = None) -> None:
+    """The payload layer ``NAME_payload.usd`` of a version folder: mesh, field, material."""
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade
     root_path = Sdf.Path(f"/{name}")
-    payload_name = f"{name}_payload.usd"
-
-    layer = _new_crate_layer(tmp / payload_name)
+    layer = _new_crate_layer(folder / layout.payload_name(name))
     stage = Usd.Stage.Open(layer)
     _stage_metadata(stage, root_path)
     UsdGeom.Xform.Define(stage, root_path)
@@ -525,12 +527,18 @@ def _write_layers(tmp: Path, name: str, asset: AssetData, written: dict[str, str
     binding.SetTargets([field_prim.GetPath()])
     _set(mesh_prim, Tokens.texelResolution, Gf.Vec2i(*map(int, asset.texel_resolution)))
     _set(mesh_prim, Tokens.uvPrimvar, asset.uv_primvar)
-    from pxr import UsdShade
     UsdShade.MaterialBindingAPI.Apply(mesh_prim).Bind(material)
     layer.Save()
-    del stage, layer
 
-    layer = _new_crate_layer(tmp / f"{name}.usd")
+
+def _write_root(path: Path, name: str, asset: AssetData, data_version: str) -> None:
+    """The root layer at ``path``: /NAME (kind component, assetInfo, extentsHint) with the
+    payload ``./<data_version>/NAME_payload.usd``, and the lightstage marker in its
+    customLayerData (:func:`lightstage.asset.layout.root_marker`)."""
+    from pxr import Gf, Kind, Sdf, Usd, UsdGeom, Vt
+    root_path = Sdf.Path(f"/{name}")
+    layer = _new_crate_layer(path)
+    layer.customLayerData = {layout.LAYER_DATA_KEY: layout.root_marker(data_version)}
     stage = Usd.Stage.Open(layer, Usd.Stage.LoadNone)
     _stage_metadata(stage, root_path)
     root = UsdGeom.Xform.Define(stage, root_path).GetPrim()
@@ -538,13 +546,13 @@ def _write_layers(tmp: Path, name: str, asset: AssetData, written: dict[str, str
     model = Usd.ModelAPI(root)
     model.SetKind(Kind.Tokens.component)
     model.SetAssetName(name)
-    model.SetAssetIdentifier(Sdf.AssetPath(f"./{name}.usd"))
+    model.SetAssetIdentifier(Sdf.AssetPath(f"./{name}{layout.ROOT_SUFFIX}"))
     model.SetAssetVersion(str(asset.version))
     root.SetAssetInfoByKey("lightstage", {"version": __version__,
                                           "schemaVersion": SCHEMA_VERSION})
     lo, hi = asset.mesh.bounds
     UsdGeom.ModelAPI.Apply(root).SetExtentsHint(Vt.Vec3fArray([Gf.Vec3f(*lo), Gf.Vec3f(*hi)]))
-    root.GetPayloads().AddPayload(Sdf.Payload(f"./{payload_name}"))
+    root.GetPayloads().AddPayload(Sdf.Payload(f"./{data_version}/{layout.payload_name(name)}"))
     layer.documentation = (f"lightstage asset {name}: a face's reflectance field "
                            "(Debevec et al. 2000) with a preview material")
     layer.Save()
@@ -632,6 +640,8 @@ def _write_field(stage, path, asset: AssetData, written: dict[str, str],
     for layer in asset.layers:
         layer_prim = stage.DefinePrim(path.AppendChild(layer.prim_name), LAYER_TYPE)
         _set(layer_prim, Tokens.layerCamera, layer.camera.name)
+        if layer.analysis:
+            _set(layer_prim, Tokens.layerAnalysis, json.dumps(layer.analysis, sort_keys=True))
         for key, rel in (layer_files or {}).get(layer.prim_name, {}).items():
             _set(layer_prim, LAYER_FILES[key].attribute, Sdf.AssetPath(f"./{rel}"))
         targets.append(layer_prim.GetPath())

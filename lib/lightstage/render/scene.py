@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from lightstage.asset import plugin_path
+from lightstage.asset.names import Tokens
 from lightstage.core.camera import Camera
 from lightstage.core.errors import LightstageError
 from lightstage.core.log import get_logger
@@ -217,7 +218,7 @@ class SceneReader:
                 continue
             world = M @ _local_to_world(prim, cache, self.stage)
             if binding in prim.GetAppliedSchemas():
-                targets = prim.GetRelationship("lightStage:field").GetForwardedTargets()
+                targets = prim.GetRelationship(Tokens.field).GetForwardedTargets()
                 if not targets:
                     log.warning("%s: FieldBindingAPI without a field; drawn as a plain mesh",
                                 prim.GetPath())

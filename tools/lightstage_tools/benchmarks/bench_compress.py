@@ -68,6 +68,7 @@ def table(work: Path, report=None) -> list[dict]:
     from lightstage.texture.bake import Baker
     from lightstage.field.store import ReflectanceField
     from lightstage.core.metrics import psnr
+    from lightstage.asset.layout import data_folder
     from lightstage.asset.publish import PublishOptions, publish_field
     field_path = prepared_field(work)
     field = ReflectanceField.open(field_path)
@@ -77,7 +78,7 @@ def table(work: Path, report=None) -> list[dict]:
     rows = []
     for method in METHODS:
         for k in KS:
-            out = work / "assets" / f"{method}{k}" / "head"
+            out = work / "assets" / f"{method}{k}" / "head.usd"
             t0 = time.perf_counter()
             root = publish_field(field_path, out, PublishOptions(compression=method, k=k))
             seconds = time.perf_counter() - t0
@@ -85,7 +86,7 @@ def table(work: Path, report=None) -> list[dict]:
             relit = asset.relight(weights)
             covered = asset.image("coverage")[..., 0] > 0
             values = [psnr(relit[i], reference[i], covered) for i in range(len(names))]
-            size = folder_bytes(out)
+            size = root.stat().st_size + folder_bytes(data_folder(root))
             rows.append({"method": method, "k": k, "ratio": raw / size, "mb": size / 1e6,
                          "psnr": values, "seconds": seconds})
             if report is not None:
@@ -119,7 +120,7 @@ def big_texture(work: Path, report) -> None:
     from lightstage.asset.publish import PublishOptions, publish_field
     from lightstage.relight.weighted_sum import relight_functions
     field_path = prepared_field(work)
-    out = work / "assets" / "big" / "head"
+    out = work / "assets" / "big" / "head.usd"
     t0 = time.perf_counter()
     root = publish_field(field_path, out, PublishOptions(resolution=BIG))
     report.add(f"publish {BIG}x{BIG} texels ({DEFAULT_METHOD} k={DEFAULT_K}, 2 cameras)",
@@ -169,7 +170,7 @@ def run(work: Path, report):
     from lightstage.asset.publish import publish_field
     field = prepared_field(work)
     t0 = time.perf_counter()
-    publish_field(field, work / "assets" / "default" / "head")
+    publish_field(field, work / "assets" / "default" / "head.usd")
     report.add("publish at the defaults (160x120 capture, 2 cameras)",
                time.perf_counter() - t0, "s")
     big_texture(work, report)

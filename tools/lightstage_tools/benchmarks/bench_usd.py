@@ -47,10 +47,10 @@ def run(work, report):
     from lightstage.asset.validate import validate
     from lightstage.asset.write import write_asset
     data = asset_data()
-    out = work / "usd" / "head"
-    shutil.rmtree(out, ignore_errors=True)
+    out = work / "usd" / "head.usd"
+    shutil.rmtree(out.parent, ignore_errors=True)
     seconds, root = timed(write_asset, out, data)
-    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    size = sum(p.stat().st_size for p in out.parent.rglob("*") if p.is_file())
     report.add("publish head asset 512x512 texels, 2048 lights, k=8 (incl. validation)",
                seconds, "s")
     report.add("  asset size on disk", size / 2**20, "MiB")

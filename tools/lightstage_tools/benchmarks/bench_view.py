@@ -35,9 +35,9 @@ STEPS = 20
 
 def prepared_asset(work: Path) -> Path:
     """The published asset of the benchmark capture (made once, reused)."""
-    from lightstage.asset.publish import publish_field
+    from lightstage.plan import publish_field
     field = prepared_field(work)
-    root = work / "asset" / "head" / "head.usd"
+    root = work / "asset" / "head.usd"
     stamp = work / "asset" / ".bench-published"
     if not stamp.is_file() or stamp.stat().st_mtime < (field / ".bench-analysed").stat().st_mtime:
         shutil.rmtree(work / "asset", ignore_errors=True)
