@@ -41,7 +41,8 @@ Temporaries and their lock.  Beside each temporary lies ``.NAME.lightstage-tmp-<
     and process start time, and ``flock``-ed by the writer while it lives. :func:`clean_stale`
     (run at the start of every write, in ``out``'s folder) removes a temporary whose lock is
     free (its process is gone) or that has no lock file at all; it never touches one whose lock
-    is held.
+    is held. A file written inside a temporary (a capture's frames) needs neither: it goes
+    with the temporary around it.
 
 Updating in place.  A command that updates what it owns (``analyze`` adding maps to a field,
     the pipeline's work store) writes each piece aside and swaps it in: :func:`replace_piece`;
@@ -300,9 +301,17 @@ def _own(fd: int) -> None:
 
 
 class _Temporary:
-    """A temporary path ``token[suffix]`` beside ``out`` and its lock file ``token.lock``."""
+    """A temporary path ``token[suffix]`` beside ``out`` and its lock file ``token.lock``.
+
+    Inside another temporary (a frame of a capture being written) a file needs no lock of its
+    own: if its writer dies, the enclosing temporary, and it with it, is stale."""
 
     def __init__(self, out: Path, suffix: str = ""):
+        if TMP_TAG in os.fspath(out.parent):
+            self.fd = self.lock_path = None
+            self.path = out.parent / f".{out.name}{TMP_TAG}{secrets.token_hex(4)}{suffix}"
+            return
+        clean_stale(out.parent)
         # the lock is made unnamed (O_TMPFILE), locked, filled, and only then linked under its
         # name, so that no other writer's clean_stale ever finds it unlocked while we live;
         # where the file system has no O_TMPFILE (NFS) it is created under its name instead
@@ -446,7 +455,6 @@ class FolderOutput:
         self.format_version = int(format_version)
         self.out = check_output(out, inputs=self._inputs, kind=kind)
         self.out.parent.mkdir(parents=True, exist_ok=True)
-        clean_stale(self.out.parent)
         self._temporary = _Temporary(self.out)
         try:
             os.mkdir(self._temporary.path, 0o777)    # the umask applies, as to any folder
@@ -499,7 +507,6 @@ def file_output(out, *, inputs: Iterable = (), ours: Callable[[Path], bool] = is
     inputs = list(inputs)
     out_resolved = check_file_output(out, inputs=inputs, ours=ours)
     out_resolved.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale(out_resolved.parent)
     temporary = _Temporary(out_resolved, out_resolved.suffix)
     try:
         yield temporary.path
@@ -524,7 +531,6 @@ def replace_piece(piece):
     """
     piece = Path(os.path.abspath(piece))
     piece.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale(piece.parent)
     temporary = _Temporary(piece, piece.suffix)
     try:
         yield temporary.path
