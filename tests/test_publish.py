@@ -28,13 +28,11 @@ from lightstage.relight import environment
 from lightstage.core import imageio
 from lightstage.asset import layout, read, texel_field as texrelight
 from lightstage.core import writer
-from lightstage.analysis.field_analysis import analyze_field
+from lightstage.plan import PlanOptions, analyze_field, ingest, publish_field
 from lightstage.texture.bake import WHITE, Baker
 from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD
 from lightstage.field.store import ReflectanceField
-from lightstage.field.ingest import ingest
 from lightstage.core.metrics import psnr
-from lightstage.asset.publish import PublishOptions, publish_field
 from lightstage.relight.weighted_sum import eq4_weights, relight_functions
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
 
@@ -81,7 +79,7 @@ def published(tmp_path_factory):
             cap = simulate(SimulationOptions(out=root / "cap", grid=(64, 32), size=(160, 120),
                                              seed=3))
             ingest(cap, field)
-            analyze_field(field, workers=2)
+            analyze_field(field, PlanOptions(workers=2))
             assert publish_field(field, asset) == asset
             (root / ".done").touch()
     return field, asset
@@ -312,7 +310,7 @@ def test_a_dct_asset_relights_by_the_cosine_coefficients(published, tmp_path):
     from lightstage.texture.compress import DCTCodec, dct_relight_coefficients
     field, _ = published
     root = publish_field(field, tmp_path / "dct" / "head.usd",
-                         PublishOptions(compression="dct", k=8, resolution=96))
+                         PlanOptions(compression="dct", k=8, resolution=96))
     assert cli("validate", root).returncode == 0
     view = texrelight.open_texel_asset(root)
     assert (view.compression, view.k, view.tile_size) == ("dct", 8, 0)

@@ -38,9 +38,7 @@ def cli(*args, **kwargs):
 def asset(tmp_path_factory) -> Path:
     """A published asset of a 16 x 8-grid capture at 160 x 120, two cameras (made once per
     session; pytest-xdist workers share it through a lock)."""
-    from lightstage.analysis.field_analysis import analyze_field
-    from lightstage.field.ingest import ingest
-    from lightstage.asset.publish import publish_field
+    from lightstage.plan import PlanOptions, analyze_field, ingest, publish_field
     from lightstage.simulate.stage import SimulationOptions, simulate
     base = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
@@ -53,7 +51,7 @@ def asset(tmp_path_factory) -> Path:
             cap = simulate(SimulationOptions(out=root / "cap", grid=(16, 8), size=(160, 120),
                                              seed=1))
             ingest(cap, root / "field")
-            analyze_field(root / "field", workers=2)
+            analyze_field(root / "field", PlanOptions(workers=2))
             publish_field(root / "field", root / "assets" / "head.usd")
             (root / ".done").touch()
     return root / "assets" / "head.usd"

@@ -65,6 +65,7 @@ class Tokens:
     layerCamera = "lightStage:layer:camera"
     layerCoverage = "lightStage:layer:coverage"
     field = "lightStage:field"
+    layerAnalysis = "lightStage:layer:analysis"
     uvPrimvar = "lightStage:uvPrimvar"
 
     @classmethod

@@ -59,6 +59,7 @@ from lightstage.core import imageio, sphere
 from lightstage.core.basis import LightBasis
 from lightstage.relight.environment import Environment
 from lightstage.core.errors import CaptureError, LightstageError
+from lightstage.field.decode import FrameDecoder
 from lightstage.field.store import ReflectanceField
 from lightstage.core.log import get_logger
 from lightstage.relight.weighted_sum import eq4_weights, relight_field
@@ -255,7 +256,6 @@ def matte_spec(cap: capmod.Capture) -> dict:
 def extract(capture_path, camera: str | None = None) -> EnvironmentMatte:
     """The environment matte of one camera (default the first) of a capture with coded
     backdrop passes (see the module docstring)."""
-    from lightstage.field.decode import FrameDecoder
     cap = capmod.load(capture_path)
     spec = matte_spec(cap)
     cam_spec = cap.camera(camera) if camera else cap.cameras[0]

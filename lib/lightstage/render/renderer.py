@@ -95,7 +95,7 @@ class FaceAsset:
         self.normals = np.where(n > 0, self.normals / np.maximum(n, 1e-12), self.geometry.normals)
         self.alpha0 = self.asset.image("alpha0")[..., 0].astype(np.float64)
         self.alpha1 = self.asset.image("alpha1")[..., 0].astype(np.float64)
-        self.eta = float(getattr(self.asset.view, "eta", 1.4) or 1.4)
+        self.eta = float(self.asset.view.eta)       # lightStage:eta, as the analysis chose it
         self.lut = light_lookup(self.basis)
         #: the compression tile edge of the layers' diffuse parts (0: one basis, or raw)
         self.tile = max([getattr(layer.component("diffuse"), "tile", 0) or 0

@@ -32,15 +32,14 @@ BIG = 1024
 
 def prepared_field(work: Path) -> Path:
     """The analysed field of the benchmark capture (made once, reused)."""
-    from lightstage.analysis.field_analysis import analyze_field
-    from lightstage.field.ingest import ingest
+    from lightstage.plan import PlanOptions, analyze_field, ingest
     cap = capture(work, "cap160", "--grid", "64x32", "--size", "160x120")
     field = work / "field160"
     stamp = field / ".bench-analysed"
     if not stamp.is_file() or stamp.stat().st_mtime < (cap / "capture.json").stat().st_mtime:
         shutil.rmtree(field, ignore_errors=True)
         ingest(cap, field)
-        analyze_field(field, workers=2)
+        analyze_field(field, PlanOptions(workers=2))
         stamp.touch()
     return field
 
@@ -69,7 +68,7 @@ def table(work: Path, report=None) -> list[dict]:
     from lightstage.field.store import ReflectanceField
     from lightstage.core.metrics import psnr
     from lightstage.asset.layout import data_folder
-    from lightstage.asset.publish import PublishOptions, publish_field
+    from lightstage.plan import PlanOptions, publish_field
     field_path = prepared_field(work)
     field = ReflectanceField.open(field_path)
     names, weights = environment_weights(field.basis)
@@ -80,7 +79,7 @@ def table(work: Path, report=None) -> list[dict]:
         for k in KS:
             out = work / "assets" / f"{method}{k}" / "head.usd"
             t0 = time.perf_counter()
-            root = publish_field(field_path, out, PublishOptions(compression=method, k=k))
+            root = publish_field(field_path, out, PlanOptions(compression=method, k=k))
             seconds = time.perf_counter() - t0
             asset = texrelight.open_texel_asset(root)
             relit = asset.relight(weights)
@@ -117,12 +116,12 @@ def big_texture(work: Path, report) -> None:
     from lightstage.asset import texel_field as texrelight
     from lightstage.texture.bake import Baker
     from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD
-    from lightstage.asset.publish import PublishOptions, publish_field
+    from lightstage.plan import PlanOptions, publish_field
     from lightstage.relight.weighted_sum import relight_functions
     field_path = prepared_field(work)
     out = work / "assets" / "big" / "head.usd"
     t0 = time.perf_counter()
-    root = publish_field(field_path, out, PublishOptions(resolution=BIG))
+    root = publish_field(field_path, out, PlanOptions(resolution=BIG))
     report.add(f"publish {BIG}x{BIG} texels ({DEFAULT_METHOD} k={DEFAULT_K}, 2 cameras)",
                time.perf_counter() - t0, "s")
     asset = texrelight.open_texel_asset(root)
@@ -167,7 +166,7 @@ def _timed(fn) -> float:
 
 
 def run(work: Path, report):
-    from lightstage.asset.publish import publish_field
+    from lightstage.plan import publish_field
     field = prepared_field(work)
     t0 = time.perf_counter()
     publish_field(field, work / "assets" / "default" / "head.usd")
