@@ -214,8 +214,8 @@ def test_relight_command_writes_the_asset_texture(published, tmp_path):
 
 
 def _kill_publish(field, out: Path, when: str) -> subprocess.CompletedProcess:
-    """Start a publish of ``field`` onto ``out`` and SIGKILL it ``when`` = ``baking`` (once a
-    camera is baked) or ``writing`` (once its version's temporary folder exists)."""
+    """Start a publish of ``field`` onto ``out`` and SIGKILL it ``when`` = ``baking`` (once it
+    has read the field) or ``writing`` (once its version's temporary folder exists)."""
     env = dict(os.environ, LIGHTSTAGE_PROGRESS="0")
     proc = subprocess.Popen([sys.executable, "-m", "lightstage_tools.cli", "publish", str(field),
                              "--out", str(out), "--k", "8", "--resolution", "96"],
@@ -224,7 +224,7 @@ def _kill_publish(field, out: Path, when: str) -> subprocess.CompletedProcess:
 
     def watch():
         for line in proc.stderr:
-            if "baked and compressed" in line:
+            if "read field" in line:            # the publish stage begins: it bakes
                 seen.set()
     threading.Thread(target=watch, daemon=True).start()
     deadline = time.monotonic() + 300
