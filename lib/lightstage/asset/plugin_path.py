@@ -25,6 +25,8 @@ import sys
 from importlib import resources
 from pathlib import Path
 
+from lightstage.core.errors import AssetError
+
 #: the prim type whose presence in the schema registry shows the plugin is registered
 PROBE_TYPE = "LightStageReflectanceField"
 
@@ -67,8 +69,7 @@ def require(error=None) -> None:
     from pxr import Usd
     if Usd.SchemaRegistry().FindConcretePrimDefinition(PROBE_TYPE) is not None:
         return
-    if error is None:
-        from lightstage.core.errors import AssetError as error
+    error = error or AssetError
     d = plugin_dir()
     if d is None:
         raise error(None, "the lightStage USD plugin is not built: run `make schema`")
