@@ -384,3 +384,16 @@ def test_publish_beside_the_users_files_and_over_its_own_output(scattered_field,
         assert all(view.directory in p.parents for layer in view.layers
                    for p in layer.files.values() if p is not None)
     assert temporaries(shot) == []
+
+
+@pytest.mark.parametrize("case", ["the capture", "inside the capture", "the capture's parent"])
+def test_the_pipeline_refuses_its_input_before_any_work(scattered_field, case):
+    root = scattered_field.parent
+    cap = root / "cap"
+    out = {"the capture": cap, "inside the capture": cap / "face.usd",
+           "the capture's parent": root}[case]
+    before = folder_digest(root)
+    proc = cli("pipeline", cap, "--out", out, "--workers", "0")
+    assert proc.returncode == 2, proc.stderr
+    assert str(out) in proc.stderr and "Traceback" not in proc.stderr
+    assert folder_digest(root) == before                 # no work folder, nothing written

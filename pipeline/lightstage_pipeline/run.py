@@ -37,6 +37,7 @@ from pathlib import Path
 
 from distributed import Client, LocalCluster, progress, wait
 
+from lightstage.asset.layout import check_asset_output
 from lightstage.capture import manifest as capmod
 from lightstage.core.errors import LightstageError
 from lightstage.core.log import get_logger
@@ -112,6 +113,7 @@ def run_pipeline(capture_path, out, opts: PipelineOptions | None = None,
     ``plan`` (default: the plan)."""
     opts = opts or PipelineOptions()
     opts.plan.check()
+    check_asset_output(out, [capture_path])         # refused before any work, not after it
     t0 = time.perf_counter()
     epoch = os.environ.get("SOURCE_DATE_EPOCH", "0")      # reproducible unless told
     cap = capmod.load(capture_path)

@@ -19,6 +19,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from lightstage.asset import publish as publishing
+from lightstage.asset.layout import check_asset_output
 from lightstage.capture import manifest as capmod
 from lightstage.core.log import get_logger
 from lightstage.core.provenance import source_date
@@ -129,6 +130,7 @@ def publish_field(field_path, out, options: PlanOptions | None = None, plan=PLAN
     """Bake, compress and publish the field at ``field_path`` as the asset ``out`` (the
     publish stage of ``plan``); returns the root layer."""
     options = (options or PlanOptions()).check()
+    check_asset_output(out, [field_path])           # refused before any work, not after it
     t0 = time.perf_counter()
     field = ReflectanceField.open(field_path)
     log.info("read field %s: %d camera(s), %d lights", field.path, len(field.cameras),
