@@ -210,6 +210,51 @@ def test_a_killed_ingest_leaves_a_whole_field_and_the_next_run_no_temporary(work
     assert "generation" not in ReflectanceField.open(out).attrs
 
 
+FOLDER_KILL_SCRIPT = """
+    import sys, time
+    from lightstage.core import writer
+    from lightstage_tools import cli
+    point = sys.argv[1]
+    def pause(path):
+        if path.name == "out":            # the output's own swap, not a piece's inside it
+            print(point, flush=True)
+            time.sleep(60)
+    if point == "swap":                   # finished, just before the exchange
+        swap = writer._swap_in
+        writer._swap_in = lambda tmp, out: (pause(out), swap(tmp, out))[1]
+    else:                                 # exchanged, the old output not yet removed
+        exchange = writer.exchange
+        writer.exchange = lambda a, b: (exchange(a, b), pause(b))
+    cli.main(sys.argv[2:])
+"""
+
+
+@pytest.mark.parametrize("command", ["simulate", "clothing"])
+@pytest.mark.parametrize("point", ["swap", "swapped"])
+def test_a_killed_folder_writer_leaves_a_whole_output_and_the_next_run_no_temporary(
+        work, command, point):
+    out = work / "out"
+    argv = _argv(command, work, out)
+    assert cli.main(argv) == 0
+    (out / "generation.txt").write_text("old")
+    old = digest(out)
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(FOLDER_KILL_SCRIPT), point,
+                             *argv], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    try:
+        assert proc.stdout.readline().strip() == point
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    if point == "swap":
+        assert digest(out) == old
+    else:                                               # the new one, whole
+        assert not (out / "generation.txt").exists() and (out / writer.MARKER).is_file()
+    assert temporaries(work)
+    assert cli.main(argv) == 0
+    assert temporaries(work) == [] and not (out / "generation.txt").exists()
+
+
 FILE_KILL_SCRIPT = """
     import sys, time
     from pathlib import Path
