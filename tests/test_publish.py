@@ -330,6 +330,12 @@ def test_a_dct_asset_relights_by_the_cosine_coefficients(published, tmp_path):
 
 
 # -- what publish may replace ------------------------------------------------------------------
+def main(argv: list[str]) -> int:
+    """The ``lightstage`` command in this process (its exit status; messages on stderr)."""
+    from lightstage_tools.cli import main as lightstage
+    return lightstage(argv)
+
+
 def _user_shot(root: Path) -> Path:
     """``proj/shot/``: the user's own shot.usd (no lightstage marker), notes and textures."""
     from pxr import Usd, UsdGeom
@@ -346,7 +352,7 @@ def _user_shot(root: Path) -> Path:
 @pytest.mark.parametrize("case", ["the input", "the input's parent", "inside the input",
                                   "a folder of user files", "the user's shot.usd",
                                   "an unrelated file"])
-def test_publish_refuses_what_it_did_not_write(scattered_field, tmp_path, case):
+def test_publish_refuses_what_it_did_not_write(scattered_field, capsys, case):
     # the field and the user's files under one root, hashed before and after
     root = scattered_field.parent
     shot = root / "proj" / "shot"
@@ -356,9 +362,8 @@ def test_publish_refuses_what_it_did_not_write(scattered_field, tmp_path, case):
            "inside the input": scattered_field / "face.usd", "a folder of user files": shot,
            "the user's shot.usd": shot / "shot.usd", "an unrelated file": shot / "notes.txt"}[case]
     before = folder_digest(root)
-    proc = cli("publish", scattered_field, "--out", out)
-    assert proc.returncode == 2, proc.stderr
-    assert str(out) in proc.stderr and "Traceback" not in proc.stderr
+    assert main(["publish", str(scattered_field), "--out", str(out)]) == 2
+    assert str(out) in capsys.readouterr().err
     assert folder_digest(root) == before                 # nothing changed, nothing added
     assert sorted(p.name for p in root.iterdir()) == ["cap", "field", "proj"]
 
@@ -387,13 +392,12 @@ def test_publish_beside_the_users_files_and_over_its_own_output(scattered_field,
 
 
 @pytest.mark.parametrize("case", ["the capture", "inside the capture", "the capture's parent"])
-def test_the_pipeline_refuses_its_input_before_any_work(scattered_field, case):
+def test_the_pipeline_refuses_its_input_before_any_work(scattered_field, capsys, case):
     root = scattered_field.parent
     cap = root / "cap"
     out = {"the capture": cap, "inside the capture": cap / "face.usd",
            "the capture's parent": root}[case]
     before = folder_digest(root)
-    proc = cli("pipeline", cap, "--out", out, "--workers", "0")
-    assert proc.returncode == 2, proc.stderr
-    assert str(out) in proc.stderr and "Traceback" not in proc.stderr
+    assert main(["pipeline", str(cap), "--out", str(out), "--workers", "0"]) == 2
+    assert str(out) in capsys.readouterr().err
     assert folder_digest(root) == before                 # no work folder, nothing written
