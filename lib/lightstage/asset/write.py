@@ -1,11 +1,14 @@
 """Writing a lightstage asset: a USD component with its reflectance field.
 
 :func:`write_asset` writes an :class:`AssetData` (what the engineers upstream hand over:
-arrays, or files already written) as the asset ``out``; :mod:`lightstage.asset.read` reads it
-back. What is written::
+arrays, or files already written) as the asset whose root layer is ``out`` (``NAME.usd``);
+:mod:`lightstage.asset.read` reads it back. What is written (where each part goes on disk and
+in which order: :mod:`lightstage.asset.layout`)::
 
     NAME.usd                       root layer (crate): /NAME, kind component, assetInfo,
-                                   extentsHint, and a payload holding everything else
+                                   extentsHint, the lightstage marker in customLayerData, and
+                                   a payload ./NAME.data/vNNNN/NAME_payload.usd
+    NAME.data/vNNNN/               the version's folder, holding:
     NAME_payload.usd               payload layer (crate):
                                      /NAME/Geom/face      Mesh, LightStageFieldBindingAPI,
                                                           the preview material bound
@@ -21,11 +24,10 @@ back. What is written::
     preview/normal_tangent.exr     what the preview material reads: tangent-space normals,
     preview/roughness.exr          UsdPreviewSurface roughness (sqrt of the Beckmann slope)
 
-(where each goes on disk: :mod:`lightstage.asset.layout`). Every file is referenced by a
-relative asset path (``./maps/albedo.exr``). Images follow the texel convention of
-:mod:`lightstage.texture.tangents` (row 0 is the top, at ``v`` near 1), as UsdUVTexture reads
-them. Every schema attribute is authored through :func:`_set`, which refuses a name the
-schema does not declare.
+Every file is referenced by a relative asset path (``./maps/albedo.exr``, from the payload).
+Images follow the texel convention of :mod:`lightstage.texture.tangents` (row 0 is the top, at
+``v`` near 1), as UsdUVTexture reads them. Every schema attribute is authored through
+:func:`_set`, which refuses a name the schema does not declare.
 """
 
 from __future__ import annotations
