@@ -32,7 +32,6 @@ Images follow the texel convention of :mod:`lightstage.texture.tangents` (row 0 
 
 from __future__ import annotations
 
-import datetime
 import json
 import os
 import shutil
@@ -57,6 +56,7 @@ from lightstage.core.camera import Camera
 from lightstage.core.errors import AssetError
 from lightstage.core.log import get_logger
 from lightstage.core.mesh import Mesh
+from lightstage.core.provenance import source_date
 from lightstage.texture.tangents import rasterize_uvs, tangent_space_normals
 
 log = get_logger(__name__)
@@ -635,7 +635,7 @@ def _write_field(stage, path, asset: AssetData, written: dict[str, str],
     _set(prim, Tokens.provenanceCameraModels,
          [json.dumps(camera_model(c)) for c in asset.cameras])
     capture = {"tool": "lightstage", "version": __version__,
-               "date": _publish_date(),
+               "date": source_date(),
                **asset.capture}
     _set(prim, Tokens.provenanceCapture, json.dumps(capture, sort_keys=True))
     targets = []
@@ -708,12 +708,3 @@ def _input(shader, name: str):
     """The shader's input ``name``, created with the type its Sdr definition declares."""
     shader_id = shader.GetIdAttr().Get()
     return shader.CreateInput(name, _sdr_type(shader_id, name))
-
-
-
-def _publish_date() -> str:
-    """When the asset was published: now, or ``$SOURCE_DATE_EPOCH`` (reproducible assets)."""
-    epoch = os.environ.get("SOURCE_DATE_EPOCH")
-    when = (datetime.datetime.fromtimestamp(int(epoch), datetime.timezone.utc) if epoch
-            else datetime.datetime.now(datetime.timezone.utc))
-    return when.isoformat(timespec="seconds")

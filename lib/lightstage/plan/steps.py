@@ -357,7 +357,7 @@ PLAN: tuple[Step, ...] = (
          run=_record_analysis, needs="analyze"),
     Step("bake", PUBLISH, TEXEL_TILES, reads="the field, its maps, the mesh",
          writes="compressed pieces of the camera's layer", decides="texel weights; bases",
-         run=_bake, pieces=_texel_tiles),
+         run=_bake, pieces=_texel_tiles, spread=True),
     Step("publish", PUBLISH, ONCE, reads="the layers' pieces; the field's attributes",
          writes="the USD asset", decides="- (eta, separation, flagged lights, colour space "
          "come from the field)", run=_publish, needs="bake", resumable=False),
