@@ -56,6 +56,7 @@ TEST_STEP = Step("count valid", ANALYZE, CAMERA, reads="valid lights", writes="t
                  decides="-", run=_count_valid)
 
 
+@pytest.mark.slow
 def test_a_step_added_to_the_plan_runs_in_both_executors(tmp_path, monkeypatch):
     from distributed import LocalCluster
     from lightstage_pipeline import PipelineOptions, run_pipeline
