@@ -21,7 +21,7 @@ from pathlib import Path
 from lightstage.asset import publish as publishing
 from lightstage.asset.layout import check_asset_output
 from lightstage.capture import manifest as capmod
-from lightstage.core.log import get_logger
+from lightstage.core.log import get_logger, progress
 from lightstage.core.provenance import source_date
 from lightstage.field import ingest as ingesting
 from lightstage.field.store import ReflectanceField
@@ -49,6 +49,7 @@ def run_local(steps, context: Context) -> tuple[dict, dict]:
             t0 = time.perf_counter()
             names = [None] if step.unit == ONCE else cameras(context, step.stage)
             c = counts.setdefault(step.name, {"done": 0, "skipped": 0})
+            bar = progress(desc=step.name, unit="piece")
             for camera in names:
                 if step.unit == ONCE:
                     inputs = results.get(step.needs, {}) if step.needs else None
@@ -61,12 +62,17 @@ def run_local(steps, context: Context) -> tuple[dict, dict]:
                     if pool is None:
                         pool = ProcessPoolExecutor(
                             max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
-                    done = list(pool.map(_run, jobs))
+                    running = pool.map(_run, jobs)
                 else:
-                    done = [_run(job) for job in jobs]
+                    running = map(_run, jobs)
+                done = []
+                for result in running:
+                    done.append(result)
+                    bar.update(1)
                 results.setdefault(step.name, {})[camera] = [r for r, _ in done]
                 for (_, _, _, _, p, _), (_, ran) in zip(jobs, done):
                     c["done" if ran else "skipped"] += piece_size(p)
+            bar.close()
             log.debug("step %s: %s in %.2f s", step.name, c, time.perf_counter() - t0)
     finally:
         if pool is not None:
