@@ -499,6 +499,10 @@ def test_an_asset_in_the_old_layout_still_opens(published, tmp_path):
         np.testing.assert_allclose(view.image("albedo"), data.maps["albedo"], atol=2e-3)
         assert view.preview["normal"] == old / "preview/normal_tangent.exr"
     assert errors_of(validate(old)) == []
+    before = tree_digest(tmp_path)
+    with pytest.raises(OutputRefused, match="old NAME/NAME.usd layout .format 1.*publish to "):
+        write.write_asset(old / "head.usd", data)
+    assert tree_digest(tmp_path) == before
 
 
 def test_a_future_format_is_refused_naming_both_versions(published, tmp_path):

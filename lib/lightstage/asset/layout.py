@@ -143,6 +143,12 @@ def check_asset_output(out, inputs: Iterable = ()) -> Path:
                                         "name (letters, digits and underscores, not starting "
                                         "with a digit)")
     inputs = list(inputs)
+    old_layout = out.parent.name == out.stem and (out.parent / payload_name(out.stem)).is_file()
+    if out.is_file() and old_layout and not is_our_root_layer(out):
+        raise writer.OutputRefused(out, "is an asset in the old NAME/NAME.usd layout (format 1), "
+                                        "which publish does not replace; publish to "
+                                        f"{out.parent.with_suffix(ROOT_SUFFIX)} and remove the "
+                                        "old folder by hand")
     root = writer.check_file_output(out, inputs=inputs, ours=is_our_root_layer)
     data = data_folder(root)
     writer.check_inputs(data, inputs)
