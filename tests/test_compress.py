@@ -8,7 +8,6 @@ import pytest
 import scipy.fft
 
 from lightstage.texture import compress
-from lightstage.asset import names
 from lightstage.core.basis import LightBasis
 from lightstage.core.errors import LightstageError
 from lightstage.relight.weighted_sum import relight_functions
@@ -134,15 +133,23 @@ def test_relighting_from_coefficients_equals_relighting_the_decoded_functions(
         assert np.all(masked[:, ~texels] == 0)
 
 
-def test_shadow_bits_pack_like_the_asset_layout(rng=np.random.default_rng(6)):
-    visible = rng.random((7, 75)) > 0.5
-    bits = compress.pack_bits(visible)
-    assert bits.dtype == np.uint32 and bits.shape == (7, 3)
-    assert np.array_equal(compress.unpack_bits(bits, 75), visible)
-    assert np.array_equal(bits, names.pack_shadow_bits(visible[None])[0])
-    # light i is bit i % 32 of word i // 32
-    i = 40
-    assert np.array_equal((bits[:, i // 32] >> (i % 32)) & 1, visible[:, i])
+@pytest.mark.parametrize("shape", [(7, 75), (2, 3, 32), (4, 1), (3, 2, 65)])
+def test_shadow_bits_pack_one_light_per_bit(shape, rng=np.random.default_rng(6)):
+    visible = rng.random(shape) > 0.5
+    n = shape[-1]
+    bits = compress.pack_shadow_bits(visible)
+    assert bits.dtype == np.uint32 and bits.shape == shape[:-1] + (-(-n // 32),)
+    assert compress.shadow_channels(n) == bits.shape[-1]
+    # light i is bit i % 32 of word i // 32: the words summed from their bits, independently
+    expected = np.zeros(bits.shape, np.uint64)
+    for i in range(n):
+        expected[..., i // 32] += visible[..., i].astype(np.uint64) << np.uint64(i % 32)
+    assert np.array_equal(bits, expected)
+    assert np.array_equal(compress.unpack_shadow_bits(bits, n), visible)
+    # the padding bits above light n - 1 are zero: only light 31 of 32 set reads 1 << 31
+    one = np.zeros((1, 32), bool)
+    one[0, 31] = True
+    assert compress.pack_shadow_bits(one).tolist() == [[1 << 31]]
 
 
 def test_blend_weights_the_layers():

@@ -291,13 +291,3 @@ def test_every_subcommand_has_help():
     for name in COMMANDS:
         r = run_cli(name, "--help")
         assert "usage: lightstage " + name in r.stdout
-
-
-def test_compiled_brdf_terms_match_numpy():
-    from lightstage.core import brdf_jit
-    rng = np.random.default_rng(0)
-    for c in rng.uniform(0.01, 1.0, 20):
-        assert brdf_jit.fresnel(c, 1.4) == pytest.approx(float(brdf.fresnel(c, 1.4)), rel=1e-12)
-    nh, nv, nl, vh = rng.uniform(0.05, 1.0, (4, 20))
-    for args in zip(nh, nv, nl, vh):
-        assert brdf_jit.vgroove_g(*args) == pytest.approx(float(brdf.vgroove_g(*args)), rel=1e-12)

@@ -1,11 +1,18 @@
-"""Skin reflectance analysis of reflectance functions (paper sections 4.1-4.4).
+"""analysis: skin reflectance from reflectance functions (paper sections 4.1-4.4).
 
-From each pixel's reflectance function: the shadow map (:mod:`.shadow`), the specular and
-diffuse parts by colour-space separation (:mod:`.separation`), the surface normal and diffuse
-albedo from a Lambertian lobe (:mod:`.lobe`), the diffuse chromaticity ramp of eqs. 6-7
-(:mod:`.ramp`), and the specular energy, specular normal and an approximate roughness
-(:mod:`.specular`). :func:`analyze_functions` runs them on a batch of functions
-(:mod:`.functions`), :func:`analyze_tile` on the masked pixels of a field tile (:mod:`.tile`).
+Modules, one paper step each, in data order: ``shadow`` (the shadow map), ``separation``
+(specular and diffuse parts by colour-space separation), ``lobe`` (the surface normal and
+diffuse albedo from a Lambertian lobe), ``ramp`` (the diffuse chromaticity ramp of eqs. 6-7),
+``specular`` (specular energy, specular normal, an approximate roughness); then ``kernels``
+(their per-sample loops compiled with numba, held equal to the numpy steps by the tests),
+``functions`` (:func:`analyze_functions` on a batch of functions), ``tile``
+(:func:`analyze_tile` on a field tile's masked pixels), ``field_analysis`` (a whole field, its
+maps written into it), ``export`` (the maps as images).
+
+Rules: a batch is ``R (P, m, 3)`` over the ``m`` valid lights, directions ``(m, 3)`` in the
+stage frame; results are per-function arrays ``(P, ...)``, and a function the analysis cannot
+fit gets a method code saying so (``METHOD_UNLIT``, ...), not an exception. Imports core and
+field only.
 """
 
 from lightstage.analysis.functions import (

@@ -47,7 +47,7 @@ from lightstage.core import brdf, skin
 from lightstage.core.basis import LightBasis
 from lightstage.core.log import get_logger
 from lightstage.core.sphere import normalize
-from lightstage.analysis import lobe, ramp, separation, shadow, specular
+from lightstage.analysis import kernels, lobe, ramp, separation, shadow, specular
 
 log = get_logger(__name__)
 
@@ -352,9 +352,6 @@ class _Steps:
         if backend not in ("numba", "numpy"):
             raise ValueError(f"unknown analysis backend {backend!r} (numba or numpy)")
         self.fast = backend == "numba"
-        if self.fast:
-            from lightstage.analysis import kernels
-            self.k = kernels
         self.opts = opts
         self.eta = float(eta)
         self.s = s
@@ -363,7 +360,7 @@ class _Steps:
         """``(lum, lit)``: luminance and the shadow map over the valid lights."""
         o = self.opts
         if self.fast:
-            return self.k.shadow_map(Rv, o.shadow_tau, o.shadow_percentile, o.shadow_epsilon,
+            return kernels.shadow_map(Rv, o.shadow_tau, o.shadow_percentile, o.shadow_epsilon,
                                      4.0)
         lum = shadow.luminance(Rv)
         lit, _ = shadow.shadow_map(lum, tau=o.shadow_tau, percentile=o.shadow_percentile,
@@ -372,13 +369,13 @@ class _Steps:
 
     def initial_chromaticity(self, Rv, lum, lit):
         if self.fast:
-            return self.k.initial_chromaticity(Rv, lum, lit, 0.4, 1.6)
+            return kernels.initial_chromaticity(Rv, lum, lit, 0.4, 1.6)
         return separation.initial_chromaticity(Rv, lum, lit)
 
     def separate_uniform(self, Rv, d0, lit):
         """``(S, |D|)`` of the separation with one ``d0`` per function."""
         if self.fast:
-            return self.k.separate_uniform(Rv, d0, self.s, lit)
+            return kernels.separate_uniform(Rv, d0, self.s, lit)
         D, S = separation.separate(Rv, d0, self.s, lit)
         return S, np.linalg.norm(D, axis=-1)
 
@@ -392,7 +389,7 @@ class _Steps:
         wherever ``a_s >= 0`` in noise-free data."""
         nn = opposite_neighbours(L)
         if self.fast:
-            return self.k.separate_ramp(Rv, lit, L, normal, views, self.s, base, alpha0, alpha1,
+            return kernels.separate_ramp(Rv, lit, L, normal, views, self.s, base, alpha0, alpha1,
                                         self.opts.specular_noise_k, nn)
         cos_r = np.clip(np.sum(normal * views, axis=1), 0.0, 1.0)
         c = np.clip(normal @ L.T, 0.0, 1.0) * cos_r[:, None]
@@ -408,7 +405,7 @@ class _Steps:
         """Refinement levels and closed-form steps from ``normal``: ``(normal, k, E, total)``
         with ``E`` the lobe's residual and ``total = sum w y^2``."""
         if self.fast:
-            return self.k.lobe_fit(y, w, L, normal, np.radians(np.asarray(steps_deg, float)),
+            return kernels.lobe_fit(y, w, L, normal, np.radians(np.asarray(steps_deg, float)),
                                    iterations)
         if len(steps_deg):
             normal, _ = lobe.refine(y, w, L, normal, steps_deg)
@@ -418,20 +415,20 @@ class _Steps:
 
     def peak_direction(self, S, L, dOmega):
         if self.fast:
-            return self.k.peak_direction(S, L, dOmega, specular.PEAK_FRACTION,
+            return kernels.peak_direction(S, L, dOmega, specular.PEAK_FRACTION,
                                          np.cos(np.radians(30.0)))
         return specular.peak_direction(S, L, dOmega)
 
     def lobe_prediction(self, L, normal, views, m_rough, rho_s):
         if self.fast:
-            return self.k.lobe_prediction(L, normal, views, m_rough, rho_s, self.eta)
+            return kernels.lobe_prediction(L, normal, views, m_rough, rho_s, self.eta)
         return specular.lobe_prediction(L, normal, views, m_rough, rho_s, self.eta)
 
     def fit_lobe(self, S, L, dOmega, normal, views, fraction=specular.LOBE_FRACTION):
         """``(m, rho_s, fitted)`` of the Torrance-Sparrow lobe fitted to ``S``."""
         if self.fast:
             lo, hi = specular.ROUGHNESS_RANGE
-            return self.k.fit_lobe(S, L, dOmega, normal, views, self.eta, fraction,
+            return kernels.fit_lobe(S, L, dOmega, normal, views, self.eta, fraction,
                                    np.radians(60.0), 3, specular.DEFAULT_ROUGHNESS, lo, hi)
         return specular.fit_lobe(S, L, dOmega, normal, views, self.eta, fraction=fraction)
 
@@ -461,7 +458,7 @@ class _Steps:
         m_hard = m_rough * o.gauge_roughness_margin
         if self.fast:
             u_in = np.zeros((len(Rs), 3)) if u is None else u
-            u, mu, nu, tau, ref, W, neff, span = self.k.ramp_moments(
+            u, mu, nu, tau, ref, W, neff, span = kernels.ramp_moments(
                 Rs, w_sub, Ls, normal, views, self.s, m_rough, m_hard, rho_s, self.eta,
                 o.ramp_specular_ratio, o.gauge_specular_ratio, u_in, u is not None, hard,
                 ramp.DEGREE, o.ramp_min_values)
@@ -506,7 +503,7 @@ def _analyze_colour(Rv, lit, w, d0, L, dOmega, views, s, opts, steps: _Steps, su
     else:
         Rs, lit_s, w_s = (np.ascontiguousarray(a[:, sub]) for a in (Rv, lit, w))
         Ls, dO_s = L[sub], dOmega[sub]
-    kern = steps.k if steps.fast else None
+    kern = kernels if steps.fast else None
     # the first separation with the uniform d0, the first normal: coarse direct search over
     # candidate normals, refined (8 neighbours at halving steps), closed-form steps
     S, y = steps.separate_uniform(Rv, d0, lit)
@@ -578,7 +575,7 @@ def _analyze_grey(Rv, w, d0, L, dOmega, views, s, eta, opts, steps: _Steps):
     room = np.maximum(np.min(Rv / s32, axis=-1), 0.0)                       # keeps D >= 0
     for _ in range(1 + opts.grey_passes):
         normal, k, _ = lobe.robust_fit(y, w, L, views, normal, step=refit,
-                                       kernels=steps.k if steps.fast else None)
+                                       kernels=kernels if steps.fast else None)
         # the specular part: what the function has along s beyond the fitted diffuse lobe
         diffuse_s = (k[:, None] * np.maximum(normal @ L.T, 0.0)) * (d0 @ s)[:, None]
         S = np.where(w > 0, np.clip(along_s - diffuse_s, 0.0, room), 0.0).astype(np.float32)

@@ -17,7 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
-from lightstage.core.brdf_jit import fresnel, vgroove_g
+from lightstage.core.brdf_jit import beckmann, fresnel, vgroove_g
+from lightstage.core.frame import frame_from_z_scalar
 
 _JIT = dict(cache=True, fastmath=True, nogil=True, error_model="numpy")
 
@@ -121,7 +122,7 @@ def separate_ramp(R, lit, L, normal, views, s, base, alpha0, alpha1, noise_k, ne
                 dd = q * q - 2.0 * f * q * bs + f * f
                 det = max(dd - ds * ds, 1e-12 * dd)
                 a_s[i] = (dd * rs - ds * rd) / det
-        # the noise of a_s from the light-to-light scatter (noise_sigma in separation.py)
+        # the noise of a_s from the light-to-light scatter (noise_from_scatter in separation.py)
         cnt = 0
         for i in range(m):
             j = neighbour[i, 0]
@@ -161,20 +162,6 @@ def _score(yy, ww, lx, ly, lz, cnt, nx, ny, nz):
 
 
 @njit(**_JIT)
-def _frame(nx, ny, nz):
-    if abs(nx) < 0.9:
-        hx, hy, hz = 1.0, 0.0, 0.0
-    else:
-        hx, hy, hz = 0.0, 1.0, 0.0
-    # t1 = normalize(h x n), t2 = n x t1
-    ax, ay, az = hy * nz - hz * ny, hz * nx - hx * nz, hx * ny - hy * nx
-    an = math.sqrt(ax * ax + ay * ay + az * az)
-    ax, ay, az = ax / an, ay / an, az / an
-    bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
-    return ax, ay, az, bx, by, bz
-
-
-@njit(**_JIT)
 def lobe_fit(y, w, L, normal, steps, iterations):
     """:func:`.lobe.refine` at the angular ``steps`` (radians) then :func:`.lobe.polish` with
     ``iterations`` closed-form steps. Returns ``(normal (P, 3), k (P,), E (P,), total (P,))``
@@ -206,7 +193,7 @@ def lobe_fit(y, w, L, normal, steps, iterations):
         best = num * num / den if (num > 0 and den > 0) else 0.0
         # -- direct search refinement: 8 neighbours per step
         for step in steps:
-            ax, ay, az, bx, by, bz = _frame(nx, ny, nz)
+            ax, ay, az, bx, by, bz = frame_from_z_scalar(nx, ny, nz)
             cs, sn = math.cos(step), math.sin(step)
             cx, cy, cz = nx, ny, nz
             for q in range(8):
@@ -279,39 +266,32 @@ def _specular(nx, ny, nz, vx, vy, vz, lx, ly, lz, m, rho, eta):
     """:func:`lightstage.core.brdf.specular_radiance` for one light."""
     if rho <= 0.0:
         return 0.0
-    gf, tan2, c2 = _specular_geometry(nx, ny, nz, vx, vy, vz, lx, ly, lz, eta)
+    gf, nh = _specular_geometry(nx, ny, nz, vx, vy, vz, lx, ly, lz, eta)
     if gf <= 0.0:
         return 0.0
-    return rho * gf * _beckmann(tan2, c2, m)
+    return rho * gf * beckmann(nh, m)
 
 
 @njit(**_JIT)
 def _specular_geometry(nx, ny, nz, vx, vy, vz, lx, ly, lz, eta):
     """The parts of :func:`_specular` that do not depend on the roughness:
-    ``(G F / (4 n.v), tan^2(theta_h), cos^2(theta_h))``; ``G F = 0`` where the lobe is 0."""
+    ``(G F / (4 n.v), n.h)``; ``G F = 0`` where the lobe is 0."""
     nl = nx * lx + ny * ly + nz * lz
     nv = nx * vx + ny * vy + nz * vz
     if nl <= 0.0 or nv <= 0.0:
-        return 0.0, 0.0, 1.0
+        return 0.0, 0.0
     hx, hy, hz = vx + lx, vy + ly, vz + lz
     hn = math.sqrt(hx * hx + hy * hy + hz * hz)
     if hn < 1e-30:
-        return 0.0, 0.0, 1.0
+        return 0.0, 0.0
     hx, hy, hz = hx / hn, hy / hn, hz / hn
     nh = nx * hx + ny * hy + nz * hz
     if nh <= 0.0:
-        return 0.0, 0.0, 1.0
+        return 0.0, 0.0
     vh = vx * hx + vy * hy + vz * hz
     G = vgroove_g(nh, nv, nl, vh)
     F = fresnel(vh, eta)
-    c2 = min(max(nh, 1e-6), 1.0) ** 2
-    return G * F / (4.0 * max(nv, 1e-4)), (1.0 - c2) / c2, c2
-
-
-@njit(**_JIT)
-def _beckmann(tan2, c2, m):
-    m2 = m * m
-    return math.exp(-tan2 / m2) / (math.pi * m2 * c2 * c2)
+    return G * F / (4.0 * max(nv, 1e-4)), nh
 
 
 @njit(**_JIT)
@@ -421,13 +401,13 @@ def ramp_moments(Rs, w_sub, Ls, normal, views, s, m_soft, m_hard, rho, eta, rati
             base = w_sub[p, i] * mag
             rs = r0 * s[0] + r1 * s[1] + r2 * s[2]
             if base > 0.0 and rs > 1e-30:
-                gf, tan2, c2 = _specular_geometry(nx, ny, nz, vx, vy, vz, lx, ly, lz, eta)
-                pred = rho[p] * gf * _beckmann(tan2, c2, m_soft[p])
+                gf, nh = _specular_geometry(nx, ny, nz, vx, vy, vz, lx, ly, lz, eta)
+                pred = rho[p] * gf * beckmann(nh, m_soft[p])
                 relb[i] = pred / max(mag, 1e-30)
                 nrel += 1
                 om[0, i] = base
                 if hard:
-                    pred_h = rho[p] * gf * _beckmann(tan2, c2, m_hard[p])
+                    pred_h = rho[p] * gf * beckmann(nh, m_hard[p])
                     om[1, i] = base if pred_h < ratio_hard * max(mag, 1e-30) else 0.0
                 else:
                     om[1, i] = 0.0

@@ -32,8 +32,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from lightstage.core.sphere import fibonacci_directions, normalize
 from lightstage.analysis.separation import masked_quantile
+from lightstage.core.frame import frame_from_z
+from lightstage.core.sphere import fibonacci_directions, normalize
 
 #: Unit (x, y, z) products used to assemble sum w l l^T as one matrix product.
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
@@ -198,7 +199,7 @@ def refine(y: np.ndarray, w: np.ndarray, lights: np.ndarray, normal: np.ndarray,
     psi = np.arange(8) * (np.pi / 4)
     normal = normal.copy()
     for step in np.radians(np.asarray(steps_deg, dtype=np.float64)):
-        t1, t2 = tangent_frame(normal)
+        t1, t2, _ = frame_from_z(normal)
         a = normal.astype(dtype) @ L.T
         b1 = t1.astype(dtype) @ L.T
         b2 = t2.astype(dtype) @ L.T
@@ -224,12 +225,3 @@ def refine(y: np.ndarray, w: np.ndarray, lights: np.ndarray, normal: np.ndarray,
         normal = normalize(normal)
     _, k = lobe_objective(y, w, lights, normal)
     return normal, k
-
-
-def tangent_frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors ``t1, t2 (P, 3)`` completing each unit ``n (P, 3)`` to a right-handed
-    orthonormal frame ``(t1, t2, n)``."""
-    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    t1 = normalize(np.cross(helper, n))
-    t2 = np.cross(n, t1)
-    return t1, t2

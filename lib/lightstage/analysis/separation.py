@@ -65,9 +65,9 @@ def separate(R: np.ndarray, d: np.ndarray, s: np.ndarray, mask: np.ndarray | Non
         the analysis runs on the function modulated by the shadow map, section 4.4).
     noise_k, neighbour : with noisy values ``max(a_s, 0)`` would turn the noise of ``a_s`` into
         a positive specular part at every light; instead ``S = max(a_s - noise_k sigma, 0)``
-        with ``sigma`` the function's noise in ``a_s`` (:func:`noise_sigma`, ``neighbour (m, 2)``
-        two neighbours of each light on opposite sides). Noise-free values have ``sigma ~ 0``: the
-        paper's ``max(a_s, 0)``. ``noise_k = 0`` disables it.
+        with ``sigma`` the function's noise in ``a_s`` (:func:`noise_from_scatter`,
+        ``neighbour (m, 2)`` two neighbours of each light on opposite sides). Noise-free
+        values have ``sigma ~ 0``: the paper's ``max(a_s, 0)``. ``noise_k = 0`` disables it.
 
     Returns
     -------
@@ -84,7 +84,7 @@ def separate(R: np.ndarray, d: np.ndarray, s: np.ndarray, mask: np.ndarray | Non
     if noise_k > 0 and neighbour is not None:
         pair = (np.ones(a_s.shape, bool) if mask is None
                 else mask & mask[:, neighbour[:, 0]] & mask[:, neighbour[:, 1]])
-        floor = noise_k * noise_sigma(a_s, neighbour, pair)[:, None]
+        floor = noise_k * noise_from_scatter(a_s, neighbour, pair)[:, None]
     room = np.min(R / np.asarray(s, dtype=R.dtype), axis=-1)       # S s <= R: D stays >= 0
     S = np.maximum(np.minimum(a_s - floor, room), 0.0)
     S = S.astype(R.dtype, copy=False)
@@ -119,7 +119,7 @@ def initial_chromaticity(R: np.ndarray, lum: np.ndarray, lit: np.ndarray,
     return normalize(d0)
 
 
-def noise_sigma(a: np.ndarray, neighbours: np.ndarray, pair: np.ndarray) -> np.ndarray:
+def noise_from_scatter(a: np.ndarray, neighbours: np.ndarray, pair: np.ndarray) -> np.ndarray:
     """The noise ``(P,)`` of per-light values ``a (P, m)`` from their light-to-light scatter:
     ``1.4826 median |a_j + a_k - 2 a_i| / sqrt(6)`` over the lights ``i`` with neighbours
     ``(j, k) = neighbours[i]`` on opposite sides (``pair``: where all three are used). Noise is

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from lightstage.analysis.separation import masked_quantile
+
 #: Rec. 709 luminance weights (linear RGB).
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
@@ -44,11 +46,10 @@ def bright_level(lum: np.ndarray, percentile: float = 75.0, epsilon: float = 1e-
     largest value); 0 for a function without such values."""
     if floor is None:
         floor = epsilon * np.max(lum, axis=1, initial=0.0)
-    from lightstage.analysis.separation import masked_quantile
     return masked_quantile(lum, lum > floor[:, None], percentile / 100.0, empty=0.0)
 
 
-def noise_sigma(lum: np.ndarray) -> np.ndarray:
+def noise_from_negatives(lum: np.ndarray) -> np.ndarray:
     """Noise standard deviation ``(P,)`` of each function, the RMS of its negative samples
     (0 where there are none, e.g. noise-free data)."""
     neg = np.minimum(lum, 0.0)
@@ -72,7 +73,8 @@ def shadow_map(lum: np.ndarray, *, tau: float = 0.1, percentile: float = 75.0,
     lit : (P, m) bool, True where the light reaches the point (the shadow map, True = lit).
     bright : (P,) the bright level used.
     """
-    floor = np.maximum(epsilon * np.max(lum, axis=1, initial=0.0), k_noise * noise_sigma(lum))
+    floor = np.maximum(epsilon * np.max(lum, axis=1, initial=0.0),
+                       k_noise * noise_from_negatives(lum))
     bright = bright_level(lum, percentile, floor=floor)
     threshold = np.maximum(tau * bright, floor)
     lit = lum > threshold[:, None]

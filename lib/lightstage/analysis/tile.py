@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 
 from lightstage.core import brdf
-from lightstage.core.basis import LightBasis
 from lightstage.analysis import shadow, specular
 from lightstage.analysis.functions import METHOD_POLARIZED, AnalysisOptions, analyze_functions
+from lightstage.core.basis import LightBasis
+from lightstage.core.skin import WHITE
 
 #: Map name -> (channels, dtype) of what :func:`analyze_tile` returns; ``None`` channels
 #: means one per light.
@@ -77,7 +78,6 @@ def analyze_polarized_tile(diffuse: np.ndarray, specular_rgb: np.ndarray, mask: 
     the specular energy, the specular normal and the roughness directly.
 
     Returns the maps of :func:`analyze_tile`, ``method`` :data:`METHOD_POLARIZED`."""
-    from lightstage.core.skin import WHITE
     maps = analyze_tile(diffuse, mask, views, basis, valid, eta, None, options)
     h, w, n = diffuse.shape[:3]
     valid = np.ones(n, bool) if valid is None else np.asarray(valid, bool)

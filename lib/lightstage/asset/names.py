@@ -19,13 +19,15 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-import numpy as np
-
 from lightstage.asset import plugin_path
 
 plugin_path.register()  # before the first ``from pxr import Usd`` of this process, if any
 
 from lightstage.core.camera import Camera  # noqa: E402
+# the shadow map's bit layout, defined with the texture that packs it
+from lightstage.texture.compress import (  # noqa: E402,F401
+    pack_shadow_bits, shadow_channels, unpack_shadow_bits,
+)
 
 
 class Tokens:
@@ -149,11 +151,6 @@ PER_LAYER = ("diffuse_coefficients", "diffuse_bases", "specular_coefficients", "
 PREVIEW_FILES = {"normal": "preview/normal_tangent.exr", "roughness": "preview/roughness.exr"}
 
 
-def shadow_channels(n_lights: int) -> int:
-    """Channels of the packed shadow map: one 32-bit word per 32 lights."""
-    return -(-int(n_lights) // 32)
-
-
 def expected_channels(key: str, n_lights: int, k: int, bases: int | None = None
                       ) -> int | None:
     """Channel count the file ``key`` (of the field or of a layer) must have (None: not an
@@ -172,23 +169,6 @@ def bases_counts(method: str, k: int, channels: int) -> tuple[int, ...]:
     """How many bases a bases file of ``channels`` colour channels may hold: k, or for
     ``dct`` also C k (k frequencies per colour channel)."""
     return (k, channels * k) if method == "dct" else (k,)
-
-
-def pack_shadow_bits(visible: np.ndarray) -> np.ndarray:
-    """Per-texel light visibility ``bool (H, W, n)`` packed as the shadow map stores it:
-    ``uint32 (H, W, ceil(n / 32))``, light ``i`` in bit ``i mod 32`` of word ``i // 32``."""
-    visible = np.asarray(visible, dtype=bool)
-    h, w, n = visible.shape
-    padded = np.zeros((h, w, 32 * shadow_channels(n)), dtype=bool)
-    padded[..., :n] = visible
-    return np.packbits(padded, axis=-1, bitorder="little").view("<u4").astype(np.uint32)
-
-
-def unpack_shadow_bits(bits: np.ndarray, n_lights: int) -> np.ndarray:
-    """The inverse of :func:`pack_shadow_bits`: ``bool (H, W, n_lights)``."""
-    words = np.ascontiguousarray(np.asarray(bits).astype("<u4"))
-    unpacked = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")
-    return unpacked[..., :n_lights].astype(bool)
 
 
 def layer_prim_name(camera_name: str) -> str:

@@ -21,7 +21,7 @@ import numpy as np
 
 from lightstage.asset import read
 from lightstage.texture.bake import WHITE, Baker, LayerTile
-from lightstage.texture.compress import Component, blend, unpack_bits
+from lightstage.texture.compress import Component, blend, unpack_shadow_bits
 from lightstage.core.errors import AssetError, LightstageError
 from lightstage.field.store import Tile, tile_grid
 from lightstage.relight.weighted_sum import relight_functions
@@ -149,7 +149,7 @@ class TexelLayer:
         S = (np.zeros((len(rows), n), np.float32) if spec is None
              else spec.decode(rows, cols)[..., 0].astype(np.float32, copy=False))
         bits = self.shadow_bits
-        shadow = np.ones((len(rows), n), bool) if bits is None else unpack_bits(
+        shadow = np.ones((len(rows), n), bool) if bits is None else unpack_shadow_bits(
             bits[rows, cols], n)
         return S, shadow
 

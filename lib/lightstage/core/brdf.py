@@ -1,17 +1,24 @@
-"""Torrance-Sparrow microfacet reflection (paper section 4.1), shared by the simulator and
-view synthesis. Equations as restated in ``../shared/paper/equations.md``.
+"""Torrance-Sparrow microfacet reflection (paper section 4.1) over numpy arrays, shared by the
+simulator, the analysis' references and view synthesis. Equations as restated in
+``../shared/paper/equations.md``.
 
-All functions broadcast over leading axes; vectors are unit length along the last axis.
+All functions broadcast over leading axes; vectors are unit length along the last axis. The
+terms ``F``, ``G`` and ``D`` are defined once, in :mod:`lightstage.core.brdf_jit`; here they
+are those same functions compiled as ufuncs, so numpy and numba code cannot disagree.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import vectorize
 
+from lightstage.core import brdf_jit
 from lightstage.core.sphere import normalize
 
 #: The skin's index of refraction (air-oil interface) unless an asset says otherwise.
 SKIN_ETA = 1.4
+
+_UFUNC = dict(cache=True, nopython=True)
 
 
 def dot(a, b) -> np.ndarray:
@@ -23,27 +30,25 @@ def halfway(v, l) -> np.ndarray:
     return normalize(v + l)
 
 
-def fresnel(c, eta: float = SKIN_ETA) -> np.ndarray:
-    """Unpolarised Fresnel reflectance of a dielectric of index ``eta`` at ``c = v . h``."""
-    c = np.clip(c, 1e-9, 1.0)
-    g = np.sqrt(eta * eta - 1.0 + c * c)
-    a = (g - c) / (g + c)
-    b = (c * (g + c) - 1.0) / (c * (g - c) + 1.0)
-    return 0.5 * a * a * (1.0 + b * b)
+# The terms over arrays: brdf_jit's scalar functions compiled as numpy ufuncs (they broadcast
+# and take any float dtype; float32 inputs compute in float64).
+
+@vectorize(**_UFUNC)
+def fresnel(c, eta):
+    """Unpolarised Fresnel reflectance (:func:`lightstage.core.brdf_jit.fresnel`)."""
+    return brdf_jit.fresnel(c, eta)
 
 
-def vgroove_g(n_dot_h, n_dot_v, n_dot_l, v_dot_h) -> np.ndarray:
-    """V-groove shadowing and masking ``G = min(1, 2 (n.h)(n.v)/(v.h), 2 (n.h)(n.l)/(v.h))``."""
-    inv = 2.0 * n_dot_h / np.maximum(v_dot_h, 1e-9)
-    return np.clip(np.minimum(inv * n_dot_v, inv * n_dot_l), 0.0, 1.0)
+@vectorize(**_UFUNC)
+def vgroove_g(n_dot_h, n_dot_v, n_dot_l, v_dot_h):
+    """V-groove shadowing and masking ``G`` (:func:`lightstage.core.brdf_jit.vgroove_g`)."""
+    return brdf_jit.vgroove_g(n_dot_h, n_dot_v, n_dot_l, v_dot_h)
 
 
-def beckmann(n_dot_h, m) -> np.ndarray:
-    """Beckmann microfacet distribution, normalised so that ``int D (n.h) dw_h = 1``."""
-    c2 = np.clip(n_dot_h, 1e-6, 1.0) ** 2
-    m2 = np.asarray(m) ** 2
-    tan2 = (1.0 - c2) / c2
-    return np.where(n_dot_h > 0, np.exp(-tan2 / m2) / (np.pi * m2 * c2 * c2), 0.0)
+@vectorize(**_UFUNC)
+def beckmann(n_dot_h, m):
+    """Beckmann distribution ``D`` (:func:`lightstage.core.brdf_jit.beckmann`)."""
+    return brdf_jit.beckmann(n_dot_h, m)
 
 
 def specular_radiance(n, v, l, m, rho_s, eta: float = SKIN_ETA) -> np.ndarray:

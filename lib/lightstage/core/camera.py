@@ -71,18 +71,6 @@ class Camera:
             d["projection"] = self.projection
         return d
 
-    def with_size(self, width: int, height: int) -> "Camera":
-        """The same camera with its image resampled to ``width x height`` (K scaled about the
-        pixel-centre convention)."""
-        sx, sy = width / self.width, height / self.height
-        K = self.K.copy()
-        K[0, 0] *= sx
-        K[1, 1] *= sy
-        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-        return Camera(self.name, width, height, K, self.camera_from_world, self.distortion,
-                      self.projection)
-
     # -- frames --------------------------------------------------------------------------------
     @property
     def world_from_camera(self) -> np.ndarray:

@@ -24,6 +24,7 @@ import os
 import threading
 from collections.abc import Iterable
 
+import numba
 import numpy as np
 import PyOpenColorIO as ocio
 
@@ -179,7 +180,6 @@ _threads = None
 def _thread_count() -> int:
     """Threads a transform may use: numba's thread count, the package's one setting for its
     own parallel work (a pipeline task sets it to 1)."""
-    import numba
     return max(1, min(numba.get_num_threads(), os.cpu_count() or 1))
 
 

@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import SphericalVoronoi, cKDTree
 
+from lightstage.core.frame import frame_from_z
+
 TWO_PI = 2.0 * np.pi
 
 
@@ -148,7 +150,7 @@ def _restricted_cell_areas(directions, which, radius, samples_per_cell):
     out = np.zeros(len(which))
     for out_i, i in enumerate(which):
         axis = directions[i]
-        t1, t2 = orthonormal_basis(axis)
+        t1, t2, _ = frame_from_z(axis)
         rr, pp = np.meshgrid(r, psi, indexing="ij")
         pts = (np.cos(rr)[..., None] * axis + np.sin(rr)[..., None]
                * (np.cos(pp)[..., None] * t1 + np.sin(pp)[..., None] * t2))
@@ -156,15 +158,6 @@ def _restricted_cell_areas(directions, which, radius, samples_per_cell):
         mine = (owner.reshape(n_r, n_psi) == i)
         out[out_i] = float(np.sum(mine * band_area[:, None]))
     return out
-
-
-def orthonormal_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors ``t1, t2`` with ``(t1, t2, n)`` right-handed and orthonormal."""
-    n = np.asarray(n, dtype=np.float64)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    t1 = normalize(np.cross(helper, n))
-    t2 = np.cross(n, t1)
-    return t1, t2
 
 
 # --- Lat-long images -------------------------------------------------------------------------

@@ -16,6 +16,7 @@ for relighting, with an inverse-distance blend of their nearest usable neighbour
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from lightstage.core.basis import LightBasis
@@ -139,7 +140,6 @@ def opposite_pairs(basis: LightBasis, k: int = 24, max_pairs: int = 12) -> list[
 
 
 def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
-    import cv2
     k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
     return cv2.dilate(mask.astype(np.uint8), k) > 0
 

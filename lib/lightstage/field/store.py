@@ -277,9 +277,6 @@ class ReflectanceField:
         d.mkdir(parents=True, exist_ok=True)
         (d / tile.key).touch()
 
-    def is_done(self, name: str, tile: Tile, step: str = "ingest") -> bool:
-        return (self.path / name / "done" / step / tile.key).is_file()
-
     # -- per-camera arrays ---------------------------------------------------------------------
     def valid(self, name: str) -> np.ndarray:
         """Lights usable for analysis (not declared invalid, no flare, no bar)."""

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from lightstage.core import imageio
@@ -86,7 +87,6 @@ def load_modulation(path, width: int, height: int) -> np.ndarray:
     values in [0, 1], not linearised: a painted mask means what it shows), a grey image is used
     for all three channels, and an image of another size is resampled to the view (area
     averaging). Negative, NaN or Inf values are errors."""
-    import cv2
     pixels, _ = imageio.read_image(Path(path), LightstageError, channels=3)
     if not np.all(np.isfinite(pixels)) or np.any(pixels < 0):
         raise LightstageError(path, "local-light image has negative, NaN or Inf values")

@@ -33,12 +33,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse
 
+from lightstage.asset.texel_field import open_texel_asset
 from lightstage.core import sphere
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.core.log import get_logger
 from lightstage.core.mesh import Mesh
 from lightstage.core.raytrace import Tracer
+from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
     CHUNK_BYTES, build_slope, build_specular, light_lookup, relight_slope, relight_specular,
@@ -83,7 +85,6 @@ class FaceAsset:
     per-layer lighting caches."""
 
     def __init__(self, path):
-        from lightstage.asset.texel_field import open_texel_asset
         self.asset = open_texel_asset(path)
         self.basis: LightBasis = self.asset.basis
         self.geometry = self.asset.geometry()
@@ -146,11 +147,6 @@ class FaceAsset:
             sel = t == tile
             out[sel] = a[sel] @ P[tile, :, 0, :].astype(np.float64) + M[tile, 0, :]
         return out
-
-
-def _white():
-    from lightstage.core.skin import WHITE
-    return np.asarray(WHITE, np.float64)
 
 
 class Renderer:
@@ -395,10 +391,10 @@ class Renderer:
         if "specular_op" not in entry and 4 * len(ro) * n <= OPERATOR_BYTES:
             entry["specular_op"] = build(slice(None))
         if "specular_op" in entry:
-            return relight_specular(entry["specular_op"], fa.light_map[None], _white())[0]
+            return relight_specular(entry["specular_op"], fa.light_map[None], WHITE)[0]
         out = np.empty((len(ro), 3))
         for sl in _chunks(len(ro), CHUNK_BYTES // (8 * n)):
-            out[sl] = relight_specular(build(sl), fa.light_map[None], _white())[0]
+            out[sl] = relight_specular(build(sl), fa.light_map[None], WHITE)[0]
         return out
 
     def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
@@ -417,7 +413,7 @@ class Renderer:
         def build(idx):
             return build_slope(layer.decode_diffuse(ro[idx], qo[idx]), no[idx], v0o[idx],
                                fa.alpha0[ro[idx], qo[idx]], fa.alpha1[ro[idx], qo[idx]],
-                               fa.basis, _white())
+                               fa.basis, WHITE)
 
         if ("slope_op" not in entry and len(todo) == len(ro)
                 and 12 * len(ro) * n <= OPERATOR_BYTES):

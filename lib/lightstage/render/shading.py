@@ -36,6 +36,7 @@ import numpy as np
 
 from lightstage.core.basis import LightBasis
 from lightstage.core.brdf_jit import fresnel, vgroove_g
+from lightstage.core.skin import WHITE
 
 #: Cells per side of the octahedral direction -> light table (about 1.2e-5 sr a cell).
 LUT_WIDTH = 1024
@@ -184,7 +185,6 @@ def _f64(a) -> np.ndarray:
 def build_slope(D, normal, v0, alpha0, alpha1, basis: LightBasis, s_rgb=None) -> np.ndarray:
     """``G (3, T, n)`` float32 of :func:`chroma_slope_operator` for diffuse samples
     ``D (T, n, 3)``."""
-    from lightstage.core.skin import WHITE
     G = np.zeros((3, len(D), len(basis)), np.float32)
     if len(D):
         chroma_slope_operator(np.ascontiguousarray(D, np.float32), _f64(normal), _f64(v0),
@@ -223,7 +223,6 @@ def relight_slope(G: np.ndarray, light_maps: np.ndarray) -> np.ndarray:
 def relight_specular(Bs: np.ndarray, light_maps: np.ndarray, s_rgb=None) -> np.ndarray:
     """``(K, T, 3)`` float64: the specular part ``s_c sum_p Bs[t, p] Lbar[k, p, c]`` under
     light maps ``(K, n, 3)`` (one matrix product)."""
-    from lightstage.core.skin import WHITE
     lm = _maps(light_maps, Bs.shape[1])
     s_rgb = np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
     K, n = lm.shape[:2]

@@ -31,11 +31,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lightstage.relight import environment
-from lightstage.core import sphere
+from lightstage.core import colour, sphere
 from lightstage.core.basis import LightBasis
-from lightstage.relight.environment import Environment
+from lightstage.core.frame import frame_from_z
 from lightstage.core.log import get_logger
+from lightstage.relight import environment
+from lightstage.relight.environment import Environment
 
 log = get_logger(__name__)
 
@@ -113,7 +114,7 @@ def cone_directions(axis: np.ndarray, half_angle: float, n: int) -> np.ndarray:
     cos_t = 1 - u.ravel() * (1 - np.cos(half_angle))
     sin_t = np.sqrt(np.clip(1 - cos_t ** 2, 0, 1))
     psi = 2 * np.pi * v.ravel()
-    t1, t2 = sphere.orthonormal_basis(axis)
+    t1, t2, _ = frame_from_z(axis)
     return (sin_t * np.cos(psi))[:, None] * t1 + (sin_t * np.sin(psi))[:, None] * t2 \
         + cos_t[:, None] * np.asarray(axis)
 
@@ -122,7 +123,6 @@ def load_texture(path: str, layout: str, colorspace: str | None, working_space: 
                  config=None) -> Environment:
     """:func:`lightstage.relight.environment.load` of a dome's texture, cached per file (its real path,
     modification time and size), layout and colour spaces: the last :data:`TEXTURE_CACHE`."""
-    from lightstage.core import colour
     st = os.stat(path) if os.path.isfile(path) else None
     key = None if st is None else (os.path.realpath(path), st.st_mtime_ns, st.st_size, layout,
                                    colorspace, working_space,

@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 
-from lightstage.core.sphere import normalize
-from lightstage.simulate.scene import HEAD, TORSO, Scene
+from lightstage.core.frame import frame_from_z
+from lightstage.simulate.scene import HEAD, SHADOW_EPSILON, TORSO, Scene
 
 
 @dataclass
@@ -66,22 +66,14 @@ def hemisphere_directions(count: int) -> np.ndarray:
     return np.stack([r * np.cos(a), r * np.sin(a), np.sqrt(1 - u1.ravel())], axis=-1)
 
 
-def tangent_frames(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit tangents ``t1, t2 (P, 3)`` with ``(t1, t2, n)`` right-handed orthonormal."""
-    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    t1 = normalize(np.cross(helper, n))
-    return t1, np.cross(n, t1)
-
-
 def cloth_view(scene: Scene, sample) -> ClothView:
     """Trace the hemisphere rays of every head point of ``sample`` (a
     :class:`~lightstage.simulate.render.SurfaceSample`) and keep those that see cloth."""
-    from lightstage.simulate.render import SHADOW_EPSILON
     local = hemisphere_directions(scene.desc.cloth_bounce)
     K = len(local)
     head = np.flatnonzero(sample.part == HEAD)
     n = sample.normals[head]
-    t1, t2 = tangent_frames(n)
+    t1, t2, _ = frame_from_z(n)
     dirs = (local[None, :, 0:1] * t1[:, None] + local[None, :, 1:2] * t2[:, None]
             + local[None, :, 2:3] * n[:, None])                                  # (Ph, K, 3)
     origins = np.broadcast_to((sample.points[head] + SHADOW_EPSILON
@@ -115,7 +107,6 @@ def cloth_bounce(scene: Scene, sample, lights: np.ndarray, cloth_light=None) -> 
     ``cloth_light``: optionally a function of cloth points ``(H, 3)`` giving the share
     ``(H,)`` of each light that reaches them (e.g. a shaft of light that lights part of the
     cloth only, for local-light truth); default 1 everywhere."""
-    from lightstage.simulate.render import SHADOW_EPSILON
     if sample.cloth_view is None:
         sample.cloth_view = cloth_view(scene, sample)
     cv = sample.cloth_view

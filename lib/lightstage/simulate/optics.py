@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lightstage.core import sphere
+from lightstage.core import brdf, sphere
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.simulate.scene import OBJECT, Scene
@@ -151,17 +151,16 @@ def _sphere_t(o, d, center, radius, far: bool) -> np.ndarray:
     return np.where((disc > 0) & (t > EPSILON), t, np.inf)
 
 
-def fresnel_dielectric(cos_i: np.ndarray, n1: float, n2: float) -> tuple[np.ndarray, np.ndarray]:
-    """Unpolarised Fresnel reflectance and ``cos`` of the refracted angle for light going from
-    index ``n1`` into ``n2`` at incidence ``cos_i``; total internal reflection gives
-    reflectance 1 (and ``cos_t`` 0)."""
+def refraction(cos_i: np.ndarray, n1: float, n2: float) -> tuple[np.ndarray, np.ndarray]:
+    """How light going from index ``n1`` into ``n2`` at incidence ``cos_i`` splits: the
+    unpolarised Fresnel reflectance ``F`` (:func:`lightstage.core.brdf.fresnel` at the relative
+    index ``n2 / n1``) and ``cos_t`` of the refracted angle (Snell's law); total internal
+    reflection gives ``F = 1`` and ``cos_t = 0``."""
     eta = n1 / n2
     sin2_t = eta * eta * np.maximum(0.0, 1.0 - cos_i * cos_i)
     tir = sin2_t >= 1.0
     cos_t = np.sqrt(np.maximum(0.0, 1.0 - sin2_t))
-    rs = (n1 * cos_i - n2 * cos_t) / np.maximum(n1 * cos_i + n2 * cos_t, 1e-30)
-    rp = (n2 * cos_i - n1 * cos_t) / np.maximum(n2 * cos_i + n1 * cos_t, 1e-30)
-    F = np.where(tir, 1.0, 0.5 * (rs * rs + rp * rp))
+    F = np.where(tir, 1.0, brdf.fresnel(cos_i, n2 / n1))
     return F, np.where(tir, 0.0, cos_t)
 
 
@@ -200,7 +199,7 @@ def _trace(scene: Scene, o, d, w, pixel):
                 if desc.object == "chrome":
                     new.append((p + EPSILON * n, reflected, w[k] * tint, pixel[k], False))
                 else:
-                    F, cos_t = fresnel_dielectric(cos_i, 1.0, eta)
+                    F, cos_t = refraction(cos_i, 1.0, eta)
                     r = 1.0 / eta
                     refracted = r * dd[hit] + (r * cos_i - cos_t)[:, None] * n
                     new.append((p + EPSILON * n, reflected, w[k] * F[:, None], pixel[k], False))
@@ -215,7 +214,7 @@ def _trace(scene: Scene, o, d, w, pixel):
             n = (p - center) / radius                              # outward
             ww = w[ins] * tint[None, :] ** (t[:, None] / (2 * radius))   # Beer-Lambert
             cos_i = np.clip(np.sum(dd * n, axis=1), 0.0, 1.0)
-            F, cos_t = fresnel_dielectric(cos_i, eta, 1.0)
+            F, cos_t = refraction(cos_i, eta, 1.0)
             reflected = dd - 2 * cos_i[:, None] * n
             refracted = eta * dd + (cos_t - eta * cos_i)[:, None] * n
             new.append((p - EPSILON * n, reflected, ww * F[:, None], pixel[ins], True))

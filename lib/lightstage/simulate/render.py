@@ -19,12 +19,9 @@ import numpy as np
 from lightstage.core import brdf, skin
 from lightstage.core.camera import Camera
 from lightstage.core.sphere import normalize
+from lightstage.simulate.interreflection import cloth_bounce
 from lightstage.simulate.materials import SurfaceMaterial
-from lightstage.simulate.scene import HEAD, OBJECT, Scene
-
-#: Shadow rays start this far (metres) off the surface, along the geometric normal.
-SHADOW_EPSILON = 2e-4
-
+from lightstage.simulate.scene import HEAD, OBJECT, SHADOW_EPSILON, Scene
 
 @dataclass
 class SurfaceSample:
@@ -152,6 +149,5 @@ def shade(scene: Scene, sample: SurfaceSample, lights: np.ndarray, shadows: bool
                                   mat.eta) * vis
     specular = np.repeat(spec[..., None].astype(np.float32), 3, axis=-1)
     if scene.desc.cloth_bounce and shadows:
-        from lightstage.simulate.interreflection import cloth_bounce
         diffuse += cloth_bounce(scene, sample, lights)
     return diffuse, specular

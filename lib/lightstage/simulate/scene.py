@@ -31,6 +31,9 @@ log = get_logger(__name__)
 
 HEAD, TORSO, OBJECT = 0, 1, 2
 
+#: Shadow rays start this far (metres) off the surface, along the geometric normal.
+SHADOW_EPSILON = 2e-4
+
 
 def default_mesh_path() -> Path:
     return Path(str(resources.files("lightstage") / "data" / "meshes" / "LeePerrySmith.glb"))
@@ -165,7 +168,7 @@ def placement(path: Path, mesh: Mesh) -> np.ndarray:
 
 def sphere_mesh(center, radius: float, subdivisions: int = 5) -> Mesh:
     """An icosphere (for shadows and first hits; :mod:`.optics` intersects the exact sphere)."""
-    import trimesh
+    import trimesh  # here, not at the top: 0.7 s to import, only this mesh needs it
     s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
     v = np.asarray(s.vertices, dtype=np.float64)
     return Mesh(v * radius + np.asarray(center, dtype=np.float64), np.asarray(s.faces), None,

@@ -20,6 +20,7 @@ import numpy as np
 
 from lightstage.core import brdf, sphere
 from lightstage.core.camera import Camera
+from lightstage.core.frame import frame_from_z
 from lightstage.core.log import progress
 from lightstage.simulate import optics
 from lightstage.simulate.render import SurfaceSample, sample_camera, shade, visibility
@@ -147,8 +148,7 @@ def specular_energy(scene: Scene, sample: SurfaceSample, samples: int = 256) -> 
     u1, u2 = u1.ravel(), u2.ravel()
     n = sample.normals
     v = sample.views
-    t1 = sphere.normalize(np.cross(np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]), n))
-    t2 = np.cross(n, t1)
+    t1, t2, _ = frame_from_z(n)
     m = np.maximum(mat.roughness, 1e-3)
     for k in range(len(u1)):
         tan2 = -(m ** 2) * np.log(1.0 - u1[k])          # Beckmann: tan^2 theta_h

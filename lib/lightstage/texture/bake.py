@@ -40,13 +40,13 @@ import numpy as np
 import scipy.sparse
 
 from lightstage.core import mesh as meshio
-from lightstage.core import skin
 from lightstage.core.basis import LightBasis
 from lightstage.core.errors import FieldError
 from lightstage.field.store import ReflectanceField, Tile
 from lightstage.core.log import get_logger, progress
 from lightstage.core.mesh import Mesh
 from lightstage.core.raytrace import Tracer
+from lightstage.core.skin import WHITE
 from lightstage.relight.weighted_sum import relight_field
 from lightstage.core.sphere import normalize
 from lightstage.texture.space import (
@@ -57,7 +57,6 @@ from lightstage.texture.space import (
 log = get_logger(__name__)
 
 #: the white light's unit chromaticity s (the analysis' convention: specular RGB = S s)
-WHITE = np.asarray(skin.WHITE, dtype=np.float64)
 #: the fitted maps a layer may carry (field map name -> channels)
 FITTED_MAPS = {"normal": 3, "albedo": 3, "specular_energy": 1, "roughness": 1, "alpha0": 1,
                "alpha1": 1, "specular_intensity": 1}

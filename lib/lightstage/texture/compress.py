@@ -430,11 +430,6 @@ class Component:
         self._compact_cache = (key, result)
         return result
 
-    def nbytes_stored(self) -> int:
-        """Bytes of the half-float arrays before file compression (for reports)."""
-        n = self.coefficients.size + self.bases.size + (0 if self.mean is None else self.mean.size)
-        return 2 * n
-
 
 class ComponentEncoder:
     """Builds a :class:`Component` tile by tile.
@@ -490,7 +485,7 @@ class CompressedLayer:
     specular:         the ``S`` component (C = 1, colour ``s``)
     view_directions:  ``(H, W, 3)`` ``v0`` (0 where empty)
     shadow_bits:      ``uint32 (H, W, ceil(n / 32))`` packed shadow maps
-                      (:func:`lightstage.asset.names.pack_shadow_bits` layout)
+                      (:func:`pack_shadow_bits` layout)
     """
 
     camera: str
@@ -557,21 +552,28 @@ class CompressedLayer:
                    z["views"], z["bits"])
 
 
-def pack_bits(visible: np.ndarray) -> np.ndarray:
-    """``bool (m, n)`` -> ``uint32 (m, ceil(n / 32))``, light ``i`` in bit ``i mod 32`` of word
-    ``i // 32`` (the asset's shadow-map layout)."""
+# -- the shadow map's storage: one bit per light ----------------------------------------------
+
+def shadow_channels(n_lights: int) -> int:
+    """Words of a packed shadow map: one 32-bit word per 32 lights."""
+    return -(-int(n_lights) // 32)
+
+
+def pack_shadow_bits(visible: np.ndarray) -> np.ndarray:
+    """Per-light visibility ``bool (..., n)`` packed as the asset's shadow map stores it:
+    ``uint32 (..., ceil(n / 32))``, light ``i`` in bit ``i mod 32`` of word ``i // 32``."""
     visible = np.asarray(visible, dtype=bool)
-    m, n = visible.shape
-    words = -(-n // 32)
-    padded = np.zeros((m, 32 * words), bool)
-    padded[:, :n] = visible
+    n = visible.shape[-1]
+    padded = np.zeros(visible.shape[:-1] + (32 * shadow_channels(n),), bool)
+    padded[..., :n] = visible
     return np.packbits(padded, axis=-1, bitorder="little").view("<u4").astype(np.uint32)
 
 
-def unpack_bits(bits: np.ndarray, n: int) -> np.ndarray:
-    """The inverse of :func:`pack_bits`: ``bool (..., n)``."""
+def unpack_shadow_bits(bits: np.ndarray, n_lights: int) -> np.ndarray:
+    """The inverse of :func:`pack_shadow_bits`: ``bool (..., n_lights)``."""
     words = np.ascontiguousarray(np.asarray(bits).astype("<u4"))
-    return np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")[..., :n].astype(bool)
+    unpacked = np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")
+    return unpacked[..., :n_lights].astype(bool)
 
 
 def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DEFAULT_K,
@@ -590,12 +592,12 @@ def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DE
     specular = ComponentEncoder(codec, resolution, 1, colour=WHITE)
     views = np.zeros((H, W, 3), np.float32)
     n = len(baker.basis)
-    bits = np.zeros((H, W, -(-n // 32)), np.uint32)
+    bits = np.zeros((H, W, shadow_channels(n)), np.uint32)
     for lt in baker.layer_tiles(camera, desc=f"bake+{method} {camera}", tiles=tiles):
         diffuse.add(lt.rows, lt.cols, lt.diffuse)
         specular.add(lt.rows, lt.cols, lt.specular[..., None])
         views[lt.rows, lt.cols] = lt.view_directions
-        bits[lt.rows, lt.cols] = pack_bits(lt.shadow)
+        bits[lt.rows, lt.cols] = pack_shadow_bits(lt.shadow)
     return CompressedLayer(camera, baker.weight(camera).copy(), diffuse.finish(),
                            specular.finish(), views, bits)
 

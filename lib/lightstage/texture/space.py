@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from lightstage.core.camera import Camera
@@ -208,7 +209,6 @@ class TexelView:
 
 def feather_distance(mask: np.ndarray) -> np.ndarray:
     """Per pixel, the distance in pixels to the nearest pixel off the mask (0 off it)."""
-    import cv2
     m = np.asarray(mask, dtype=np.uint8)
     padded = np.pad(m, 1)                        # the image border counts as off the mask
     d = cv2.distanceTransform(padded, cv2.DIST_L2, 5)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lightstage.core.frame import frame_from_z
 from lightstage.core.mesh import Mesh
 from lightstage.core.raytrace import Tracer
 from lightstage.core.sphere import normalize
@@ -123,10 +124,8 @@ def _unit_or_any_perpendicular(t: np.ndarray, n: np.ndarray) -> np.ndarray:
     length = np.linalg.norm(t, axis=-1, keepdims=True)
     bad = length[..., 0] < 1e-12
     if np.any(bad):
-        helper = np.where(np.abs(n[bad][:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-        alt = normalize(np.cross(n[bad], helper))
         t = t.copy()
-        t[bad] = alt
+        t[bad] = frame_from_z(n[bad])[0]
         length = length.copy()
         length[bad] = 1.0
     return t / length
