@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from lightstage.analysis import kernels, lobe
-from lightstage.core import brdf, brdf_jit, frame, sphere
+from lightstage.analysis import kernels, lobe, separation, shadow
+from lightstage.core import brdf, brdf_jit, colour, frame, sphere
 from lightstage.render import shading, usdlights
 from lightstage.simulate import interreflection, optics, truth
 from lightstage.texture import compress, tangents
@@ -232,6 +232,7 @@ HOMES = {
     "v-groove G": {"lightstage/core/brdf_jit.py", "lightstage/core/brdf.py"},
     "frame from a normal": {"lightstage/core/frame.py"},
     "shadow-bit packer": {"lightstage/texture/compress.py"},
+    "luminance weights": {"lightstage/core/colour.py"},
 }
 #: a definition's name that says it is one of the pieces
 NAMES = {
@@ -241,6 +242,7 @@ NAMES = {
     "frame from a normal": re.compile(r"frame_from|orthonormal_basis|^tangent_frame$|basis_from",
                                       re.I),
     "shadow-bit packer": re.compile(r"pack_(shadow_)?bits", re.I),
+    "luminance weights": re.compile(r"^(luminance|LUMINANCE|LUMA)$"),
 }
 #: the formulas' tell-tales in the source
 FORMULAS = {
@@ -251,6 +253,7 @@ FORMULAS = {
     "frame from a normal": re.compile(r"<\s*0\.9\s*,?\s*\[?\[?1\.0|np\.cross\(\s*(helper|np\.where)"
                                       r"|copysign\(\s*1\.0\s*,\s*n"),
     "shadow-bit packer": re.compile(r"np\.packbits\([^)]*bitorder"),
+    "luminance weights": re.compile(r"0\.2126"),
 }
 
 
@@ -263,11 +266,14 @@ def test_each_shared_piece_is_defined_in_its_home_only():
     bad = []
     for rel, text in library_sources().items():
         tree = ast.parse(text)
-        for node in ast.walk(tree):
-            if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
-                for piece, pattern in NAMES.items():
-                    if pattern.search(node.name) and rel not in HOMES[piece]:
-                        bad.append(f"{rel}:{node.lineno}: def {node.name} ({piece})")
+        defined = [(n.name, n.lineno) for n in ast.walk(tree)
+                   if isinstance(n, (ast.FunctionDef, ast.ClassDef))]
+        defined += [(t.id, n.lineno) for n in tree.body if isinstance(n, ast.Assign)
+                    for t in n.targets if isinstance(t, ast.Name)]       # module constants
+        for name, lineno in defined:
+            for piece, pattern in NAMES.items():
+                if pattern.search(name) and rel not in HOMES[piece]:
+                    bad.append(f"{rel}:{lineno}: {name} ({piece})")
         for lineno, line in enumerate(text.splitlines(), 1):
             code = line.split("#")[0]
             for piece, pattern in FORMULAS.items():
@@ -307,9 +313,11 @@ def test_the_numpy_terms_are_the_compiled_ones():
     (usdlights, "frame_from_z", frame), (interreflection, "frame_from_z", frame),
     (truth, "frame_from_z", frame), (tangents, "frame_from_z", frame),
     (optics, "brdf", brdf),
+    (kernels, "LUMINANCE", colour), (shadow, "masked_quantile", separation),
 ])
 def test_users_call_the_one_definition(user, name, home):
     assert getattr(user, name) is (home if name == "brdf" else getattr(home, name))
+    assert not hasattr(shadow, "LUMINANCE") and not hasattr(shadow, "luminance")
 
 
 def test_the_asset_uses_the_one_shadow_bit_packer():

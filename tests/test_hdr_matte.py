@@ -12,7 +12,7 @@ import pytest
 
 from lightstage.capture import manifest as capture
 from lightstage.relight import environment, matte
-from lightstage.core import imageio, sphere
+from lightstage.core import colour, imageio, sphere
 from lightstage.core.errors import LightstageError
 from lightstage.field.store import ReflectanceField
 from lightstage.plan import PlanOptions, ingest
@@ -159,7 +159,7 @@ def test_matte_recovers_the_backdrop_seen_directly(glass):
     # through the glass: attenuated by Fresnel reflection and absorption, never amplified
     sphere_px = m.covered & ~direct
     assert sphere_px.sum() > 1000
-    lum = m.rho @ matte.LUMA
+    lum = m.rho @ colour.LUMINANCE
     assert np.all(lum[sphere_px] <= 1 + 1e-5) and np.median(lum[sphere_px]) > 0.5
 
 

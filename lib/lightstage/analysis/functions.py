@@ -45,6 +45,7 @@ import numpy as np
 
 from lightstage.core import brdf, skin
 from lightstage.core.basis import LightBasis
+from lightstage.core.colour import LUMINANCE, luminance
 from lightstage.core.log import get_logger
 from lightstage.core.sphere import normalize
 from lightstage.analysis import kernels, lobe, ramp, separation, shadow, specular
@@ -284,7 +285,7 @@ def analyze_functions(R, basis: LightBasis, views, valid=None, eta: float = brdf
     rel = np.sqrt(np.clip(E, 0.0, None) / np.maximum(T, 1e-300))
 
     # 5. specular quantities; energies as the luminance of the specular RGB (S s)
-    s_lum = float(shadow.LUMINANCE @ s)
+    s_lum = float(LUMINANCE @ s)
     energy = specular.specular_energy(S, dOmega)
     if opts.fill_invalid_energy and len(vi) < n:
         inv = np.flatnonzero(~valid)
@@ -362,7 +363,7 @@ class _Steps:
         if self.fast:
             return kernels.shadow_map(Rv, o.shadow_tau, o.shadow_percentile, o.shadow_epsilon,
                                      4.0)
-        lum = shadow.luminance(Rv)
+        lum = luminance(Rv)
         lit, _ = shadow.shadow_map(lum, tau=o.shadow_tau, percentile=o.shadow_percentile,
                                    epsilon=o.shadow_epsilon)
         return lum, lit

@@ -18,20 +18,23 @@ import numpy as np
 from numba import njit
 
 from lightstage.core.brdf_jit import beckmann, fresnel, vgroove_g
+from lightstage.core.colour import LUMINANCE
 from lightstage.core.frame import frame_from_z_scalar
 
 _JIT = dict(cache=True, fastmath=True, nogil=True, error_model="numpy")
+#: the luminance weights as the float32 kernels use them (a compile-time constant)
+_LUMINANCE32 = LUMINANCE.astype(np.float32)
 
 
 @njit(**_JIT)
 def shadow_map(R, tau, percentile, epsilon, k_noise):
-    """:func:`.shadow.luminance` and :func:`.shadow.shadow_map`. Returns
+    """:func:`lightstage.core.colour.luminance` and :func:`.shadow.shadow_map`. Returns
     ``(lum (P, m) float32, lit (P, m) bool)``."""
     P, m, _ = R.shape
     lum = np.empty((P, m), np.float32)
     lit = np.zeros((P, m), np.bool_)
     buf = np.empty(m, np.float32)
-    w0, w1, w2 = np.float32(0.2126), np.float32(0.7152), np.float32(0.0722)
+    w0, w1, w2 = _LUMINANCE32[0], _LUMINANCE32[1], _LUMINANCE32[2]
     for p in range(P):
         neg = 0.0
         nneg = 0

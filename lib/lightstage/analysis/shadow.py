@@ -30,15 +30,6 @@ import numpy as np
 
 from lightstage.analysis.separation import masked_quantile
 
-#: Rec. 709 luminance weights (linear RGB).
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
-
-
-def luminance(rgb: np.ndarray) -> np.ndarray:
-    """Rec. 709 luminance ``(...)`` of linear RGB values ``(..., 3)``."""
-    return np.asarray(rgb) @ LUMINANCE.astype(np.asarray(rgb).dtype)
-
-
 def bright_level(lum: np.ndarray, percentile: float = 75.0, epsilon: float = 1e-3,
                  floor: np.ndarray | None = None) -> np.ndarray:
     """Each function's bright level ``(P,)`` from its luminances ``lum (P, m)`` over the valid

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lightstage.core import brdf
+from lightstage.core import brdf, colour
 from lightstage.analysis import shadow, specular
 from lightstage.analysis.functions import METHOD_POLARIZED, AnalysisOptions, analyze_functions
 from lightstage.core.basis import LightBasis
@@ -89,7 +89,7 @@ def analyze_polarized_tile(diffuse: np.ndarray, specular_rgb: np.ndarray, mask: 
     flat_views = np.broadcast_to(views, (h, w, 3))[m] if np.ndim(views) == 3 else \
         np.broadcast_to(np.asarray(views).reshape(3), (int(m.sum()), 3))
     normal = maps["normal"][m].astype(np.float64)
-    s_lum = float(shadow.LUMINANCE @ WHITE)
+    s_lum = float(colour.LUMINANCE @ WHITE)
     energy = np.zeros((h, w), np.float32)
     energy[m] = s_lum * specular.specular_energy(Sm[:, valid], dOmega)
     rough, rho, _ = specular.fit_lobe(Sm[:, valid], L, dOmega, normal, flat_views, eta)

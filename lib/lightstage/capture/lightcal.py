@@ -37,7 +37,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lightstage.core import imageio, writer
+from lightstage.core import colour, imageio, writer
 from lightstage.core.errors import LightstageError
 from lightstage.core.log import get_logger
 from lightstage.core.sphere import normalize
@@ -47,8 +47,6 @@ log = get_logger(__name__)
 FORMAT = "lightstage-light-calibration"
 FRAME = ("x right, y up, z toward the camera (the stage frame of an import-ps capture); image "
          "row 0 at the top, pixel centres at integer coordinates")
-#: Rec. 709 luminance weights: what "brightness" means for the highlight search.
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 #: A highlight must stand this far (share of full scale) above the sphere's median.
 MIN_CONTRAST = 0.05
 #: ``world_from_camera`` of a camera on +Z looking toward -Z with image y down = stage -Y.
@@ -454,7 +452,7 @@ class LightCalibration:
 
 def luminance_of(pixels: np.ndarray) -> np.ndarray:
     """Rec. 709 luminance ``(H, W)`` of an ``(H, W, 3)`` image."""
-    return np.asarray(pixels, dtype=np.float32) @ LUMINANCE
+    return colour.luminance(np.asarray(pixels, dtype=np.float32))
 
 
 def read_images(paths) -> np.ndarray:
@@ -549,11 +547,11 @@ def write_picture(path, luminance: np.ndarray, calibration: LightCalibration,
         contours, _ = cv2.findContours(on, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(canvas, contours, -1, (0, 200, 0), 1, cv2.LINE_AA)
     for i, h in enumerate(calibration.highlights):
-        colour = (0, 230, 255) if h.confidence >= 0.5 else (0, 0, 255)   # BGR
-        cv2.drawMarker(canvas, (int(round(h.pixel[0])), int(round(h.pixel[1]))), colour,
+        bgr = (0, 230, 255) if h.confidence >= 0.5 else (0, 0, 255)
+        cv2.drawMarker(canvas, (int(round(h.pixel[0])), int(round(h.pixel[1]))), bgr,
                        cv2.MARKER_CROSS, 7, 1, cv2.LINE_AA)
         cv2.putText(canvas, str(i), (int(h.pixel[0]) + 4, int(h.pixel[1]) - 4),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.3, colour, 1, cv2.LINE_AA)
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.3, bgr, 1, cv2.LINE_AA)
     imageio.write_png(path, canvas[..., ::-1].astype(np.float32) / 255.0, inputs=inputs)
     log.info("wrote %s", path)
 

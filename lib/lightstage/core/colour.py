@@ -35,6 +35,9 @@ log = get_logger(__name__)
 
 #: The spec's colour space for untagged environment files and the default working space.
 LINEAR_REC709 = "Linear Rec.709 (sRGB)"
+#: Rec. 709 luminance weights of linear RGB (``Y`` of the Rec. 709 primaries): the one set the
+#: package weighs colours by (shadow maps, unusable lights, mattes, light calibration).
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 #: OCIO's built-in config (the ASWF CG config of this OCIO release).
 BUILTIN_CONFIG = "ocio://default"
 #: The display used when none is asked for, if the config has it.
@@ -43,6 +46,12 @@ PREFERRED_DISPLAY = "sRGB - Display"
 _lock = threading.Lock()
 _configs: dict[str, ocio.Config] = {}
 _processors: dict[tuple, ocio.CPUProcessor] = {}
+
+
+def luminance(rgb) -> np.ndarray:
+    """Rec. 709 luminance ``(...)`` of linear RGB values ``(..., 3)``, in their float dtype."""
+    rgb = np.asarray(rgb)
+    return rgb @ LUMINANCE.astype(rgb.dtype if rgb.dtype.kind == "f" else np.float64)
 
 
 # --- Configs ---------------------------------------------------------------------------------

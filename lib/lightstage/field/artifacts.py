@@ -20,11 +20,11 @@ import cv2
 import numpy as np
 
 from lightstage.core.basis import LightBasis
+from lightstage.core.colour import LUMINANCE
 from lightstage.core.log import get_logger
 
 log = get_logger(__name__)
 
-LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 #: A bar light darkens at least this share of the subject below half its neighbours.
 MIN_BAR_SHARE = 0.05
 #: Above this median light spacing (degrees) a thin bar and the thin shadows that fall between
@@ -54,7 +54,8 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
     out of the references in the next, so a bar several lights wide is found from its edges in.
     """
     n = len(basis)
-    Y = np.tensordot(thumbs, LUMA, axes=1).reshape(n, -1).astype(np.float64)   # (n, Q)
+    lum = np.tensordot(thumbs, LUMINANCE.astype(np.float32), axes=1)
+    Y = lum.reshape(n, -1).astype(np.float64)                                   # (n, Q)
     bad = declared.copy()
     if mask is None:
         mean = np.median(Y[~bad], axis=0)

@@ -43,7 +43,6 @@ log = get_logger(__name__)
 
 #: Thumbnails for artifact detection are at most this many pixels across.
 THUMB_TARGET = 96
-LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 def provenance(cap: Capture, field_path, created: str) -> dict:
@@ -201,7 +200,7 @@ def unusable_lights(layout: CameraLayout, cap: Capture, thumbs: np.ndarray,
 def mask_threshold(thumbs: np.ndarray, valid: np.ndarray) -> float:
     """Where the frames see something, when the capture has no mask: a mean luminance over the
     usable lights above 1e-3 of its 99th percentile."""
-    mean_lum = np.tensordot(thumbs[valid].mean(axis=0), LUMA, axes=1)
+    mean_lum = colour.luminance(thumbs[valid].mean(axis=0))
     return 1e-3 * max(float(np.percentile(mean_lum, 99)), 1e-12)
 
 
@@ -222,7 +221,7 @@ def assemble_tile(layout: CameraLayout, field: ReflectanceField, tile: Tile, fil
     if mask is not None:
         m = mask[tile.y0:tile.y1, tile.x0:tile.x1]
     else:
-        m = (block[:, :, valid] @ LUMA).mean(axis=2) > threshold
+        m = colour.luminance(block[:, :, valid]).mean(axis=2) > threshold
     field.write_mask(layout.camera, tile, m)
     field.mark_done(layout.camera, tile, step)
 

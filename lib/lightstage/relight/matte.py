@@ -55,7 +55,7 @@ import numpy as np
 
 from lightstage.capture import manifest as capmod
 from lightstage.relight import environment
-from lightstage.core import imageio, sphere
+from lightstage.core import colour, imageio, sphere
 from lightstage.core.basis import LightBasis
 from lightstage.relight.environment import Environment
 from lightstage.core.errors import CaptureError, LightstageError
@@ -67,7 +67,6 @@ from lightstage.relight.weighted_sum import eq4_weights, relight_field
 log = get_logger(__name__)
 
 EXTENSION = "x-environment-matte"
-LUMA = np.array([0.2126, 0.7152, 0.0722])
 #: A pixel is covered by the matte where its white-minus-black luminance exceeds this share
 #: of the backdrop's radiance.
 COVERAGE_THRESHOLD = 1e-4
@@ -136,7 +135,7 @@ class EnvironmentMatte:
     @property
     def covered(self) -> np.ndarray:
         """``(H, W)`` bool: the pixels that see the backdrop."""
-        return self.rho @ LUMA > COVERAGE_THRESHOLD
+        return self.rho @ colour.LUMINANCE > COVERAGE_THRESHOLD
 
     def write(self, path, inputs=()) -> None:
         """An EXR with channels ``x0 x1 y0 y1 rho.R rho.G rho.B`` and the region, bits and
@@ -270,12 +269,13 @@ def extract(capture_path, camera: str | None = None) -> EnvironmentMatte:
 
     black, white = read("black"), read("white")
     rho = np.maximum(white - black, 0.0)
-    lum = rho @ LUMA
+    lum = rho @ colour.LUMINANCE
     covered = lum > COVERAGE_THRESHOLD
     H, W = lum.shape
     coords = {}
     for axis, n_bits in (("x", bits[0]), ("y", bits[1])):
-        f = np.stack([(read(f"{axis}{b:02d}") - black) @ LUMA for b in range(n_bits)], axis=-1)
+        f = np.stack([(read(f"{axis}{b:02d}") - black) @ colour.LUMINANCE
+                      for b in range(n_bits)], axis=-1)
         f = np.clip(f[covered] / lum[covered][:, None], 0.0, 1.0)
         lo, hi = fit_intervals(f, n_bits)
         c0, c1 = np.zeros((H, W), np.float32), np.zeros((H, W), np.float32)

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from lightstage.capture import manifest as capture
-from lightstage.core import imageio, pictures, writer
+from lightstage.core import colour, imageio, pictures, writer
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.core.errors import LightstageError
@@ -340,7 +340,7 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
             if arts is not None and i in arts.bar_lights:
                 off = float(arts.bar_offset[np.flatnonzero(arts.bar_lights == i)[0]])
                 hidden = art.bar_image(cam, off).reshape(-1)[seen.pixel] < 0.5
-                lum = clean[:, b] @ np.array([0.2126, 0.7152, 0.0722])
+                lum = clean[:, b] @ colour.LUMINANCE
                 lit = lum > 0.05 * max(lum.max(initial=0.0), 1e-12)
                 if len(lit) and np.mean(hidden & lit) > 0.02:
                     bar_hides.append(int(i))

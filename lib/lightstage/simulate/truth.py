@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lightstage.core import brdf, sphere
+from lightstage.core import brdf, colour, sphere
 from lightstage.core.camera import Camera
 from lightstage.core.frame import frame_from_z
 from lightstage.core.log import progress
@@ -104,7 +104,7 @@ def environment_samples(env: np.ndarray, n: int, seed: int = 0, uniform_share: f
     env = np.asarray(env, dtype=np.float64)
     h, w = env.shape[:2]
     pixel_sa = np.repeat(sphere.latlong_solid_angles(w, h)[:, None], w, axis=1)
-    lum = np.maximum(env @ np.array([0.2126, 0.7152, 0.0722]), 0.0)
+    lum = np.maximum(env @ colour.LUMINANCE, 0.0)
     p_imp = lum * pixel_sa
     total = p_imp.sum()
     p = uniform_share * pixel_sa / pixel_sa.sum()
