@@ -15,7 +15,9 @@ from pathlib import Path
 import pytest
 
 from lightstage.analysis import kernels, lobe, separation, shadow
+from lightstage.capture import matte_region
 from lightstage.core import brdf, brdf_jit, colour, frame, sphere
+from lightstage.relight import matte
 from lightstage.render import shading, usdlights
 from lightstage.simulate import interreflection, optics, truth
 from lightstage.texture import compress, tangents
@@ -314,6 +316,7 @@ def test_the_numpy_terms_are_the_compiled_ones():
     (truth, "frame_from_z", frame), (tangents, "frame_from_z", frame),
     (optics, "brdf", brdf),
     (kernels, "LUMINANCE", colour), (shadow, "masked_quantile", separation),
+    (optics, "MatteRegion", matte_region), (matte, "MatteRegion", matte_region),
 ])
 def test_users_call_the_one_definition(user, name, home):
     assert getattr(user, name) is (home if name == "brdf" else getattr(home, name))

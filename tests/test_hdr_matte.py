@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from lightstage.capture import manifest as capture
+from lightstage.capture.matte_region import MatteRegion
 from lightstage.relight import environment, matte
 from lightstage.core import colour, imageio, sphere
 from lightstage.core.errors import LightstageError
@@ -147,7 +148,7 @@ def test_matte_recovers_the_backdrop_seen_directly(glass):
     Gray code the pixel's ray falls in, and the coefficient is 1."""
     cap_dir, _, m = glass
     cam = capture.load(cap_dir).cameras[0].camera
-    region = optics.MatteRegion(m.region.theta0, m.region.theta1, m.region.phi0, m.region.phi1)
+    region = MatteRegion(m.region.theta0, m.region.theta1, m.region.phi0, m.region.phi1)
     _, d = cam.rays()
     x, y, inside = region.coordinates(d)
     direct = inside & (np.abs(m.rho - 1).max(axis=-1) < 1e-5)
@@ -172,7 +173,7 @@ def test_matte_composite_matches_a_direct_render(glass):
     env = environment.from_array(smooth_sky(512, 256))
     bg = background_image()
     result = matte.composite(m, field, env, bg)
-    region = optics.MatteRegion(m.region.theta0, m.region.theta1, m.region.phi0, m.region.phi1)
+    region = MatteRegion(m.region.theta0, m.region.theta1, m.region.phi0, m.region.phi1)
 
     def radiance(dirs):
         out = env.radiance_at(dirs)
@@ -200,7 +201,7 @@ def test_matte_region_must_fall_on_cells(glass):
     _, field_path, m = glass
     field = ReflectanceField.open(field_path)
     bad = matte.EnvironmentMatte(m.camera, m.x0, m.x1, m.y0, m.y1, m.rho,
-                                 matte.Region(130.0, 225.0, 45.0, 135.0), m.bits)
+                                 MatteRegion(130.0, 225.0, 45.0, 135.0), m.bits)
     with pytest.raises(LightstageError, match="cell boundaries"):
         matte.composite(bad, field, environment.from_array(smooth_sky()))
 
@@ -293,7 +294,7 @@ def test_matte_through_a_real_camera(tmp_path):
     m = matte.extract(cap)
     cam = capture.load(cap).cameras[0].camera
     _, d = cam.rays()
-    x, y, inside = optics.MatteRegion().coordinates(d)
+    x, y, inside = MatteRegion().coordinates(d)
     direct = inside & (np.abs(m.rho - 1).max(axis=-1) < 0.02)
     assert direct.sum() > 2000
     for lo, hi, true in ((m.x0, m.x1, x), (m.y0, m.y1, y)):

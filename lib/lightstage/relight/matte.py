@@ -54,9 +54,9 @@ from pathlib import Path
 import numpy as np
 
 from lightstage.capture import manifest as capmod
+from lightstage.capture.matte_region import MatteRegion
 from lightstage.relight import environment
-from lightstage.core import colour, imageio, sphere
-from lightstage.core.basis import LightBasis
+from lightstage.core import colour, imageio
 from lightstage.relight.environment import Environment
 from lightstage.core.errors import CaptureError, LightstageError
 from lightstage.field.decode import FrameDecoder
@@ -75,48 +75,6 @@ COARSE_BITS = 6
 CHANNELS = ["x0", "x1", "y0", "y1", "rho.R", "rho.G", "rho.B"]
 
 
-@dataclass(frozen=True)
-class Region:
-    """The matte region: ``theta`` in ``[theta0, theta1]``, ``phi`` in ``[phi0, phi1]`` degrees."""
-
-    theta0: float
-    theta1: float
-    phi0: float
-    phi1: float
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Region":
-        return cls(float(d["theta"][0]), float(d["theta"][1]), float(d["phi"][0]),
-                   float(d["phi"][1]))
-
-    def to_dict(self) -> dict:
-        return {"theta": [self.theta0, self.theta1], "phi": [self.phi0, self.phi1]}
-
-    def directions(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Unit directions ``(..., 3)`` of backdrop coordinates ``x, y``."""
-        theta = np.radians(self.theta1 - np.asarray(x) * (self.theta1 - self.theta0))
-        phi = np.radians(self.phi0 + np.asarray(y) * (self.phi1 - self.phi0))
-        return sphere.direction(theta, phi)
-
-    def lights(self, basis: LightBasis, path=None) -> np.ndarray:
-        """``(n,)`` bool: the lights whose cells make up the region (the "background lighting
-        directions"). On a grid the region must fall on cell boundaries."""
-        theta, phi = sphere.angles(basis.directions)
-        theta, phi = np.degrees(theta), np.degrees(phi)
-        inside = ((theta > self.theta0) & (theta < self.theta1) & (phi > self.phi0)
-                  & (phi < self.phi1))
-        if basis.grid is not None:
-            n_theta, n_phi = basis.grid
-            dt, dp = 360.0 / n_theta, 180.0 / n_phi
-            off = [abs(v / s - round(v / s)) for v, s in ((self.theta0, dt), (self.theta1, dt),
-                                                           (self.phi0, dp), (self.phi1, dp))]
-            if max(off) > 1e-6:
-                raise LightstageError(path, f"matte region {self.to_dict()} does not fall on "
-                                      f"the {n_theta}x{n_phi} grid's cell boundaries "
-                                      f"({dt:g} x {dp:g} degrees)")
-        return inside
-
-
 @dataclass
 class EnvironmentMatte:
     """Per pixel of one camera: the backdrop rectangle ``[x0, x1] x [y0, y1]`` (backdrop
@@ -129,7 +87,7 @@ class EnvironmentMatte:
     y0: np.ndarray
     y1: np.ndarray
     rho: np.ndarray
-    region: Region
+    region: MatteRegion
     bits: tuple[int, int]
 
     @property
@@ -155,7 +113,8 @@ class EnvironmentMatte:
         pixels, info = imageio.read_image(Path(path), LightstageError)
         attrs = info.attributes
         try:
-            region = Region(*(float(v) for v in str(attrs["lightstage:matte:region"]).split(",")))
+            region = MatteRegion(*(float(v) for v in
+                                   str(attrs["lightstage:matte:region"]).split(",")))
             bits = tuple(int(v) for v in str(attrs["lightstage:matte:bits"]).split(","))
             camera = str(attrs["lightstage:matte:camera"])
         except (KeyError, ValueError, TypeError):
@@ -238,7 +197,7 @@ def matte_spec(cap: capmod.Capture) -> dict:
                            "simulate with --matte)")
     try:
         bits = tuple(int(b) for b in spec["bits"])
-        region = Region.from_dict(spec["region"])
+        region = MatteRegion.from_dict(spec["region"])
         frames = str(spec["frames"])
         level = float(spec.get("level", 1.0))
     except (KeyError, TypeError, ValueError, IndexError) as e:
@@ -314,7 +273,7 @@ def box_mean(image: np.ndarray, x0, x1, y0, y1) -> np.ndarray:
     return total / area
 
 
-def background_from_environment(env: Environment, region: Region,
+def background_from_environment(env: Environment, region: MatteRegion,
                                 size: tuple[int, int] | None = None) -> np.ndarray:
     """The background image of the region cut from an environment (its rotation applied),
     ``(h, w, 3)``, by default at the environment's own resolution."""

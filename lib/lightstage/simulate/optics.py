@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lightstage.capture.matte_region import MatteRegion
 from lightstage.core import brdf, sphere
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
@@ -266,32 +267,6 @@ def environment_image(esc: Escapes, radiance) -> np.ndarray:
 
 
 # --- coded backdrop patterns (environment matting, Zongker et al. 1999) ----------------------
-
-@dataclass(frozen=True)
-class MatteRegion:
-    """The part of the sphere of directions that shows the matting patterns: azimuth
-    ``theta`` in ``[theta0, theta1]`` and inclination ``phi`` in ``[phi0, phi1]`` (degrees).
-    Backdrop coordinates run ``x = (theta1 - theta) / (theta1 - theta0)`` (to the right as a
-    camera looking into the region sees it, like a lat-long image's columns) and
-    ``y = (phi - phi0) / (phi1 - phi0)`` (down), both in ``[0, 1]``."""
-
-    theta0: float = 135.0
-    theta1: float = 225.0
-    phi0: float = 45.0
-    phi1: float = 135.0
-
-    def coordinates(self, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(x, y, inside)`` of unit directions ``(..., 3)``."""
-        theta, phi = sphere.angles(directions)
-        theta, phi = np.degrees(theta), np.degrees(phi)
-        x = (self.theta1 - theta) / (self.theta1 - self.theta0)
-        y = (phi - self.phi0) / (self.phi1 - self.phi0)
-        inside = (x >= 0) & (x < 1) & (y >= 0) & (y < 1)
-        return x, y, inside
-
-    def to_dict(self) -> dict:
-        return {"theta": [self.theta0, self.theta1], "phi": [self.phi0, self.phi1]}
-
 
 def gray_stripes(coordinate: np.ndarray, bits: int, bit: int) -> np.ndarray:
     """Stripe pattern ``bit`` (0 = the coarsest) of a ``bits``-bit reflected Gray code over a

@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from lightstage.capture import manifest as capture
+from lightstage.capture.matte_region import MatteRegion
 from lightstage.core import colour, imageio, pictures, writer
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
@@ -184,7 +185,7 @@ def simulate(options: SimulationOptions) -> Path:
             manifest["polarized"] = {k: f"{{camera}}/{k}/{{light:04d}}.{ext}"
                                      for k in ("cross", "parallel")}
         if options.matte:
-            region = optics.MatteRegion(*options.matte_region)
+            region = MatteRegion(*options.matte_region)
             manifest["x-environment-matte"] = {
                 "frames": "matte/{camera}/{pattern}." + ext, "code": "gray",
                 "bits": list(options.matte_bits), "region": region.to_dict(),
@@ -385,7 +386,7 @@ def _write_matte_patterns(tmp, cam, escapes, options, ext, encoding, gain, flat,
     of the backdrop showing each stripe pattern at radiance :func:`matte_level`."""
     d = tmp / "matte" / cam.name
     d.mkdir(parents=True, exist_ok=True)
-    region = optics.MatteRegion(*options.matte_region)
+    region = MatteRegion(*options.matte_region)
     level = matte_level(ext, gain)
     for name, axis, bit in optics.matte_patterns(options.matte_bits):
         img = optics.pattern_image(escapes, region, options.matte_bits, axis,
