@@ -151,26 +151,19 @@ def cycle_edges(component: list[str]) -> list[str]:
 
 # --- (a) the import graph ----------------------------------------------------------------------
 
-def test_the_graph_sees_every_kind_of_import():
+def test_the_graph_sees_every_kind_of_import(tmp_path):
     # module level, absolute: analysis.functions imports the analysis kernels
     assert "lightstage.analysis.kernels" in GRAPH["lightstage.analysis.functions"]
     # `from lightstage.core import X` is an edge to the module X, not to the package
     assert "lightstage.core.brdf_jit" in GRAPH["lightstage.core.brdf"]
-    # the command line imports the library
-    assert any(t.startswith("lightstage.") for t in GRAPH["lightstage_tools.cli"]) or any(
-        t.startswith("lightstage") for m, e in GRAPH.items()
-        if m.startswith("lightstage_tools") for t in e)
-    # an import inside a function is found too (relative imports resolve the same way)
-    tree = "def f():\n    from .sphere import normalize\n    import lightstage.core.basis\n"
-    probe = LIB / "lightstage" / "core" / "_probe_for_test.py"
-    MODULES["lightstage.core._probe_for_test"] = probe
-    try:
-        probe.write_text(tree)
-        found = {t for t, _ in imports_of("lightstage.core._probe_for_test", probe)}
-    finally:
-        probe.unlink()
-        del MODULES["lightstage.core._probe_for_test"]
-    assert found == {"lightstage.core.sphere", "lightstage.core.basis"}
+    # an import inside a function is an edge too (the simulate command's clothing colours)
+    assert "lightstage.relight.clothing" in GRAPH["lightstage_tools.simulate_cmd"]
+    # relative imports resolve against the module's package, at any depth of the body
+    probe = tmp_path / "probe.py"
+    probe.write_text("def f():\n    from .sphere import normalize\n"
+                     "    import lightstage.core.basis\n    from . import camera\n")
+    found = {t for t, _ in imports_of("lightstage.core._probe", probe)}
+    assert found == {"lightstage.core.sphere", "lightstage.core.basis", "lightstage.core.camera"}
 
 
 def test_no_import_cycles():
