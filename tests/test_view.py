@@ -59,9 +59,12 @@ def asset(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def server(asset, tmp_path_factory):
-    """`lightstage view ASSET --port 0` as a TD starts it; yields its URL."""
+    """`lightstage view ASSET --port 0 --export-dir BASETEMP` as a TD starts it; yields the
+    URL it prints (with the session's token). Exports may go anywhere under pytest's base
+    temporary folder (each test's tmp_path)."""
     try:
-        with viewer_process(asset, tmp_path_factory.mktemp("view"), RES) as url:
+        with viewer_process(asset, tmp_path_factory.mktemp("view"), RES,
+                            ["--export-dir", tmp_path_factory.getbasetemp()]) as url:
             yield url
     except RuntimeError as e:
         pytest.fail(str(e))
@@ -93,6 +96,16 @@ def page(browser, server):
 
 def idle(page):
     page.evaluate("window.lightstage.idle()")
+
+
+def wait_for(page, expression: str, timeout: float = 30.0):
+    """Poll ``expression`` in the page until it is true (Playwright's ``wait_for_function``
+    evaluates a string with ``eval``, which the page's Content-Security-Policy forbids)."""
+    import time
+    until = time.monotonic() + timeout
+    while not page.evaluate(expression):
+        assert time.monotonic() < until, f"timed out waiting for {expression}"
+        page.wait_for_timeout(50)
 
 
 def canvas(page, selector="#view") -> np.ndarray:
@@ -242,7 +255,7 @@ def test_orbit_view_and_exported_layers_reproduce_the_view(page, tmp_path):
     for kind in ("layer", "exr", "png"):
         page.evaluate("window.lightstage.stats.exported = null")
         page.click(f"#export-{kind}")
-        page.wait_for_function("window.lightstage.stats.exported !== null")
+        wait_for(page, "window.lightstage.stats.exported !== null")
     layer = tmp_path / "look.usda"
     text = layer.read_text()
     for token in ("DomeLight", "xformOp:rotateY", "inputs:exposure", "inputs:intensity",
@@ -304,7 +317,7 @@ def test_dropped_and_typed_environments(page, asset, tmp_path):
         vp.dispatchEvent(new DragEvent('dragover', {dataTransfer: dt, bubbles: true, cancelable: true}));
         vp.dispatchEvent(new DragEvent('drop', {dataTransfer: dt, bubbles: true, cancelable: true}));
     }""", [base64.b64encode(path.read_bytes()).decode(), "patch.hdr"])
-    page.wait_for_function("window.lightstage.state.env.endsWith('patch.hdr')")
+    wait_for(page, "window.lightstage.state.env.endsWith('patch.hdr')")
     idle(page)
     s = state(page)
     assert Path(s["env"]) != path and Path(s["env"]).read_bytes() == path.read_bytes()
@@ -318,14 +331,14 @@ def test_dropped_and_typed_environments(page, asset, tmp_path):
     # a typed path that does not exist is refused, naming it; the image stays
     page.fill("#env-path", str(tmp_path / "missing.hdr"))
     page.click("#env-load")
-    page.wait_for_function("document.getElementById('env-error').textContent.length > 0")
+    wait_for(page, "document.getElementById('env-error').textContent.length > 0")
     assert "missing.hdr" in page.inner_text("#env-error")
     assert "not found" in page.inner_text("#env-error")
     assert state(page)["env"] == s["env"]
     # a typed path that exists is used
     page.fill("#env-path", str(path))
     page.click("#env-load")
-    page.wait_for_function(f"window.lightstage.state.env === {json.dumps(str(path))}")
+    wait_for(page, f"window.lightstage.state.env === {json.dumps(str(path))}")
     idle(page)
     assert page.inner_text("#env-error") == ""
 
@@ -336,7 +349,7 @@ def test_components_add_up_and_maps_show_the_fitted_data(page, tmp_path):
         page.fill("#export-path", str(tmp_path / name))
         page.evaluate("window.lightstage.stats.exported = null")
         page.click("#export-exr")
-        page.wait_for_function("window.lightstage.stats.exported !== null")
+        wait_for(page, "window.lightstage.stats.exported !== null")
         return imageio.read_image(tmp_path / f"{name}.exr")[0]
 
     parts = {}
@@ -373,19 +386,67 @@ def _post(url, body: bytes, headers: dict):
 
 
 @pytest.mark.slow
-def test_the_api_refuses_requests_without_the_pages_token(server):
-    body = json.dumps({"kind": "layer", "path": "/tmp/x.usda", "state": {"env": "x"}}).encode()
-    status, reply = _post(server + "api/export", body, {"Content-Type": "application/json"})
+def test_the_api_refuses_requests_without_the_token(server):
+    base, token = server.split("?token=")
+    body = json.dumps({"kind": "layer", "path": "x.usda", "state": {"env": "x"}}).encode()
+    status, reply = _post(base + "api/export", body, {"Content-Type": "application/json"})
     assert status == 403 and b"token" in reply
-    with urllib.request.urlopen(server, timeout=30) as r:       # the page hands it over
-        html = r.read().decode()
-    token = html.split('name="lightstage-token" content="')[1].split('"')[0]
-    status, reply = _post(server + "api/env", json.dumps({"path": "/nonexistent.hdr"}).encode(),
+    try:                                        # the page no longer hands the token out
+        urllib.request.urlopen(base, timeout=30)
+        raise AssertionError("the page was served without the token")
+    except urllib.error.HTTPError as e:
+        assert e.code == 403 and token.encode() not in e.read()
+    status, reply = _post(base + "api/env", json.dumps({"path": "/nonexistent.hdr"}).encode(),
                           {"X-Lightstage-Token": token})
     assert status == 400 and b"/nonexistent.hdr: environment map not found" in reply
-    status, _ = _post(server + "api/env", b"{}", {"X-Lightstage-Token": token,
-                                                  "Host": "attacker.example:80"})
+    status, _ = _post(base + "api/env", b"{}", {"X-Lightstage-Token": token,
+                                                "Host": "attacker.example:80"})
     assert status == 403                                        # DNS rebinding
+
+
+@pytest.mark.slow
+def test_the_printed_url_is_traded_for_an_httponly_cookie(browser, server, tmp_path_factory):
+    """Chromium opens the printed URL: the server sets an HttpOnly, SameSite=Strict cookie
+    and redirects to the clean URL, where the page works; script cannot read the cookie, a
+    tokenless visit gets nothing, and a cross-site POST (a forged export) is refused."""
+    base, token = server.split("?token=")
+    context = browser.new_context()
+    try:
+        page = context.new_page()
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        r = page.goto(base)                                     # no token: no page
+        assert r.status == 403 and token not in page.content()
+        r = page.goto(server)
+        assert r.status == 200 and page.url == base             # redirected, token gone
+        page.evaluate("window.lightstage.ready")
+        idle(page)
+        assert page.evaluate("window.lightstage.stats.frames") >= 1 and not errors
+        assert token not in page.content()
+        assert page.evaluate("document.cookie") == ""           # HttpOnly
+        (cookie,) = [c for c in context.cookies() if c["name"].startswith("lightstage_token")]
+        assert cookie["value"] == token and cookie["httpOnly"]
+        assert cookie["sameSite"] == "Strict" and cookie["path"] == "/"
+        # the page's own requests carry it: an export through the page works
+        out = tmp_path_factory.mktemp("cookie")
+        page.fill("#export-path", str(out / "mine"))
+        page.evaluate("window.lightstage.stats.exported = null")
+        page.click("#export-png")
+        wait_for(page, "window.lightstage.stats.exported !== null")
+        assert (out / "mine.png").is_file()
+        # another site in the same browser: the cookie is not sent, Origin is not ours
+        forged = context.new_page()
+        forged.goto("about:blank")
+        look = state(page)
+        forged.evaluate("""([url, path, look]) => fetch(url, {method: 'POST', mode: 'no-cors',
+            credentials: 'include', headers: {'Content-Type': 'text/plain'},
+            body: JSON.stringify({kind: 'png', path: path, state: look})}).catch(() => null)""",
+                        [base + "api/export", str(out / "forged"), look])
+        r = forged.goto(base.replace("127.0.0.1", "localhost"))  # another site: no cookie
+        assert r.status == 403
+        assert not (out / "forged.png").exists()
+    finally:
+        context.close()
 
 
 def test_view_names_a_missing_asset(tmp_path):

@@ -7,6 +7,9 @@ image, exposure and intensity, the filtered light map, the OCIO display, view an
 capture cameras and a free orbit (view synthesis), diffuse / specular / both, the normal,
 albedo and specular-energy maps, an A/B wipe against a light's captured frame, and export of
 the view (EXR, PNG) and of the lighting as a USD layer that 'lightstage render' reproduces.
+
+The printed URL carries the session's token (open it; the page trades it for a cookie):
+every request without it is refused. Exports are written only under --export-dir.
 """
 
 from __future__ import annotations
@@ -26,6 +29,27 @@ def add_arguments(p):
     p.add_argument("--res", default="720x480", help="rendered view WxH (default 720x480)")
     p.add_argument("--env", type=Path, help="initial environment map (default: a shipped one)")
     p.add_argument("--ocio", help="OCIO config (default $OCIO, else ocio://default)")
+    p.add_argument("--export-dir", type=Path,
+                   help="exports are written only under this folder (default: the working "
+                        "directory)")
+    p.add_argument("--max-upload", default="2G",
+                   help="largest dropped environment file (default 2G; K, M, G suffixes)")
+    p.add_argument("--max-uploads-total", default="8G",
+                   help="all of the session's dropped files together (default 8G)")
+
+
+def parse_size(text: str, flag: str) -> int:
+    """``2G``, ``500M``, ``64K`` or a byte count."""
+    units = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+    t = str(text).strip().upper().removesuffix("B")
+    unit = t[-1:] if t[-1:] in units and t[-1:] else ""
+    try:
+        n = int(float(t[:len(t) - len(unit)]) * units[unit])
+    except (ValueError, OverflowError):
+        n = -1
+    if n < 0:
+        raise LightstageError(None, f"{flag} {text!r}: not a size (e.g. 2G, 500M)")
+    return n
 
 
 def run(args):
@@ -38,7 +62,13 @@ def run(args):
         raise LightstageError(None, f"--res {args.res!r} is not WxH") from None
     if not 0 <= args.port <= 65535:
         raise LightstageError(None, f"--port {args.port}: not a TCP port")
-    session = ViewSession(args.asset, res, args.ocio, args.env)
+    max_upload = parse_size(args.max_upload, "--max-upload")
+    max_total = parse_size(args.max_uploads_total, "--max-uploads-total")
+    export_dir = args.export_dir if args.export_dir is not None else Path.cwd()
+    if not export_dir.is_dir():
+        raise LightstageError(export_dir, "--export-dir: not a folder")
+    session = ViewSession(args.asset, res, args.ocio, args.env, export_dir=export_dir,
+                          max_upload=max_upload, max_uploads_total=max_total)
 
     def stop(signum, frame):            # SIGTERM as Ctrl-C: the session cleans up
         raise KeyboardInterrupt
@@ -49,7 +79,7 @@ def run(args):
             get_logger("lightstage.view").warning(
                 "listening on %s: anyone who can reach it can read and write files as you",
                 server.server_address[0])
-        print(f"lightstage view: {server.url}  (Ctrl-C to stop)", flush=True)
+        print(f"lightstage view: {server.login_url}  (Ctrl-C to stop)", flush=True)
 
     try:
         serve(session, args.host, args.port, ready)

@@ -17,14 +17,15 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 
 
 @contextlib.contextmanager
-def viewer_process(asset: Path, work: Path, resolution: tuple[int, int]):
-    """Run ``lightstage view ASSET --port 0 --res WxH`` in ``work`` (its log in
-    ``work/view.log``) and yield the URL it prints; SIGTERM it on the way out. Raises
-    RuntimeError, with the log, when it does not start."""
+def viewer_process(asset: Path, work: Path, resolution: tuple[int, int], extra=()):
+    """Run ``lightstage view ASSET --port 0 --res WxH [EXTRA...]`` in ``work`` (its log in
+    ``work/view.log``) and yield the URL it prints (``http://HOST:PORT/?token=TOKEN``: open
+    it to get the session's cookie); SIGTERM it on the way out. Raises RuntimeError, with the
+    log, when it does not start."""
     log = open(work / "view.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "lightstage_tools.cli", "view",
                              str(Path(asset).resolve()), "--port", "0", "--res",
-                             f"{resolution[0]}x{resolution[1]}"], cwd=work,
+                             f"{resolution[0]}x{resolution[1]}", *map(str, extra)], cwd=work,
                             stdout=subprocess.PIPE, stderr=log, text=True)
     try:
         line = proc.stdout.readline()

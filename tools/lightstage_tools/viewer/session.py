@@ -62,6 +62,62 @@ COMPONENTS = {"both": ("diffuse", "specular"), "diffuse": ("diffuse",),
 #: The orbit keeps away from the poles, where "up" is undefined.
 MAX_ELEVATION = 85.0
 ENV_SUFFIXES = (".hdr", ".exr", ".pfm", ".tif", ".tiff")
+#: Default caps on uploaded environments: one file (a 16k x 8k float EXR fits), and all of a
+#: session's together.
+MAX_UPLOAD = 2 << 30
+MAX_UPLOADS_TOTAL = 8 << 30
+#: Longest path text accepted from the page (Linux's PATH_MAX) and file name (NAME_MAX).
+MAX_PATH = 4096
+MAX_NAME = 255
+
+
+class UploadRefused(LightstageError):
+    """An upload over the per-upload or per-session cap (the server answers 413)."""
+
+
+def check_path_text(value, what: str) -> str:
+    """A path as the page sends it: a string, no NUL, not longer than Linux allows (the
+    whole, and each name in it). Raises :class:`LightstageError` saying which."""
+    if not isinstance(value, str):
+        raise LightstageError(None, f"{what} must be a string, not {type(value).__name__}")
+    value = value.strip()
+    if not value:
+        raise LightstageError(None, f"{what} is empty")
+    if "\0" in value:
+        raise LightstageError(None, f"{what} contains a NUL character")
+    if len(value.encode("utf-8", "surrogateescape")) > MAX_PATH:
+        raise LightstageError(None, f"{what} is longer than {MAX_PATH} bytes")
+    for name in value.split("/"):
+        if len(name.encode("utf-8", "surrogateescape")) > MAX_NAME:
+            raise LightstageError(None, f"{what}: a file or folder name is longer than "
+                                        f"{MAX_NAME} bytes ({name[:40]}...)")
+    return value
+
+
+def _number(d: dict, key: str, default: float | None = None, what: str = "") -> float:
+    """``d[key]`` as a finite float (JSON numbers only: not strings, booleans, lists)."""
+    v = d.get(key, default)
+    name = f"{what}{key}"
+    if v is None:
+        raise LightstageError(None, f"{name} is missing")
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise LightstageError(None, f"{name} must be a number, not {type(v).__name__}")
+    try:
+        v = float(v)
+    except OverflowError:
+        v = math.inf
+    if not math.isfinite(v):
+        raise LightstageError(None, f"{name} must be a finite number")
+    return v
+
+
+def _text(d: dict, key: str, default: str | None = "", limit: int = 256) -> str | None:
+    v = d.get(key, default)
+    if v is None:
+        return default
+    if not isinstance(v, str) or len(v) > limit or "\0" in v:
+        raise LightstageError(None, f"{key} must be a string of at most {limit} characters")
+    return v
 
 
 def shipped_environments() -> list[Path]:
@@ -146,28 +202,47 @@ class ViewState:
     output: str = "beauty"
 
     @classmethod
-    def from_json(cls, d: dict) -> "ViewState":
-        """From the page's JSON; bad values raise :class:`LightstageError`."""
+    def from_json(cls, d) -> "ViewState":
+        """From the page's JSON (an object; numbers finite JSON numbers, texts strings); bad
+        values raise :class:`LightstageError` naming them."""
+        if not isinstance(d, dict):
+            raise LightstageError(None, f"bad view state: state must be a JSON object, not "
+                                        f"{type(d).__name__}")
         try:
             orbit = d.get("orbit")
-            orbit = None if not orbit else Orbit(
-                float(orbit["azimuth"]),
-                float(np.clip(float(orbit["elevation"]), -MAX_ELEVATION, MAX_ELEVATION)),
-                max(float(orbit["distance"]), 0.05), tuple(float(x) for x in orbit["target"]),
-                float(orbit["focal"]))
-            state = cls(env=str(d["env"]), rotation=float(d.get("rotation", 0.0)),
-                        exposure=float(d.get("exposure", 0.0)),
-                        intensity=float(d.get("intensity", 1.0)),
-                        camera=str(d.get("camera", "")), orbit=orbit,
-                        display=d.get("display") or None, view=d.get("view") or None,
-                        looks=str(d.get("looks") or ""),
-                        components=str(d.get("components", "both")),
-                        output=str(d.get("output", "beauty")))
-        except (KeyError, TypeError, ValueError) as e:
-            raise LightstageError(None, f"bad view state: {e!r}") from None
-        for name in ("rotation", "exposure", "intensity"):
-            if not math.isfinite(getattr(state, name)):
-                raise LightstageError(None, f"{name} must be a finite number")
+            if orbit:
+                if not isinstance(orbit, dict):
+                    raise LightstageError(None, "orbit must be a JSON object")
+                target = orbit.get("target")
+                if not isinstance(target, list) or len(target) != 3:
+                    raise LightstageError(None, "orbit.target must be a list of 3 numbers")
+                target = tuple(_number({"target": x}, "target", what="orbit.") for x in target)
+                distance = _number(orbit, "distance", what="orbit.")
+                focal = _number(orbit, "focal", what="orbit.")
+                if focal <= 0:
+                    raise LightstageError(None, "orbit.focal must be > 0")
+                orbit = Orbit(_number(orbit, "azimuth", what="orbit."),
+                              float(np.clip(_number(orbit, "elevation", what="orbit."),
+                                            -MAX_ELEVATION, MAX_ELEVATION)),
+                              max(distance, 0.05), target, focal)
+            else:
+                orbit = None
+            if "env" not in d:
+                raise LightstageError(None, "env is missing")
+            env = check_path_text(d["env"], "env")
+            state = cls(env=env, rotation=_number(d, "rotation", 0.0),
+                        exposure=_number(d, "exposure", 0.0),
+                        intensity=_number(d, "intensity", 1.0),
+                        camera=_text(d, "camera", ""), orbit=orbit,
+                        display=_text(d, "display", None) or None,
+                        view=_text(d, "view", None) or None,
+                        looks=_text(d, "looks", "") or "",
+                        components=_text(d, "components", "both"),
+                        output=_text(d, "output", "beauty"))
+        except LightstageError as e:
+            raise LightstageError(None, f"bad view state: {e.problem}") from None
+        if abs(state.exposure) > 100:
+            raise LightstageError(None, "bad view state: exposure must be within +-100 stops")
         if state.intensity < 0:
             raise LightstageError(None, "intensity must be >= 0")
         if state.components not in COMPONENTS:
@@ -229,9 +304,14 @@ class ViewSession:
     resolution:  ``(width, height)`` of the rendered view
     ocio:        an OCIO config (default ``$OCIO``, else ``ocio://default``)
     env:         the initial environment (default: the first shipped map)
+    export_dir:  exports are written only under this folder (default: the working directory)
+    max_upload, max_uploads_total: caps in bytes on one uploaded environment and on all of
+                 the session's (kept in a temporary folder removed by :meth:`close`)
     """
 
-    def __init__(self, asset, resolution: tuple[int, int] = (720, 480), ocio=None, env=None):
+    def __init__(self, asset, resolution: tuple[int, int] = (720, 480), ocio=None, env=None,
+                 export_dir=None, max_upload: int = MAX_UPLOAD,
+                 max_uploads_total: int = MAX_UPLOADS_TOTAL):
         plugin_path.register()
         from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender
         from lightstage.asset.read import open_asset_view
@@ -247,6 +327,13 @@ class ViewSession:
         self.resolution = (int(resolution[0]), int(resolution[1]))
         self.ocio = ocio
         self.config = colour.config(ocio) if ocio else colour.config()
+        self.export_dir = Path(os.path.realpath(export_dir if export_dir is not None
+                                                else os.getcwd()))
+        if not self.export_dir.is_dir():
+            raise LightstageError(self.export_dir, "export directory not found")
+        self.max_upload, self.max_uploads_total = int(max_upload), int(max_uploads_total)
+        self.uploaded = 0                          # bytes kept, all uploads together
+        self._upload_lock = threading.Lock()
         self.upload_dir = Path(tempfile.mkdtemp(prefix="lightstage-view-"))
         self.lock = threading.Lock()
         self._latest: dict[str, int] = {}
@@ -304,21 +391,61 @@ class ViewSession:
                      "default_views": {d: cfg.getDefaultView(d) for d in views},
                      "looks": colour.looks(cfg)},
             "outputs": list(OUTPUTS), "components": list(COMPONENTS),
-            "export_base": str(Path.cwd() / f"{self.asset_path.stem}_view"),
+            "export_base": str(self.export_dir / f"{self.asset_path.stem}_view"),
+            "export_dir": str(self.export_dir),
         }
 
     # -- authoring the stage ------------------------------------------------------------------
-    def check_env(self, path: str) -> str:
-        """``path`` as an absolute environment file that loads (raises naming it if not)."""
+    def check_env(self, path) -> str:
+        """``path`` as an absolute environment file that loads: an image OpenImageIO opens,
+        named ``.hdr``, ``.exr``, ``.pfm``, ``.tif``. Raises naming it if not; the message
+        never quotes the file's contents (OpenImageIO's errors may: they are not passed on)."""
         from lightstage.render.usdlights import load_texture
-        p = Path(path).expanduser()
-        if not p.is_file():
+        text = check_path_text(path, "environment path")
+        p = Path(text).expanduser()
+        if p.suffix.lower() not in ENV_SUFFIXES:
+            raise LightstageError(p, f"not an environment map (use {', '.join(ENV_SUFFIXES)})")
+        try:
+            found = p.is_file()
+        except OSError as e:
+            raise LightstageError(p, f"cannot be read: {e.strerror}") from None
+        if not found:
             raise LightstageError(p, "environment map not found")
         p = p.resolve()
-        info = imageio.image_info(p)
+        if not os.access(p, os.R_OK):
+            raise LightstageError(p, "environment map cannot be read (permission denied)")
+        try:
+            info = imageio.image_info(p)
+        except LightstageError:
+            raise LightstageError(p, "not an image OpenImageIO can read") from None
+        if info.width < 2 or info.height < 1:
+            raise LightstageError(p, "environment map is too small")
         layout = "latlong" if info.width == 2 * info.height else "auto"
-        load_texture(str(p), layout, None, self.color_space, self.config)   # validates, caches
+        try:
+            env = load_texture(str(p), layout, None, self.color_space, self.config)
+            # validates; a streamed (large) map is read once here, projected as it is read,
+            # keeping only its band-folded light map and a display-size preview
+            environment.project(env, self.basis)
+        except LightstageError as e:
+            problem = e.problem if "0x" not in e.problem else "cannot be read as an image"
+            raise LightstageError(p, problem.splitlines()[0][:300]) from None
         return str(p)
+
+    def check_colour(self, state: ViewState) -> None:
+        """The state's OCIO display, view and looks are the config's."""
+        if state.display is not None:
+            displays = colour.displays(self.config)
+            if state.display not in displays:
+                raise LightstageError(None, f"no display {state.display[:60]!r} in the OCIO "
+                                            f"config")
+        display = state.display or colour.default_display(self.config)
+        if state.view is not None and state.view not in colour.views(self.config, display):
+            raise LightstageError(None, f"no view {state.view[:60]!r} for display "
+                                        f"{display!r} in the OCIO config")
+        known = set(colour.looks(self.config))
+        for look in filter(None, (x.strip().lstrip("+-") for x in state.looks.split(","))):
+            if look not in known:
+                raise LightstageError(None, f"no look {look[:60]!r} in the OCIO config")
 
     def _set_env(self, path: str) -> None:
         from pxr import Sdf
@@ -362,6 +489,8 @@ class ViewSession:
     def newer_waiting(self, client: str, seq: int) -> bool:
         """Note request ``seq`` of ``client``; True when a newer one has been seen."""
         with self._latest_lock:
+            if client not in self._latest and len(self._latest) > 1000:
+                self._latest.clear()              # many clients (pages reloaded): forget them
             latest = max(self._latest.get(client, -1), seq)
             self._latest[client] = latest
             return latest > seq
@@ -371,6 +500,9 @@ class ViewSession:
         """Render ``state`` (or, with ``impulse``, light ``impulse``'s captured frame at its
         camera). None when a newer request of ``client`` arrived while this one waited."""
         t0 = time.perf_counter()
+        self.check_colour(state)
+        if impulse is not None and not 0 <= impulse < len(self.basis):
+            raise LightstageError(None, f"light {impulse} out of range 0..{len(self.basis) - 1}")
         if client is not None and seq is not None:
             self.newer_waiting(client, seq)
         with self.lock:
@@ -440,20 +572,74 @@ class ViewSession:
         return out
 
     # -- uploads and exports ------------------------------------------------------------------
-    def upload(self, name: str, data: bytes) -> str:
-        """Keep an uploaded environment file for this session; returns its path (checked)."""
-        base = Path(name).name
+    def upload(self, name: str, source, size: int) -> str:
+        """Keep an uploaded environment file for this session; returns its path (checked).
+
+        ``source.read(k)`` gives the ``size`` bytes of the file, streamed to disk a MiB at a
+        time (never held whole in memory). Over :attr:`max_upload`, or over what is left of
+        :attr:`max_uploads_total`, it is refused before anything is read
+        (:class:`UploadRefused`); a file that is not an environment map is removed."""
+        name = check_path_text(name, "upload name")
+        base = name.replace("\\", "/").rsplit("/", 1)[-1]
+        if base in ("", ".", ".."):
+            raise LightstageError(None, "upload name is not a file name")
         if Path(base).suffix.lower() not in ENV_SUFFIXES:
             raise LightstageError(base, f"not an environment map (use "
                                         f"{', '.join(ENV_SUFFIXES)})")
+        if size > self.max_upload:
+            raise UploadRefused(base, f"upload of {size} bytes is larger than the "
+                                      f"{self.max_upload}-byte limit (lightstage view --max-upload)")
+        with self._upload_lock:
+            if self.uploaded + size > self.max_uploads_total:
+                raise UploadRefused(base, f"upload of {size} bytes would exceed the session's "
+                                          f"{self.max_uploads_total}-byte total for uploads "
+                                          f"({self.uploaded} used; lightstage view "
+                                          f"--max-uploads-total)")
+            self.uploaded += size
         folder = Path(tempfile.mkdtemp(dir=self.upload_dir))
         path = folder / base
-        path.write_bytes(data)
         try:
-            return self.check_env(str(path))
-        except LightstageError as e:
+            with open(path, "wb") as f:
+                left = size
+                while left:
+                    chunk = source.read(min(left, 1 << 20))
+                    if not chunk:
+                        raise LightstageError(base, f"upload ended after {size - left} of "
+                                                    f"{size} bytes")
+                    f.write(chunk)
+                    left -= len(chunk)
+            try:
+                return self.check_env(str(path))
+            except LightstageError as e:
+                raise LightstageError(base, e.problem) from None
+        except BaseException:
             shutil.rmtree(folder, ignore_errors=True)
-            raise LightstageError(base, e.problem) from None
+            with self._upload_lock:
+                self.uploaded -= size
+            raise
+
+    def export_target(self, raw, kind: str) -> Path:
+        """Where an export the page asked for goes: ``raw`` (relative to :attr:`export_dir`,
+        or absolute), with the kind's suffix added if missing, resolved (symbolic links
+        followed); it must lie under :attr:`export_dir` and its folder exist."""
+        if raw is None:
+            raise LightstageError(None, "export needs a path")
+        raw = check_path_text(raw, "export path")
+        suffix = {"exr": ".exr", "png": ".png", "layer": ".usda"}[kind]
+        path = Path(raw).expanduser()
+        if not path.is_absolute():
+            path = self.export_dir / path
+        if path.suffix.lower() not in ((".usda", ".usd", ".usdc") if kind == "layer"
+                                       else (suffix,)):
+            path = path.with_name(path.name + suffix)
+        check_path_text(str(path), "export path")
+        real = Path(os.path.realpath(path))
+        if self.export_dir not in real.parents:
+            raise LightstageError(path, f"is outside the export directory {self.export_dir} "
+                                        f"(choose it with lightstage view --export-dir)")
+        if not real.parent.is_dir():
+            raise LightstageError(path, f"folder {real.parent} does not exist")
+        return real
 
     def export_view(self, state: ViewState, exr: Path | None = None,
                     png: Path | None = None) -> list[Path]:
@@ -489,6 +675,7 @@ class ViewSession:
         identical file."""
         from pxr import Sdf
         path = Path(path)
+        self.check_colour(state)
         if path.suffix.lower() not in (".usda", ".usd", ".usdc"):
             raise LightstageError(path, "a lighting layer is .usda (or .usd, .usdc)")
         inputs = [self.asset_path]

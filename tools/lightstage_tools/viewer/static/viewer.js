@@ -4,7 +4,6 @@
 // state, so the next request carries the latest drag position and stale ones are never sent.
 "use strict";
 
-const TOKEN = document.querySelector('meta[name="lightstage-token"]').content;
 const CLIENT = Math.random().toString(36).slice(2);
 const $ = (id) => document.getElementById(id);
 
@@ -30,8 +29,9 @@ const stats = { latencies: [], server: [], frames: 0, errors: 0, lastError: "" }
 
 // -- the server ---------------------------------------------------------------------------------
 async function api(path, body, raw) {
-  const opts = { method: body === undefined ? "GET" : "POST",
-                 headers: { "X-Lightstage-Token": TOKEN } };
+  // the session's token travels as the HttpOnly cookie the printed URL was traded for
+  const opts = { method: body === undefined ? "GET" : "POST", headers: {},
+                 credentials: "same-origin" };
   if (body !== undefined) {
     if (raw) { opts.body = body; opts.headers["Content-Type"] = "application/octet-stream"; }
     else { opts.body = JSON.stringify(body); opts.headers["Content-Type"] = "application/json"; }
