@@ -555,3 +555,32 @@ def test_an_export_under_the_export_dir_is_written(viewer):
     px, _ = imageio.read_image(viewer.export / "look.png")
     assert px.shape[:2] == (RES[1], RES[0])
     (viewer.export / "look.png").unlink()
+
+
+def test_an_upload_is_streamed_to_disk_not_held_in_memory(asset, tmp_path):
+    """64 MiB posted to the real server (in this process, to measure it): Python's peak
+    allocation stays a few MiB while it streams to disk; refused as no image, the file and
+    its share of the session's total are given back, and the session's folder goes with it."""
+    import tracemalloc
+    from lightstage_tools.viewer import ViewSession, start
+    session = ViewSession(asset, RES, export_dir=tmp_path, max_upload=1 << 30)
+    server = start(session)
+    try:
+        size, chunk = 64 << 20, b"\0" * (1 << 20)
+        tracemalloc.start()
+        conn = http.client.HTTPConnection("127.0.0.1", server.server_address[1], timeout=60)
+        conn.request("POST", "/api/upload?name=big.exr", body=(chunk for _ in range(64)),
+                     headers={"Content-Length": str(size), "X-Lightstage-Token": server.token})
+        r = conn.getresponse()
+        body = r.read()
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        conn.close()
+        assert r.status == 400 and b"big.exr: not an image" in body, body
+        assert peak < 16 << 20, f"peak {peak / 2 ** 20:.1f} MiB for a 64 MiB upload"
+        assert session.uploaded == 0 and not any(session.upload_dir.iterdir())
+    finally:
+        server.shutdown()
+        server.server_close()
+        session.close()
+    assert not session.upload_dir.exists()
