@@ -134,9 +134,16 @@ class ViewServer(ThreadingHTTPServer):
         """A request's ``Host`` names this server by address (``localhost`` or an IP literal:
         a loopback one, or with ``--host`` any): a host *name* pointing here is what a DNS
         rebinding attack would send."""
-        if not header:
+        if not header or any(c in header for c in "@/\\?# "):    # no user info, no path
             return False
-        name = header[1:header.find("]")] if header.startswith("[") else header.split(":")[0]
+        try:
+            u = urlsplit("//" + header)
+            name = u.hostname
+            u.port
+        except ValueError:
+            return False
+        if not name:
+            return False
         if name == "localhost":
             return True
         try:
@@ -231,7 +238,7 @@ class Handler(BaseHTTPRequestHandler):
             try:
                 self.raw_requestline = self.rfile.readline(65537)
                 if len(self.raw_requestline) > 65536:
-                    self._linger = True
+                    self._linger = self.close_connection = True
                     self.send_error(HTTPStatus.REQUEST_URI_TOO_LONG, "request line too long")
                     return
                 if not self.raw_requestline:
@@ -245,6 +252,7 @@ class Handler(BaseHTTPRequestHandler):
             self.connection.settimeout(BODY_TIMEOUT)
             method = getattr(self, "do_" + self.command, None)
             if method is None:
+                self._linger = self.close_connection = True
                 self.send_error(HTTPStatus.METHOD_NOT_ALLOWED,
                                 f"method {self.command[:20]!r} not allowed: GET or POST")
                 return
