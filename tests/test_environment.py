@@ -503,3 +503,169 @@ def test_oiio_reads_pfm_bottom_up(tmp_path):
     inp.close()
     loaded = environment.load(path, layout="latlong").radiance
     assert raw[-1, 0, 0] == 1.0 and loaded[0, 0, 0] == 1.0
+
+
+# --- streaming: maps of any size in bounded memory -------------------------------------------
+
+def written_map(tmp_path, fmt, width=96, height=48, seed=11):
+    """A random map with a bright sun, written as ``fmt``; returns (path, the pixels the file
+    holds, read whole by OpenImageIO)."""
+    rng = np.random.default_rng(seed)
+    img = random_map(rng, width, height)
+    img[5:8, 60:64] = 5e4                                   # full HDR range
+    path = tmp_path / f"m.{fmt}"
+    if fmt == "pfm":
+        write_pfm(path, img)
+        return path, img
+    write_exr(path, img)
+    held, _ = imageio.read_image(path)
+    return path, held
+
+
+def direct_projection(img, basis, rotation):
+    """Lbar by a direct numpy sum of the dense pixel-cell weights (checked against brute force
+    above), independent of the module's band folding."""
+    h, w = img.shape[:2]
+    weights = environment.project_weights(basis, w, h, rotation)
+    dense = weights.dense().reshape(len(basis), h * w)
+    flat = img.reshape(-1, 3).astype(np.float64)
+    area = dense.sum(1)
+    lbar = dense @ flat / np.where(area > 0, area, 1.0)[:, None]
+    if not basis.is_grid:
+        empty = area <= 0
+        lbar[empty] = flat[weights.fallback[empty]]
+    return lbar
+
+
+BASES = {"grid64x32": LightBasis.from_grid(64, 32), "grid7x5": LightBasis.from_grid(7, 5),
+         "dome": LightBasis.scattered(sphere.fibonacci_directions(120))}
+
+
+@pytest.mark.parametrize("fmt", ["exr", "hdr", "pfm"])
+@pytest.mark.parametrize("band_rows", [1, 5, 17, 48])
+def test_streamed_light_map_equals_the_whole_image_projection(tmp_path, fmt, band_rows):
+    path, img = written_map(tmp_path, fmt)
+    streamed = environment.load(path, stream=True, band_rows=band_rows)
+    assert streamed.pixels is None and streamed.metadata["streamed"]
+    assert (streamed.width, streamed.height) == (96, 48)
+    for name, basis in BASES.items():
+        for rotation in (0.0, 13.7, 200.1):
+            got = environment.project(streamed.rotated(rotation), basis)
+            want = direct_projection(img, basis, rotation)
+            assert np.allclose(got, want, rtol=1e-12, atol=1e-12 * want.max()), (name, rotation)
+            whole = environment.project(environment.from_array(img).rotated(rotation), basis)
+            assert np.allclose(got, whole, rtol=1e-12, atol=1e-12 * want.max()), (name, rotation)
+
+
+def test_streamed_exposure_scale_and_turns_reuse_the_first_pass(tmp_path):
+    path, img = written_map(tmp_path, "exr")
+    env = environment.load(path, stream=True, band_rows=8)
+    basis = LightBasis.from_grid(16, 8)
+    base = environment.project(env, basis)
+    path.unlink()                          # a turn, an exposure: no second read of the file
+    lit = environment.project(env.rotated(45.0).exposed(1.5).scaled(0.25), basis)
+    want = direct_projection(img, basis, 45.0) * 2 ** 1.5 * 0.25
+    assert np.allclose(lit, want, rtol=1e-12)
+    assert np.allclose(environment.project(env.rotated(360.0 / 16), basis).reshape(8, 16, 3),
+                       np.roll(base.reshape(8, 16, 3), 1, axis=1), rtol=1e-12)
+    # the same file loaded again shares what its pass learnt (relight loads once per rotation)
+    assert env._cache and "phi-reduced" in str(list(env._cache))
+
+
+def test_streamed_colour_conversion_equals_the_whole_image(tmp_path):
+    path = tmp_path / "aces.exr"
+    rng = np.random.default_rng(4)
+    write_exr(path, random_map(rng, 64, 32), attributes={"oiio:ColorSpace": "ACEScg"})
+    whole = environment.load(path, stream=False)
+    streamed = environment.load(path, stream=True, band_rows=3)
+    assert whole.metadata["file_colorspace"] == streamed.metadata["file_colorspace"] == "ACEScg"
+    assert streamed.color_space == whole.color_space == "Linear Rec.709 (sRGB)"
+    basis = LightBasis.from_grid(8, 4)
+    assert np.allclose(environment.project(streamed.rotated(10), basis),
+                       environment.project(whole.rotated(10), basis), rtol=1e-12)
+    assert not np.allclose(whole.radiance, imageio.read_image(path)[0])   # it was converted
+
+
+def test_streamed_preview_keeps_the_integral_and_directions(tmp_path, monkeypatch):
+    monkeypatch.setattr(environment, "PREVIEW_SIZE", (32, 16))
+    path, img = written_map(tmp_path, "exr")
+    env = environment.load(path, stream=True, band_rows=7)
+    assert env.radiance.shape == (16, 32, 3)
+    assert np.allclose(env.integral(), integral(img), rtol=1e-6)      # a float32 picture
+    assert np.allclose(env.radiance, environment.resample_latlong(img, 32, 16), rtol=1e-6)
+    assert np.allclose(env.exposed(1).radiance, 2 * env.radiance)
+    assert env.rotated(90).rotated_image().shape == (16, 32, 3)
+
+
+def test_streaming_is_the_default_over_the_size_limit(tmp_path, monkeypatch):
+    path, img = written_map(tmp_path, "hdr")
+    assert environment.load(path).pixels is not None
+    monkeypatch.setattr(environment, "STREAM_PIXELS", 96 * 48 - 1)
+    env = environment.load(path)
+    assert env.stream is not None and env.pixels is None
+    basis = LightBasis.from_grid(12, 6)
+    assert np.allclose(environment.project(env, basis), direct_projection(img, basis, 0.0),
+                       rtol=1e-12)
+    # a resampled size is made while streaming, exactly
+    small = environment.load(path, resolution=(32, 16))
+    assert np.allclose(small.radiance, environment.resample_latlong(img, 32, 16), rtol=1e-6)
+
+
+def test_tiled_exr_streams_by_tile_rows(tmp_path):
+    rng = np.random.default_rng(8)
+    img = random_map(rng, 80, 40)
+    path = str(tmp_path / "tiled.exr")
+    spec = oiio.ImageSpec(80, 40, 3, oiio.FLOAT)
+    spec.tile_width = spec.tile_height = 16
+    out = oiio.ImageOutput.create(path)
+    assert out.open(path, spec)
+    assert out.write_image(img)
+    out.close()
+    basis = LightBasis.from_grid(10, 5)
+    for rows in (1, 16, 20, 40):
+        env = environment.load(path, stream=True, band_rows=rows)
+        assert np.allclose(environment.project(env.rotated(33), basis),
+                           direct_projection(img, basis, 33.0), rtol=1e-12)
+
+
+def test_streamed_bad_pixels_raise_naming_the_file(tmp_path):
+    img = np.ones((32, 64, 3), np.float32)
+    img[3, 7, 1] = np.nan
+    img[25, 9, 0] = np.inf
+    path = tmp_path / "nan.exr"
+    write_exr(path, img)
+    env = environment.load(path, stream=True, band_rows=4)    # the header only
+    with pytest.raises(EnvironmentMapError, match="2 pixel") as e:
+        environment.project(env, LightBasis.from_grid(8, 4))
+    assert str(path) in str(e.value) and "NaN/Inf" in str(e.value)
+    assert "row 3, column 7" in str(e.value)
+    img = np.ones((32, 64, 3), np.float32)
+    img[10:20] = -0.5
+    write_exr(path, img)
+    with pytest.raises(EnvironmentMapError, match="negative radiance"):
+        environment.project(environment.load(path, stream=True, band_rows=5),
+                            LightBasis.from_grid(8, 4))
+
+
+def test_probes_are_read_whole_under_a_size_limit(tmp_path, monkeypatch):
+    path = tmp_path / "probe.exr"
+    write_exr(path, probe_image(64, "angular"))
+    assert environment.load(path, resolution=(64, 32)).radiance.shape == (32, 64, 3)
+    monkeypatch.setattr(environment, "MAX_PROBE_SIDE", 32)
+    with pytest.raises(EnvironmentMapError, match="64x64 angular probe") as e:
+        environment.load(path)
+    assert str(path) in str(e.value) and "lat-long" in str(e.value)
+
+
+def test_dome_texture_streamed_under_a_general_rotation(tmp_path, monkeypatch):
+    from lightstage.render.usdlights import DomeItem
+    monkeypatch.setattr(environment, "PREVIEW_SIZE", (48, 24))
+    path, img = written_map(tmp_path, "exr")
+    env = environment.load(path, stream=True)
+    basis = LightBasis.from_grid(12, 6)
+    turn = DomeItem("/dome", env, sphere.rotation_y(30.0))
+    assert np.allclose(turn.light_map(basis), direct_projection(img, basis, 30.0), rtol=1e-12)
+    tilt = np.array([[1.0, 0, 0], [0, np.cos(0.3), -np.sin(0.3)], [0, np.sin(0.3), np.cos(0.3)]])
+    lm = DomeItem("/dome", env, tilt).light_map(basis)      # resampled from the preview
+    small = environment.from_array(environment.resample_latlong(img, 48, 24))
+    assert np.allclose(lm, DomeItem("/dome", small, tilt).light_map(basis), rtol=1e-6)

@@ -9,7 +9,11 @@ is taken as seen from the subject's origin:
   is resampled. No texture: a constant dome. The texture is projected as read and the light
   map scaled by ``color x intensity x 2^exposure`` (projection is linear), and the last
   :data:`TEXTURE_CACHE` textures read are kept (per file, modification time, layout and colour
-  spaces), so turning or exposing a dome never re-reads its file.
+  spaces), so turning or exposing a dome never re-reads its file. A texture over
+  :data:`lightstage.relight.environment.STREAM_PIXELS` pixels is streamed: it is projected
+  band by band as read and what is kept is its band-folded map and a small exact preview
+  (:mod:`lightstage.relight.environment`), so any size costs bounded memory; a rotation other
+  than about +Y resamples that preview instead of the full map.
 * **DistantLight**: a cone of angular diameter ``inputs:angle`` around the light's +Z axis (it
   emits along -Z), radiance ``color x intensity x 2^exposure``; with ``inputs:normalize`` the
   intensity is the illuminance instead (radiance divided by the cone's solid angle).
@@ -64,8 +68,9 @@ class DomeItem:
         yaw = np.degrees(np.arctan2(R[0, 2], R[2, 2]))
         if np.allclose(R, sphere.rotation_y(yaw), atol=1e-9):
             return environment.project(self.env.rotated(yaw), basis)
-        # a general rotation: resample the map in the stage frame (supersampled)
-        h, w = self.env.height, self.env.width
+        # a general rotation: resample the map in the stage frame (supersampled); a streamed
+        # texture's radiance is its bounded exact preview, so this stays small at any size
+        h, w = self.env.radiance.shape[:2]
         W, H = max(w, 2 * h) * 2, max(w, 2 * h)
         dirs = sphere.latlong_directions(W, H)                 # stage-frame directions
         img = self.env.radiance_at(dirs @ R)                   # dome frame: R^T w
