@@ -478,12 +478,12 @@ def test_keep_alive_survives_refusals_of_read_bodies(viewer):
 
 
 def test_half_open_and_idle_connections_time_out(viewer):
-    """20 connections that stop mid-headers, one trickling a byte a second and 5 silent
+    """40 connections that stop mid-headers, one trickling a byte a second and 5 silent
     ones: the server still answers others at once, and within its header timeout each
     half-open one gets a 408 and is closed, each silent one closed."""
     conns = []
     try:
-        for i in range(20):
+        for i in range(40):
             s = socket.create_connection(("127.0.0.1", viewer.port), timeout=HEADER_TIMEOUT + 5)
             s.sendall(f"GET /api/info HTTP/1.1\r\nHost: 127.0.0.1:{viewer.port}\r\n".encode())
             conns.append(s)
