@@ -562,14 +562,18 @@ def test_streamed_exposure_scale_and_turns_reuse_the_first_pass(tmp_path):
     env = environment.load(path, stream=True, band_rows=8)
     basis = LightBasis.from_grid(16, 8)
     base = environment.project(env, basis)
+    again = environment.load(path, stream=True, band_rows=8)   # relight loads once per rotation
+    assert again._cache is env._cache
     path.unlink()                          # a turn, an exposure: no second read of the file
     lit = environment.project(env.rotated(45.0).exposed(1.5).scaled(0.25), basis)
     want = direct_projection(img, basis, 45.0) * 2 ** 1.5 * 0.25
     assert np.allclose(lit, want, rtol=1e-12)
     assert np.allclose(environment.project(env.rotated(360.0 / 16), basis).reshape(8, 16, 3),
                        np.roll(base.reshape(8, 16, 3), 1, axis=1), rtol=1e-12)
-    # the same file loaded again shares what its pass learnt (relight loads once per rotation)
-    assert env._cache and "phi-reduced" in str(list(env._cache))
+    # a coarser grid whose band edges are the first's: summed from its bands, no re-read
+    coarse = LightBasis.from_grid(5, 4)
+    assert np.allclose(environment.project(env.rotated(7.0), coarse),
+                       direct_projection(img, coarse, 7.0), rtol=1e-12)
 
 
 def test_streamed_colour_conversion_equals_the_whole_image(tmp_path):

@@ -30,9 +30,9 @@ whole-image path is the same code applied to one band. Rotation about +Y is appl
 weights (never to pixels), exposure and scale to the light map (projection is linear). What a
 pass learns is kept per file (:data:`_STREAM_CACHE`): the band-folded map per grid height
 (``n_phi x width x 3``, so any rotation or exposure is one small product, no re-read), the
-light map per scattered basis and rotation, and an exact area-mean lat-long of at most
-:data:`PREVIEW_SIZE`, which is the streamed environment's ``radiance`` (pictures, look-ups,
-general rotations). Bad pixels (NaN/Inf, negatives) are found by that first pass and raise the
+light map per scattered basis and rotation, and, once asked for, an exact area-mean lat-long of
+at most :data:`PREVIEW_SIZE`, which is the streamed environment's ``radiance`` (pictures,
+look-ups, general rotations; made by a pass of its own). Bad pixels (NaN/Inf, negatives) are found by that first pass and raise the
 same errors, from :func:`project` instead of :func:`load`. Angular probes and mirrored balls
 need random access: they are read whole, up to :data:`MAX_PROBE_SIDE` pixels a side (larger
 ones are refused with an error saying so).
@@ -144,7 +144,7 @@ class Environment:
             return self.pixels
         preview = self._cache.get("preview")
         if preview is None:
-            _read_stream(self)
+            _read_stream(self, preview=True)
             preview = self._cache["preview"]
         if self.stream.scale != 1.0:
             preview = preview * np.float32(self.stream.scale)
@@ -510,18 +510,18 @@ def _stream_cache(key) -> dict:
         return entry
 
 
-def _read_stream(env: "Environment", *consumers) -> None:
-    """A pass over a streamed environment's file for ``consumers``, also making its preview
-    when it has none (kept in its cache)."""
+def _read_stream(env: "Environment", *consumers, preview: bool = False) -> None:
+    """A pass over a streamed environment's file for ``consumers``; with ``preview``, also
+    making its preview (kept in its cache) when it has none."""
     s = env.stream
-    preview = None
-    if "preview" not in env._cache:
+    maker = None
+    if preview and "preview" not in env._cache:
         pw, ph = min(PREVIEW_SIZE[0], s.width), min(PREVIEW_SIZE[1], s.height)
-        preview = _Resample(s.height, s.width, pw, ph)
+        maker = _Resample(s.height, s.width, pw, ph)
     log.info("streaming environment %s (%dx%d)", s.path, s.width, s.height)
-    _read(s, [*consumers, *([preview] if preview else [])])
-    if preview is not None:
-        img = preview.result()
+    _read(s, [*consumers, *([maker] if maker is not None else [])])
+    if maker is not None:
+        img = maker.result()
         img.flags.writeable = False
         env._cache["preview"] = img
 
@@ -1086,9 +1086,16 @@ def _project_streamed(env: Environment, basis: LightBasis, supersample: int | No
     cache = env._cache
     if basis.is_grid:
         weights = project_weights(basis, env.width, env.height, env.rotation_deg)
-        key = ("phi-reduced", basis.grid[1])
+        n_phi = basis.grid[1]
+        key = ("phi-reduced", n_phi)
+        finer = [k[1] for k in list(cache) if k[0] == "phi-reduced" and k[1] % n_phi == 0]
+        if key not in cache and finer:
+            # the grid's band edges are some of a finer grid's: its bands summed, no re-read
+            m = finer[0]
+            cache[key] = cache[("phi-reduced", m)].reshape(n_phi, m // n_phi, env.width,
+                                                          3).sum(axis=1)
         if key not in cache:
-            fold = _LatLongFold(basis.grid[1], env.height, env.width)
+            fold = _LatLongFold(n_phi, env.height, env.width)
             _read_stream(env, fold)
             cache[key] = fold.total
         return weights.apply(None, cache[key])
