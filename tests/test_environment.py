@@ -673,3 +673,14 @@ def test_dome_texture_streamed_under_a_general_rotation(tmp_path, monkeypatch):
     lm = DomeItem("/dome", env, tilt).light_map(basis)      # resampled from the preview
     small = environment.from_array(environment.resample_latlong(img, 48, 24))
     assert np.allclose(lm, DomeItem("/dome", small, tilt).light_map(basis), rtol=1e-6)
+
+
+def test_truncated_streamed_file_raises_naming_it(tmp_path):
+    path = tmp_path / "m.exr"
+    write_exr(path, np.random.default_rng(0).random((64, 128, 3)).astype(np.float32))
+    cut = tmp_path / "cut.exr"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    env = environment.load(cut, stream=True, band_rows=4)
+    with pytest.raises(EnvironmentMapError) as e:
+        environment.project(env, LightBasis.from_grid(8, 4))
+    assert str(cut) in str(e.value)

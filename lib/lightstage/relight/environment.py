@@ -208,7 +208,8 @@ class Environment:
         return np.einsum("hwc,h->c", radiance.astype(np.float64), sa)
 
     def write(self, path) -> None:
-        """Write the rotated lat-long as a float EXR tagged with its colour space, atomically."""
+        """Write the rotated lat-long as a float EXR tagged with its colour space, atomically
+        (for a streamed environment: its preview, :attr:`radiance`)."""
         imageio.write_image(path, self.rotated_image(),
                             attributes={"oiio:ColorSpace": self.color_space})
         log.info("wrote environment %s (%dx%d, %s)", path, self.width, self.height,
@@ -461,16 +462,20 @@ def _read(source: _Source, consumers, band_rows: int | None = None) -> None:
                                                                              source.config)
     bands = _bands(source, band_rows)
     one = (band_rows or source.band_rows) >= source.height
-    for r0, band in (bands if one else _prefetched(bands)):
-        band = check.band(r0, band)
-        if band is None:
-            continue
-        if not same:
-            band = colour.convert(band, source.src, source.dst, source.config)
-        _fold_all([c for c in consumers if isinstance(c, _LatLongFold)], r0, band)
-        for c in consumers:
-            if not isinstance(c, _LatLongFold):
-                c.add(r0, band)
+    items = bands if one else _prefetched(bands)
+    try:
+        for r0, band in items:
+            band = check.band(r0, band)
+            if band is None:
+                continue
+            if not same:
+                band = colour.convert(band, source.src, source.dst, source.config)
+            _fold_all([c for c in consumers if isinstance(c, _LatLongFold)], r0, band)
+            for c in consumers:
+                if not isinstance(c, _LatLongFold):
+                    c.add(r0, band)
+    finally:
+        items.close()      # the file closed and the reading thread ended, whatever happened
     check.finish()
 
 
@@ -891,6 +896,8 @@ class ScatteredWeights:
 _weights_cache: OrderedDict = OrderedDict()
 _weights_lock = threading.Lock()
 _CACHE_SIZE = 16
+#: Azimuth weights up to this many entries are cached per rotation.
+_THETA_CACHED = 1 << 18
 
 
 def _basis_key(basis: LightBasis) -> tuple:
@@ -937,8 +944,11 @@ def project_weights(basis: LightBasis, width: int, height: int, rotation_deg: fl
         n_theta, n_phi = basis.grid
         shift, rest = _split_rotation(rotation_deg, n_theta)
         phi = _cached(("phi", n_phi, height), lambda: phi_overlaps(n_phi, height))
-        theta = _cached(("theta", n_theta, width, rest),
-                        lambda: theta_overlaps(n_theta, width, rest))
+        if n_theta * width <= _THETA_CACHED:
+            theta = _cached(("theta", n_theta, width, rest),
+                            lambda: theta_overlaps(n_theta, width, rest))
+        else:   # a large map's (8 MB at 16k): cheap to remake, costly to keep per angle
+            theta = theta_overlaps(n_theta, width, rest)
         return GridWeights(phi, theta, shift)
     if supersample is None:
         supersample = _scattered_supersample(basis, width, height)
