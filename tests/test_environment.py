@@ -517,7 +517,10 @@ def written_map(tmp_path, fmt, width=96, height=48, seed=11):
     if fmt == "pfm":
         write_pfm(path, img)
         return path, img
-    write_exr(path, img)
+    if fmt == "half.exr":                                   # read as float16 when streamed
+        imageio.write_image(path, img, dtype="half")
+    else:
+        write_exr(path, img)
     held, _ = imageio.read_image(path)
     return path, held
 
@@ -541,7 +544,7 @@ BASES = {"grid64x32": LightBasis.from_grid(64, 32), "grid7x5": LightBasis.from_g
          "dome": LightBasis.scattered(sphere.fibonacci_directions(120))}
 
 
-@pytest.mark.parametrize("fmt", ["exr", "hdr", "pfm"])
+@pytest.mark.parametrize("fmt", ["exr", "half.exr", "hdr", "pfm"])
 @pytest.mark.parametrize("band_rows", [1, 5, 17, 48])
 def test_streamed_light_map_equals_the_whole_image_projection(tmp_path, fmt, band_rows):
     path, img = written_map(tmp_path, fmt)

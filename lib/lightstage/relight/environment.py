@@ -380,8 +380,10 @@ def _band_rows(width: int, channels: int, band_rows: int | None) -> int:
 
 
 def _bands(source: _Source, band_rows: int | None = None):
-    """``(r0, rgb float32 (b, w, 3))``: the image's rows ``r0..r0 + b``, in file order (a PFM's
-    rows flipped back), read ``band_rows`` at a time (tile rows of a tiled file)."""
+    """``(r0, rgb (b, w, 3))``: the image's rows ``r0..r0 + b``, in file order (a PFM's rows
+    flipped back), read ``band_rows`` at a time (tile rows of a tiled file). float32, or
+    float16 for an all-half file (exact; OpenImageIO's own conversion is slower than numpy's
+    folding of half values into float64)."""
     path = source.path
     inp = oiio.ImageInput.open(path)
     if inp is None:
@@ -391,24 +393,25 @@ def _bands(source: _Source, band_rows: int | None = None):
         w, h, nch = spec.width, spec.height, spec.nchannels
         step = band_rows or source.band_rows
         tile = spec.tile_height if spec.tile_width else 0
+        half = spec.format == oiio.HALF and not list(spec.channelformats)
+        kind, dtype = (oiio.HALF, np.float16) if half else (oiio.FLOAT, np.float32)
         if tile:
             step = max(tile, step // tile * tile)
         for y0 in range(0, h, step):
             y1 = min(h, y0 + step)
             if tile:
                 px = inp.read_tiles(0, 0, spec.x, spec.x + w, spec.y + y0, spec.y + y1,
-                                    spec.z, spec.z + max(1, spec.depth), 0, nch, oiio.FLOAT)
+                                    spec.z, spec.z + max(1, spec.depth), 0, nch, kind)
             else:
-                px = inp.read_scanlines(0, 0, spec.y + y0, spec.y + y1, spec.z, 0, nch,
-                                        oiio.FLOAT)
+                px = inp.read_scanlines(0, 0, spec.y + y0, spec.y + y1, spec.z, 0, nch, kind)
             if px is None:
                 raise EnvironmentMapError(path, f"cannot read pixels (rows {y0} to {y1}): "
                                                 f"{inp.geterror() or 'truncated file'}")
             rgb = _rgb(np.asarray(px).reshape(y1 - y0, w, nch), source.info, path)
             if source.pfm:   # OIIO returns PFM rows as stored: bottom to top
-                yield h - y1, np.ascontiguousarray(rgb[::-1], dtype=np.float32)
+                yield h - y1, np.ascontiguousarray(rgb[::-1], dtype=dtype)
             else:
-                yield y0, np.ascontiguousarray(rgb, dtype=np.float32)
+                yield y0, np.ascontiguousarray(rgb, dtype=dtype)
     finally:
         inp.close()
 
@@ -469,7 +472,8 @@ def _read(source: _Source, consumers, band_rows: int | None = None) -> None:
             if band is None:
                 continue
             if not same:
-                band = colour.convert(band, source.src, source.dst, source.config)
+                band = colour.convert(band.astype(np.float32, copy=False), source.src,
+                                      source.dst, source.config)
             _fold_all([c for c in consumers if isinstance(c, _LatLongFold)], r0, band)
             for c in consumers:
                 if not isinstance(c, _LatLongFold):
@@ -487,6 +491,7 @@ class _Whole:
         self.shape = (height, width, 3)
 
     def add(self, r0, band):
+        band = band.astype(np.float32, copy=False)
         if self.image is None and r0 == 0 and band.shape == self.shape:
             self.image = band
             return
