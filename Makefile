@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 demo: venv
 	$(PY) -m lightstage_tools.demo --out $(OUT)/demo
 
-# Debian's Chromium, for the relight tool's browser tests (tests/test_view.py)
+# Debian's Chromium, for the relight tool's browser tests (tests/tools/test_view.py)
 browser:
 	command -v chromium >/dev/null || (apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y chromium)
 

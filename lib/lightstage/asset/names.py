@@ -1,7 +1,7 @@
 """The asset's vocabulary: the lightStage schema's names, the files of the field and how
 values are encoded in them; one table, as usdLux's ``UsdLuxTokens``.
 
-- :class:`Tokens`: every property name ``schemas/schema.usda`` declares (tests/test_schema.py
+- :class:`Tokens`: every property name ``schemas/schema.usda`` declares (tests/asset/test_schema.py
   holds the two equal), so no other module spells a ``lightStage:`` name in a literal.
 - :data:`FILES`, :data:`LAYER_FILES`, :data:`PREVIEW_FILES`: every file of the field (and of a
   layer), the attribute naming it and where it goes inside the asset's data folder

@@ -13,7 +13,7 @@ radiance per cell, eq. 4's weights ``W = Lbar dOmega``). For each texel seen fro
   view-dependent factor) and ``slope = sum_l G[:, l] Lbar[l]``, ``G = dD/df c_i dOmega``
   (:func:`chroma_slope_operator`: per texel and light, independent of the view). On the
   simulator's skin, a 60-degree move's shift (2.7% of the relit diffuse) is reproduced to
-  0.06% (L1; tests/test_render_shading.py);
+  0.06% (L1; tests/render/test_render_shading.py);
 * specular: eq. 9 integrated over the sphere by the change of variables ``l_p -> l_q`` (the
   reflection of ``vn`` about ``H`` maps the new lights onto the original ones): each original
   sample ``q`` with a specular part is visited once, its light ``l_p = 2 (H . vn) H - vn`` for

@@ -26,7 +26,7 @@ Each command is also run with the shipped 1k map (the baseline: what the command
 small map).
 
 The light map equals the whole-image projection to float rounding: that is tested, on small
-maps, by ``tests/test_environment.py``. Run alone: ``python -m lightstage_tools.bench --only
+maps, by ``tests/relight/test_environment.py``. Run alone: ``python -m lightstage_tools.bench --only
 envmap``.
 """
 

@@ -1,5 +1,5 @@
 """Starting ``lightstage view`` as a TD would (its own process) and the headless Chromium that
-drives it, for the tests (tests/test_view.py) and the benchmark (benchmarks/bench_view.py)."""
+drives it, for the tests (tests/tools/test_view.py) and the benchmark (benchmarks/bench_view.py)."""
 
 from __future__ import annotations
 

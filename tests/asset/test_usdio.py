@@ -30,7 +30,7 @@ from lightstage.core.writer import OutputRefused
 from lightstage.core.mesh import Mesh
 from lightstage.texture import tangents
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PLUGIN = REPO / "plugins" / "lightStage"
 W, H = 48, 24
 K = 4

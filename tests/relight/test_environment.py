@@ -18,7 +18,7 @@ from lightstage.core import imageio, sphere
 from lightstage.core.basis import LightBasis
 from lightstage.core.errors import EnvironmentMapError
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SHIPPED = sorted(glob.glob(str(REPO / "lib/lightstage/data/envmaps/*.hdr"))
                  + glob.glob("/work/shared/data/envmaps/*.hdr"))
 

@@ -36,7 +36,7 @@ from lightstage.core.metrics import psnr
 from lightstage.relight.weighted_sum import eq4_weights, relight_functions
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 ENVMAPS = sorted(Path(str(resources.files("lightstage") / "data" / "envmaps")).glob("*.hdr"))
 
 

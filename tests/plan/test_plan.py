@@ -85,7 +85,7 @@ def test_a_step_added_to_the_plan_runs_in_both_executors(tmp_path, monkeypatch):
 
 
 def test_readme_shows_the_plan():
-    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     assert plan_table() in readme, "README's table of the plan's steps is out of date"
 
 

@@ -1,6 +1,6 @@
 """The distributed pipeline (the plan's Dask executor) on a real dask.distributed cluster on
 loopback: identical results whatever the workers, a worker killed mid-run, a whole run
-interrupted and resumed. (That its asset equals the in-process commands': tests/test_plan.py.)"""
+interrupted and resumed. (That its asset equals the in-process commands': tests/plan/test_plan.py.)"""
 
 from __future__ import annotations
 
