@@ -34,3 +34,28 @@ def small_capture(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("cap") / "small"
     simulate(SimulationOptions(out=out, grid=(16, 8), size=(96, 64)))
     return out
+
+
+def shared_asset(tmp_path_factory, name: str, *, grid, size, seed: int, workers: int
+                 ) -> tuple[Path, Path]:
+    """``(field, asset)``: a capture simulated at ``grid`` x ``size``, ingested, analysed and
+    published once per test session under ``name``; pytest-xdist workers share it through a
+    lock on the session's folder (tests only read it)."""
+    import fcntl
+    from lightstage.plan import PlanOptions, analyze_field, ingest, publish_field
+    from lightstage.simulate.stage import SimulationOptions, simulate
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent                        # the session's folder, above the workers'
+    root = base / name
+    root.mkdir(exist_ok=True)
+    field, asset = root / "field", root / "assets" / "head.usd"
+    with open(root / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (root / ".done").is_file():
+            cap = simulate(SimulationOptions(out=root / "cap", grid=grid, size=size, seed=seed))
+            ingest(cap, field)
+            analyze_field(field, PlanOptions(workers=workers))
+            assert publish_field(field, asset) == asset
+            (root / ".done").touch()
+    return field, asset

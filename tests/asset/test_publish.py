@@ -7,7 +7,6 @@ during publish leaving the previous asset intact, a plain USD process opening it
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import os
 import shutil
@@ -23,12 +22,13 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+from conftest import shared_asset
 
 from lightstage.relight import environment
 from lightstage.core import imageio
 from lightstage.asset import layout, read, texel_field as texrelight
 from lightstage.core import writer
-from lightstage.plan import PlanOptions, analyze_field, ingest, publish_field
+from lightstage.plan import PlanOptions, ingest, publish_field
 from lightstage.texture.bake import WHITE, Baker
 from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD
 from lightstage.field.store import ReflectanceField
@@ -65,24 +65,9 @@ def folder_digest(folder: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def published(tmp_path_factory):
-    """The default asset of an analysed 64 x 32-grid capture at 160 x 120, two cameras (made
-    once per test session: pytest-xdist workers share it through a lock; tests only read it)."""
-    base = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        base = base.parent                        # the session's folder, above the workers'
-    root = base / "publish-e2e"
-    root.mkdir(exist_ok=True)
-    field, asset = root / "field", root / "assets" / "head.usd"
-    with open(root / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not (root / ".done").is_file():
-            cap = simulate(SimulationOptions(out=root / "cap", grid=(64, 32), size=(160, 120),
-                                             seed=3))
-            ingest(cap, field)
-            analyze_field(field, PlanOptions(workers=2))
-            assert publish_field(field, asset) == asset
-            (root / ".done").touch()
-    return field, asset
+    """The default asset of an analysed 64 x 32-grid capture at 160 x 120, two cameras."""
+    return shared_asset(tmp_path_factory, "publish-e2e", grid=(64, 32), size=(160, 120), seed=3,
+                        workers=2)
 
 
 @pytest.mark.slow

@@ -86,7 +86,7 @@ def test_fig12_left_resynthesised_for_right(tmp_path):
     separated by the analysis, resynthesised for the right camera's view, against the right
     camera's actual functions at the same surface points."""
     from lightstage.core import mesh as meshio
-    from lightstage.plan import PlanOptions, analyze_field
+    from lightstage.plan import analyze_field
     from lightstage.field.store import ReflectanceField
     from lightstage.plan import ingest
     from lightstage.core.raytrace import Tracer

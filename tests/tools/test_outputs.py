@@ -24,7 +24,7 @@ from lightstage.field.store import VERSION, ReflectanceField
 from lightstage.core.errors import FieldError
 from lightstage_tools import cli
 
-DATA = Path(__file__).parents[1] / "lib" / "lightstage" / "data"
+DATA = Path(__file__).resolve().parents[2] / "lib" / "lightstage" / "data"
 ENV = DATA / "envmaps" / "venice_sunset_1k.hdr"
 SEITZ = DATA / "multilight" / "seitz"
 TINY = ["--grid", "8x4", "--size", "32x24", "--cameras", "left:0"]

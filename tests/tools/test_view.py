@@ -8,10 +8,8 @@ simulator's head on a 16 x 8 grid at 160 x 120, analysed and published)."""
 from __future__ import annotations
 
 import base64
-import fcntl
 import json
 import math
-import os
 import subprocess
 import sys
 import urllib.error
@@ -20,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_asset
 
 from lightstage.core import colour, imageio
 from lightstage.relight import environment
@@ -36,25 +35,9 @@ def cli(*args, **kwargs):
 
 @pytest.fixture(scope="module")
 def asset(tmp_path_factory) -> Path:
-    """A published asset of a 16 x 8-grid capture at 160 x 120, two cameras (made once per
-    session; pytest-xdist workers share it through a lock)."""
-    from lightstage.plan import PlanOptions, analyze_field, ingest, publish_field
-    from lightstage.simulate.stage import SimulationOptions, simulate
-    base = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        base = base.parent
-    root = base / "view-asset"
-    root.mkdir(exist_ok=True)
-    with open(root / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not (root / ".done").is_file():
-            cap = simulate(SimulationOptions(out=root / "cap", grid=(16, 8), size=(160, 120),
-                                             seed=1))
-            ingest(cap, root / "field")
-            analyze_field(root / "field", PlanOptions(workers=2))
-            publish_field(root / "field", root / "assets" / "head.usd")
-            (root / ".done").touch()
-    return root / "assets" / "head.usd"
+    """A published asset of a 16 x 8-grid capture at 160 x 120, two cameras."""
+    return shared_asset(tmp_path_factory, "view-asset", grid=(16, 8), size=(160, 120), seed=1,
+                        workers=2)[1]
 
 
 @pytest.fixture(scope="module")

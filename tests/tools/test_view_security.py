@@ -11,7 +11,6 @@ directory written."""
 
 from __future__ import annotations
 
-import fcntl
 import http.client
 import json
 import os
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_asset
 
 from lightstage.core import imageio
 from lightstage_tools.viewer.launch import viewer_process
@@ -35,24 +35,9 @@ SECRET = "SECRET-CONTENT-do-not-echo"
 
 @pytest.fixture(scope="module")
 def asset(tmp_path_factory) -> Path:
-    """A tiny published asset (8 x 4 lights at 48 x 36; xdist workers share it)."""
-    from lightstage.plan import PlanOptions, analyze_field, ingest, publish_field
-    from lightstage.simulate.stage import SimulationOptions, simulate
-    base = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        base = base.parent
-    root = base / "view-security-asset"
-    root.mkdir(exist_ok=True)
-    with open(root / ".lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not (root / ".done").is_file():
-            cap = simulate(SimulationOptions(out=root / "cap", grid=(8, 4), size=(48, 36),
-                                             seed=1))
-            ingest(cap, root / "field")
-            analyze_field(root / "field", PlanOptions(workers=1))
-            publish_field(root / "field", root / "assets" / "head.usd")
-            (root / ".done").touch()
-    return root / "assets" / "head.usd"
+    """A tiny published asset (8 x 4 lights at 48 x 36)."""
+    return shared_asset(tmp_path_factory, "view-security-asset", grid=(8, 4), size=(48, 36),
+                        seed=1, workers=1)[1]
 
 
 @dataclass

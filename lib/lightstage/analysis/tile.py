@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from lightstage.core import brdf, colour
-from lightstage.analysis import shadow, specular
+from lightstage.analysis import specular
 from lightstage.analysis.functions import METHOD_POLARIZED, AnalysisOptions, analyze_functions
 from lightstage.core.basis import LightBasis
 from lightstage.core.skin import WHITE

@@ -37,7 +37,7 @@ from lightstage.core.log import get_logger
 from lightstage.core.mesh import Mesh
 from lightstage.core.raytrace import Tracer
 from lightstage.core.sphere import normalize
-from lightstage.texture.tangents import rasterize_uvs, texel_uvs
+from lightstage.texture.tangents import rasterize_uvs
 
 log = get_logger(__name__)
 
