@@ -522,7 +522,7 @@ KILL_SCRIPT = """
     sys.path.insert(0, {tests!r})
     from lightstage.asset import layout, write
     from lightstage.core import imageio, writer
-    from test_usdio import make_asset_data
+    from test_asset_files import make_asset_data
     phase = sys.argv[2]
     def pause(where):
         print(where, flush=True)
