@@ -14,6 +14,15 @@ A FIELD is a Zarr v3 group (a directory)::
     FIELD/<camera>/mask              bool (H, W): the subject
     FIELD/<camera>/maps/<name>       per-pixel results (analysis: normal, albedo, ...), tiled
     FIELD/<camera>/done/<ty>_<tx>    marker files: tiles completely written (for resuming)
+    FIELD/<camera>/integrity.json    every chunk written: its size and sha256 (see below)
+
+Integrity: when a field is committed (and after analysis writes its maps) every chunk file of
+a camera's arrays is recorded in ``<camera>/integrity.json`` with its size and sha256. Every
+read checks that the chunks it needs which are recorded are present and of their recorded size
+(a stat per chunk: cheap enough for streaming relights) and raises :class:`FieldError` naming
+the chunk file otherwise; a chunk that was never written (a tile of fill values, outside the
+subject) reads as zeros. :meth:`ReflectanceField.verify` checks the checksums too. Fields
+written before the record existed still open, with a warning that they carry no checksums.
 
 Reading is lazy, tile by tile: memory is bounded by the tile size, not the capture size.
 After ingest the field is "as if lit by white light" (the light colour is divided out), in the
@@ -22,7 +31,11 @@ camera's scene-linear colour space, with the spec's radiometric convention.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 import mmap
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +55,11 @@ VERSION = 1
 #: core.writer's marker kind of an ingested field (a clothing field has its own).
 OUTPUT_KIND = "field"
 DEFAULT_TILE = 32
+#: a camera's record of its written chunks (sizes and sha256), beside its zarr.json
+INTEGRITY = "integrity.json"
+
+log = logging.getLogger(__name__)
+_WARNED: set[str] = set()      # fields warned about (once per process) for carrying no record
 
 
 @dataclass(frozen=True)
@@ -93,8 +111,13 @@ class ReflectanceField:
         self.basis = LightBasis.from_dict(attrs["basis"])
         self.tile = int(attrs["tile"])
         self._cameras: dict[str, Camera] = {}
+        self._integrity: dict[str, dict | None] = {}
         for name in attrs.get("cameras", []):
-            self._cameras[name] = Camera.from_dict(dict(group[name].attrs)["camera"])
+            try:
+                self._cameras[name] = Camera.from_dict(dict(group[name].attrs)["camera"])
+            except Exception as e:   # a damaged or missing camera zarr.json
+                raise FieldError(self.path / name / "zarr.json",
+                                 f"cannot read camera {name!r}: {e}") from None
 
     # -- opening and creating ------------------------------------------------------------------
     @classmethod
@@ -116,7 +139,14 @@ class ReflectanceField:
                              f"lightstage reads version {VERSION} (ingest the capture again)")
         if not attrs.get("complete", False):
             raise FieldError(path, "field is incomplete (an interrupted ingest?)")
-        return cls(path, group)
+        field = cls(path, group)
+        unrecorded = [n for n in field.cameras if field._index(n) is None]
+        if unrecorded and str(path.resolve()) not in _WARNED:
+            _WARNED.add(str(path.resolve()))
+            log.warning("%s: written before integrity records (camera(s) %s): its chunks carry "
+                        "no sizes or checksums, missing chunks cannot be told from empty tiles",
+                        path, ", ".join(unrecorded))
+        return field
 
     @classmethod
     def create(cls, path, basis: LightBasis, *, tile: int = DEFAULT_TILE,
@@ -153,6 +183,8 @@ class ReflectanceField:
         """Mark the field complete and swap it in; returns its final path."""
         # re-read first: other handles (the plan's steps) may have written attributes since
         self._group = zarr.open_group(str(self.path), mode="r+", zarr_format=3)
+        for name in self._group.attrs.get("cameras", []):
+            self.record_integrity(name)
         self._group.attrs["complete"] = True
         if self._output is None:
             return self.path
@@ -232,10 +264,124 @@ class ReflectanceField:
         except KeyError:
             raise FieldError(self.path, f"camera {name!r} has no {key!r} (run the step that "
                              "writes it)") from None
+        except Exception as e:   # a damaged array zarr.json
+            raise FieldError(self.path / name / key / "zarr.json",
+                             f"cannot open array: {e}") from None
 
     def read_tile(self, name: str, tile: Tile) -> np.ndarray:
         """Reflectance functions of a tile, ``float32 (h, w, n_lights, 3)``."""
-        return np.asarray(self._array(name, "reflectance")[tile.y0:tile.y1, tile.x0:tile.x1])
+        arr = self._array(name, "reflectance")
+        return self._read(name, "reflectance", arr, (slice(tile.y0, tile.y1),
+                                                     slice(tile.x0, tile.x1)))
+
+    # -- integrity -----------------------------------------------------------------------------
+    def _index(self, name: str) -> dict | None:
+        """The camera's record of written chunks ``{array: {chunk key: [size, sha256]}}``, or
+        None for a field written before the record existed (cached)."""
+        if name not in self._integrity:
+            p = self.path / name / INTEGRITY
+            if not p.exists():
+                self._integrity[name] = None
+            else:
+                try:
+                    doc = json.loads(p.read_text())
+                    arrays = doc["arrays"]
+                    if not isinstance(arrays, dict) or not all(
+                            isinstance(v, dict) for v in arrays.values()):
+                        raise ValueError("'arrays' is not a mapping of mappings")
+                except Exception as e:
+                    raise FieldError(p, f"damaged integrity record: {e}") from None
+                self._integrity[name] = arrays
+        return self._integrity[name]
+
+    def record_integrity(self, name: str, arrays=None) -> None:
+        """Record the size and sha256 of every chunk file of the camera's arrays (``arrays``:
+        relative array paths or prefixes such as ``"maps"`` to re-record, keeping the others; None:
+        all of them) in ``<camera>/integrity.json``."""
+        cam_dir = self.path / name
+        old = {} if arrays is None else dict(self._read_index_file(name) or {})
+        found = {}
+        for meta in sorted(cam_dir.rglob("zarr.json")):
+            rel = meta.parent.relative_to(cam_dir).as_posix()
+            if rel == "." or not (meta.parent / "c").is_dir() and not _is_array(meta):
+                continue
+            if arrays is not None and not any(rel == a or rel.startswith(a + "/")
+                                              for a in arrays):
+                continue
+            chunks = {}
+            c = meta.parent / "c"
+            if c.is_dir():
+                for f in sorted(c.rglob("*")):
+                    if f.is_file():
+                        chunks[f.relative_to(c).as_posix()] = [f.stat().st_size, _sha256(f)]
+            found[rel] = chunks
+        if arrays is not None:
+            for rel in list(old):
+                if any(rel == a or rel.startswith(a + "/") for a in arrays):
+                    del old[rel]
+        old.update(found)
+        tmp = cam_dir / (INTEGRITY + ".tmp")
+        tmp.write_text(json.dumps({"version": 1, "hash": "sha256", "arrays": old},
+                                  sort_keys=True))
+        os.replace(tmp, cam_dir / INTEGRITY)
+        self._integrity.pop(name, None)
+
+    def _read_index_file(self, name: str):
+        try:
+            return self._index(name)
+        except FieldError:
+            return None
+
+    def _check_chunks(self, name: str, key: str, arr, region) -> None:
+        """Every recorded chunk of ``region`` (a tuple of slices over the first axes) is
+        present and of its recorded size, else FieldError naming the chunk file."""
+        index = self._index(name)
+        if index is None:
+            return
+        recorded = index.get(key)
+        if recorded is None:
+            return          # an array made after the record (being written): nothing to check
+        ranges = []
+        for axis, n in enumerate(arr.shape):
+            csize = arr.chunks[axis]
+            sl = region[axis] if axis < len(region) else slice(None)
+            start, stop, _ = sl.indices(n)
+            if stop <= start:
+                return
+            ranges.append(range(start // csize, (stop - 1) // csize + 1))
+        base = self.path / name / key / "c"
+        for coords in np.ndindex(*[len(r) for r in ranges]):
+            ck = "/".join(str(r[i]) for r, i in zip(ranges, coords))
+            entry = recorded.get(ck)
+            if entry is None:
+                continue    # never written: fill values
+            _check_size(base / ck, entry[0])
+
+    def _read(self, name: str, key: str, arr, region) -> np.ndarray:
+        self._check_chunks(name, key, arr, region)
+        try:
+            return np.asarray(arr[region])
+        except Exception as e:   # a damaged chunk zarr cannot decode
+            raise FieldError(self.path / name / key, f"cannot read chunk data: {e}") from None
+
+    def verify(self) -> list[str]:
+        """Check every recorded chunk of every camera: present, of its size and its sha256.
+        Raises FieldError naming the first bad chunk; returns warnings (no record)."""
+        warnings = []
+        for name in self.cameras:
+            index = self._index(name)
+            if index is None:
+                warnings.append(f"camera {name!r}: no integrity record (written before it "
+                                "existed): no checksums to check")
+                continue
+            for key, chunks in sorted(index.items()):
+                base = self.path / name / key / "c"
+                for ck, (size, digest) in sorted(chunks.items()):
+                    _check_size(base / ck, size)
+                    if _sha256(base / ck) != digest:
+                        raise FieldError(base / ck, "chunk checksum mismatch (sha256): the "
+                                                    "file was changed or damaged")
+        return warnings
 
     def tile_view(self, name: str, tile: Tile) -> np.ndarray:
         """Like :meth:`read_tile`, without a copy where possible: an uncompressed chunk is
@@ -245,17 +391,37 @@ class ReflectanceField:
         if raw:
             chunk = self._chunk_path(name, tile)
             h, w = tile.shape
-            if chunk.is_file():
-                return _map_chunk(chunk, arr.chunks)[:h, :w]
-            # Zarr writes no chunk that holds only the fill value (0): an empty tile
-            return np.zeros((h, w) + tuple(arr.shape[2:]), np.float32)
+            expected = int(np.prod(arr.chunks)) * 4
+            index = self._index(name)
+            entry = None if index is None else index.get("reflectance", {}).get(
+                f"{tile.ty}/{tile.tx}/0/0")
+            if entry is not None:
+                expected = entry[0]
+            try:
+                size = os.stat(chunk).st_size
+            except FileNotFoundError:
+                if entry is not None:
+                    raise FieldError(chunk, f"chunk missing (recorded as written, {expected} "
+                                            "bytes): the field is damaged") from None
+                # Zarr writes no chunk that holds only the fill value (0): an empty tile
+                return np.zeros((h, w) + tuple(arr.shape[2:]), np.float32)
+            if size != expected or size != int(np.prod(arr.chunks)) * 4:
+                raise FieldError(chunk, f"chunk is {size} bytes, expected {expected}: the "
+                                        "field is damaged (truncated or extended)")
+            return _map_chunk(chunk, arr.chunks)[:h, :w]
         return self.read_tile(name, tile)
 
     def tile_is_empty(self, name: str, tile: Tile) -> bool:
         """Whether a tile holds only zeros (no chunk was written for it), when the store says
         so cheaply (uncompressed chunks); False when it cannot tell."""
         _, raw = self._reflectance(name)
-        return raw and not self._chunk_path(name, tile).is_file()
+        if not raw or self._chunk_path(name, tile).is_file():
+            return False
+        index = self._index(name)
+        if index is not None and f"{tile.ty}/{tile.tx}/0/0" in index.get("reflectance", {}):
+            raise FieldError(self._chunk_path(name, tile), "chunk missing (recorded as "
+                                                           "written): the field is damaged")
+        return True
 
     def _chunk_path(self, name: str, tile: Tile) -> Path:
         return self.path / name / "reflectance" / "c" / str(tile.ty) / str(tile.tx) / "0" / "0"
@@ -280,13 +446,13 @@ class ReflectanceField:
     # -- per-camera arrays ---------------------------------------------------------------------
     def valid(self, name: str) -> np.ndarray:
         """Lights usable for analysis (not declared invalid, no flare, no bar)."""
-        return np.asarray(self._array(name, "valid")[:])
+        return self._read(name, "valid", self._array(name, "valid"), (slice(None),))
 
     def set_valid(self, name: str, valid: np.ndarray) -> None:
         self._array(name, "valid")[:] = np.asarray(valid, dtype=bool)
 
     def mask(self, name: str) -> np.ndarray:
-        return np.asarray(self._array(name, "mask")[:])
+        return self._read(name, "mask", self._array(name, "mask"), (slice(None), slice(None)))
 
     def write_mask(self, name: str, tile: Tile, mask: np.ndarray) -> None:
         self._array(name, "mask")[tile.y0:tile.y1, tile.x0:tile.x1] = mask
@@ -307,9 +473,14 @@ class ReflectanceField:
                               chunks=(self.tile, self.tile) + tuple(channels), dtype=dtype,
                               fill_value=fill_value, compressors="auto" if compress else None,
                               zarr_format=3)
+        if (self.path / name / INTEGRITY).exists():     # the old map's chunks are gone
+            self.record_integrity(name, arrays=[f"maps/{key}"])
 
     def has_map(self, name: str, key: str) -> bool:
         g = self._group[name]
+        if (self.path / name / "maps" / key / "zarr.json").is_file():
+            self._map(name, key)            # present: a damaged one is an error, not absent
+            return True
         return "maps" in g and key in g["maps"]
 
     def write_map(self, name: str, key: str, tile: Tile | None, data: np.ndarray) -> None:
@@ -321,17 +492,23 @@ class ReflectanceField:
 
     def read_map(self, name: str, key: str, tile: Tile | None = None) -> np.ndarray:
         arr = self._map(name, key)
-        if tile is None:
-            return np.asarray(arr[:])
-        return np.asarray(arr[tile.y0:tile.y1, tile.x0:tile.x1])
+        region = ((slice(None), slice(None)) if tile is None
+                  else (slice(tile.y0, tile.y1), slice(tile.x0, tile.x1)))
+        return self._read(name, f"maps/{key}", arr, region)
 
     def _map(self, name: str, key: str):
         self.camera(name)
         g = self._group[name]
-        if "maps" not in g or key not in g["maps"]:
-            raise FieldError(self.path, f"camera {name!r} has no map {key!r} (run "
-                             "'lightstage analyze' first)")
-        return g["maps"][key]
+        try:
+            if "maps" not in g or key not in g["maps"]:
+                raise FieldError(self.path, f"camera {name!r} has no map {key!r} (run "
+                                 "'lightstage analyze' first)")
+            return g["maps"][key]
+        except FieldError:
+            raise
+        except Exception as e:   # a damaged array zarr.json
+            raise FieldError(self.path / name / "maps" / key / "zarr.json",
+                             f"cannot open array: {e}") from None
 
     # -- geometry ------------------------------------------------------------------------------
     def set_geometry(self, source: Path) -> None:
@@ -367,6 +544,32 @@ def _map_chunk(path: Path, shape) -> np.ndarray:
     with open(path, "rb") as f:
         m = mmap.mmap(f.fileno(), 0, flags=flags, prot=mmap.PROT_READ)
     return np.frombuffer(m, dtype="<f4").reshape(shape)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_size(path: Path, size: int) -> None:
+    try:
+        actual = os.stat(path).st_size
+    except FileNotFoundError:
+        raise FieldError(path, f"chunk missing (recorded as written, {size} bytes): the "
+                               "field is damaged") from None
+    if actual != size:
+        raise FieldError(path, f"chunk is {actual} bytes, recorded as {size}: the field is "
+                               "damaged (truncated or extended)")
+
+
+def _is_array(meta: Path) -> bool:
+    try:
+        return json.loads(meta.read_text()).get("node_type") == "array"
+    except Exception:
+        return False
 
 
 def _is_raw(arr) -> bool:

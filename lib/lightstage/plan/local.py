@@ -128,6 +128,9 @@ def analyze_field(field_path, options: PlanOptions | None = None, plan=PLAN) -> 
                       options=options, executor=EXECUTOR,
                       epoch=os.environ.get("SOURCE_DATE_EPOCH"))
     run_local(stage_steps(plan, ANALYZE), context)
+    done = ReflectanceField.open(field_path, mode="r+")
+    for c in cameras(context, ANALYZE):
+        done.record_integrity(c, arrays=["maps"])     # the new maps' sizes and checksums
     field = ReflectanceField.open(field_path)
     return {c: field.camera_attrs(c).get("analysis", {}) for c in cameras(context, ANALYZE)}
 

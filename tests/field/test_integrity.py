@@ -1,0 +1,150 @@
+"""Field integrity: a damaged chunk or array metadata is an error naming the file, never zeros
+or a traceback; a tile never written still reads as zeros; old fields (no record) still open."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lightstage.core import imageio
+from lightstage.core.errors import FieldError
+from lightstage.field.store import INTEGRITY, ReflectanceField
+from lightstage_tools.cli import main
+
+CHUNK = Path("left/reflectance/c/0/1/0/0")
+MASK = Path("left/mask/c/0/1")
+MAP = Path("left/maps/normal/c/0/1/0")
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """A tiny analysed field and an environment map, made once for the module."""
+    from lightstage.plan import PlanOptions, analyze_field, ingest
+    from lightstage.simulate.stage import SimulationOptions, simulate
+    root = tmp_path_factory.mktemp("integrity")
+    cap = simulate(SimulationOptions(out=root / "cap", grid=(8, 4), size=(48, 32)))
+    field = ingest(cap, root / "field")
+    analyze_field(field, PlanOptions(workers=1))
+    env = root / "env.exr"
+    imageio.write_image(env, np.ones((16, 32, 3), np.float32))
+    return Path(field), env
+
+
+@pytest.fixture
+def field(base, tmp_path):
+    copy = tmp_path / "field"
+    shutil.copytree(base[0], copy)
+    return copy
+
+
+def _damage(path: Path, how: str) -> None:
+    if how == "delete":
+        path.unlink()
+    elif how == "truncate":
+        os.truncate(path, path.stat().st_size // 2)
+    elif how == "empty":
+        os.truncate(path, 0)
+    elif how == "extend":
+        with open(path, "ab") as f:
+            f.write(b"\0" * 100)
+    elif how == "garbage":
+        path.write_bytes(b"\x00garbage{")
+
+
+def _run(argv, capsys):
+    code = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out + out.err
+
+
+def _relight(field, env, tmp_path):
+    return ["relight", field, "--env", env, "--out", tmp_path / "out.exr"]
+
+
+def _analyze(field, env, tmp_path):
+    return ["analyze", field]
+
+
+def _publish(field, env, tmp_path):
+    return ["publish", field, "--out", tmp_path / "asset" / "head.usd"]
+
+
+@pytest.mark.parametrize("how", ["delete", "truncate", "empty", "extend"])
+@pytest.mark.parametrize("command", [_relight, _analyze, _publish])
+def test_damaged_reflectance_chunk(base, field, tmp_path, capsys, how, command):
+    _damage(field / CHUNK, how)
+    code, text = _run(command(field, base[1], tmp_path), capsys)
+    assert code == 2, text
+    assert str(field / CHUNK) in text
+    assert "Traceback" not in text
+
+
+@pytest.mark.parametrize("piece,how,command", [
+    (MASK, "delete", _analyze), (MASK, "delete", _publish), (MASK, "truncate", _analyze),
+    (MAP, "delete", _publish), (MAP, "truncate", _publish), (MAP, "extend", _publish),
+    (Path("left/reflectance/zarr.json"), "garbage", _relight),
+    (Path("left/reflectance/zarr.json"), "garbage", _analyze),
+    (Path("left/mask/zarr.json"), "garbage", _publish),
+    (Path("left/maps/normal/zarr.json"), "garbage", _publish),
+    (Path("left/zarr.json"), "garbage", _relight),
+    (Path("left") / INTEGRITY, "garbage", _relight),
+])
+def test_damaged_pieces(base, field, tmp_path, capsys, piece, how, command):
+    _damage(field / piece, how)
+    code, text = _run(command(field, base[1], tmp_path), capsys)
+    assert code == 2, text
+    assert str(field / piece) in text
+    assert "Traceback" not in text
+
+
+def test_undamaged_copy_works(base, field, tmp_path, capsys):
+    code, text = _run(_relight(field, base[1], tmp_path), capsys)
+    assert code == 0, text
+    assert "WARNING" not in text
+    assert ReflectanceField.open(field).verify() == []
+
+
+def test_verify_finds_changed_bytes(field):
+    chunk = field / CHUNK
+    data = bytearray(chunk.read_bytes())
+    data[100] ^= 0xFF                      # same size: only the checksum tells
+    chunk.write_bytes(bytes(data))
+    f = ReflectanceField.open(field)
+    f.tile_view("left", f.tiles("left")[1])        # the per-read check is size only
+    with pytest.raises(FieldError) as e:
+        f.verify()
+    assert str(chunk) in str(e.value) and "checksum" in str(e.value)
+
+
+def test_tile_never_written_reads_as_zeros(field):
+    # a tile of fill values has no chunk and no record (outside the subject)
+    (field / CHUNK).unlink()
+    index = json.loads((field / "left" / INTEGRITY).read_text())
+    del index["arrays"]["reflectance"]["0/1/0/0"]
+    (field / "left" / INTEGRITY).write_text(json.dumps(index))
+    f = ReflectanceField.open(field)
+    tile = f.tiles("left")[1]
+    assert f.tile_is_empty("left", tile)
+    assert not f.tile_view("left", tile).any()
+    assert not f.read_tile("left", tile).any()
+    assert f.tile_view("left", f.tiles("left")[0]).any()
+
+
+def test_old_field_without_record_opens_with_warning(field, caplog):
+    for p in field.glob("*/" + INTEGRITY):
+        p.unlink()
+    with caplog.at_level(logging.WARNING, logger="lightstage.field.store"):
+        f = ReflectanceField.open(field)
+    assert "no sizes or checksums" in caplog.text
+    assert f.tile_view("left", f.tiles("left")[0]).any()
+    assert f.verify()                       # warnings: nothing to check
+    # a truncated raw chunk is still refused by its size
+    _damage(field / CHUNK, "truncate")
+    with pytest.raises(FieldError, match="bytes"):
+        f.tile_view("left", f.tiles("left")[1])
