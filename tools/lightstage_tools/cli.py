@@ -5,9 +5,11 @@ on print ``path: problem`` and exit with status 2."""
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import re
 import sys
+import traceback
 
 from lightstage.core.errors import LightstageError
 from lightstage.core import log
@@ -82,7 +84,40 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"lightstage {args.command}: interrupted", file=sys.stderr)
         return 130
+    except OSError as e:
+        if e.errno not in _DISK_ERRORS:
+            return _unexpected(args, e)
+        # a full disk wherever it happens (the writers clean up what they had begun)
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"lightstage {args.command}: error: {where}cannot write: "
+              f"{_DISK_ERRORS[e.errno]}", file=sys.stderr)
+        _traceback_if_verbose(args)
+        return 2
+    except Exception as e:  # noqa: BLE001: the user gets one line, -v gets the traceback
+        return _unexpected(args, e)
     return int(result or 0)
+
+
+_DISK_ERRORS = {errno.ENOSPC: "disk full (no space left on device)",
+                errno.EDQUOT: "disk quota exceeded",
+                errno.EFBIG: "file too large for the file system"}
+
+
+def _traceback_if_verbose(args) -> None:
+    if getattr(args, "verbose", 0):
+        traceback.print_exc()
+
+
+def _unexpected(args, e: BaseException) -> int:
+    """An error that is not one of ours: one line (exit 1); ``-v`` shows the traceback."""
+    text = " ".join(str(e).split())[:300]
+    print(f"lightstage {args.command}: internal error: {type(e).__name__}"
+          f"{': ' + text if text else ''}", file=sys.stderr)
+    if getattr(args, "verbose", 0):
+        traceback.print_exc()
+    else:
+        print(f"lightstage {args.command}: run with -v to see the traceback", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

@@ -43,6 +43,11 @@ DEFAULT_COLOR_SPACE = "Linear Rec.709 (sRGB)"
 SATURATION_WARN_FRACTION = 0.02
 #: A normalised integer code at or above this value counts as saturated (clipped).
 SATURATION_LEVEL = 0.999
+#: The largest camera width or height accepted (sizes are checked against the frames too).
+MAX_SIDE = 1 << 16
+#: The longest file or folder name (bytes) and path the file systems we write to accept.
+MAX_NAME_BYTES = 255
+MAX_PATH_BYTES = 4000
 
 _TOP_KEYS = {"format", "version", "subject", "lights", "cameras", "frames", "exposures",
              "polarized", "geometry", "projection"}
@@ -195,13 +200,29 @@ class Capture:
         return list(dict.fromkeys(out))
 
     def check_frames_exist(self) -> None:
-        """Fail early, before any processing, when a frame of any pass is missing."""
+        """Fail early, before any processing (and before anything is allocated for the sizes
+        the manifest declares), when a frame of any pass is missing, or when the first frame
+        of a pass, the flat field, dark frame or mask is not the camera's declared size (every
+        other frame is checked as it is read)."""
         for cam in self.cameras:
             for pattern in self.patterns():
                 for i in range(self.n_lights):
                     path = self.frame_path(cam.name, i, pattern)
                     if not path.is_file():
                         raise CaptureError(path, f"frame missing (camera {cam.name!r}, light {i})")
+                self.check_image_size(cam.name, self.frame_path(cam.name, 0, pattern), "frame")
+            for what, path in (("flat field", cam.flat_field), ("dark frame", cam.dark_frame),
+                               ("mask", cam.mask)):
+                if path is not None:
+                    self.check_image_size(cam.name, path, what)
+
+    def check_image_size(self, camera: str, path: Path, what: str) -> None:
+        """The header of ``path`` must give ``camera``'s declared size (pixels are not read)."""
+        cam = self.camera(camera).camera
+        info = imageio.image_info(path, CaptureError)
+        if (info.width, info.height) != (cam.width, cam.height):
+            raise CaptureError(path, f"{what} is {info.width}x{info.height}, camera {camera!r} "
+                               f"is declared {cam.width}x{cam.height} in {self.manifest_path}")
 
 
 # --- loading ---------------------------------------------------------------------------------
@@ -220,6 +241,12 @@ def load(path) -> Capture:
             manifest = json.load(f)
     except json.JSONDecodeError as e:
         raise CaptureError(manifest_path, f"not valid JSON: {e}") from None
+    except RecursionError:
+        raise CaptureError(manifest_path, "not a usable manifest: JSON nested too deeply") from None
+    except UnicodeDecodeError as e:
+        raise CaptureError(manifest_path, f"not UTF-8 text: {e.reason} at byte {e.start}") from None
+    except ValueError as e:       # e.g. an integer of more digits than Python converts
+        raise CaptureError(manifest_path, f"not a usable manifest: {e}") from None
     except OSError as e:
         raise CaptureError(manifest_path, f"cannot read: {e.strerror}") from None
     return parse(manifest, root)
@@ -338,6 +365,8 @@ def parse(manifest: dict, root: Path) -> Capture:
         if geometry.suffix.lower() not in (".obj", ".ply", ".usd", ".usda", ".usdc", ".usdz",
                                            ".glb", ".gltf"):
             raise CaptureError(geometry, f"unsupported geometry format {geometry.suffix!r}")
+        if geometry.suffix.lower() in (".usd", ".usda", ".usdc", ".usdz"):
+            check_usd_inside(root, geometry)
     subject = m.string(manifest.get("subject", ""), "subject")
     # every frame pattern must stay inside the capture for every camera (files are checked
     # again, symlinks included, as they are read)
@@ -358,11 +387,18 @@ def _parse_camera(m: "_Checker", c, k: int, n_lights: int, root: Path, top_proje
     name = m.string(c["name"], f"{where}.name")
     if not name or "/" in name or "\\" in name or name in (".", ".."):
         m.fail(f"'{where}.name' {name!r} is not a usable folder name")
+    if any(ord(ch) < 32 or ord(ch) == 127 for ch in name):
+        m.fail(f"'{where}.name' {name!r} has a NUL or control character")
+    if len(name.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES - 32:
+        m.fail(f"'{where}.name' is {len(name)} characters long; a camera name names folders "
+               f"and files, at most {MAX_NAME_BYTES - 32} bytes")
     where = f"camera {name!r}"
     width = m.integer(c["width"], f"{where} width")
     height = m.integer(c["height"], f"{where} height")
     if width < 1 or height < 1:
         m.fail(f"{where} has size {width}x{height}")
+    if width > MAX_SIDE or height > MAX_SIDE:
+        m.fail(f"{where} has size {width}x{height}; the largest supported side is {MAX_SIDE}")
     K = m.matrix(c["K"], f"{where} K", rows=3, cols=3)
     if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
         m.fail(f"{where} K is not an upper-triangular intrinsics matrix with fx, fy > 0")
@@ -407,6 +443,8 @@ def _parse_camera(m: "_Checker", c, k: int, n_lights: int, root: Path, top_proje
         if len(inv) and (inv.min() < 0 or inv.max() >= n_lights):
             m.fail(f"{where} invalid_lights has an index outside 0..{n_lights - 1}")
         invalid = tuple(sorted(set(int(i) for i in inv)))
+        if len(invalid) == n_lights:
+            m.fail(f"{where} invalid_lights lists every light; at least one must be usable")
     return CameraSpec(camera, encoding, color_space, flat, dark, invalid, mask)
 
 
@@ -468,7 +506,17 @@ def read_response_csv(path: Path) -> np.ndarray:
 
 
 def resolve_inside(root: Path, rel: str, manifest: Path, what: str) -> Path:
-    """``root / rel``, refusing paths that escape ``root`` (``..``, absolute paths, symlinks)."""
+    """``root / rel``, refusing paths that escape ``root`` (``..``, absolute paths, symlinks),
+    and names no file system takes (a NUL, a name over 255 bytes, a path too long)."""
+    if "\x00" in rel:
+        raise CaptureError(manifest, f"{what} path {rel!r} has a NUL character")
+    long = [part for part in rel.split("/")
+            if len(part.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES]
+    if long:
+        raise CaptureError(manifest, f"{what} path has a name of {len(long[0])} characters "
+                           f"({long[0][:40]!r}...); file names are at most {MAX_NAME_BYTES} bytes")
+    if len(os.fsencode(os.path.join(root, rel))) > MAX_PATH_BYTES:
+        raise CaptureError(manifest, f"{what} path {rel[:60]!r}... is too long")
     if os.path.isabs(rel):
         raise CaptureError(manifest, f"{what} path {rel!r} is absolute; manifest paths are "
                            "relative to the capture directory")
@@ -478,6 +526,73 @@ def resolve_inside(root: Path, rel: str, manifest: Path, what: str) -> Path:
     if os.path.commonpath([real_root, real]) != real_root:
         raise CaptureError(manifest, f"{what} path {rel!r} escapes the capture directory")
     return candidate
+
+
+def check_usd_inside(root: Path, path: Path) -> None:
+    """A USD file of the capture must be self-contained: every layer of its layer stack
+    (sublayers), every reference and payload, and every asset path (textures, ...) of every
+    layer it brings in must resolve to a file inside the capture folder, as every other path
+    of a capture must. USD composition would otherwise get around that confinement."""
+    from pxr import Sdf, Tf, UsdUtils  # here: only USD geometry needs USD
+    real_root = os.path.realpath(root)
+
+    def inside(p: str) -> bool:
+        real = os.path.realpath(p)
+        return os.path.commonpath([real_root, real]) == real_root
+
+    try:
+        layer = Sdf.Layer.FindOrOpen(os.fspath(path))
+    except Tf.ErrorException as e:
+        raise CaptureError(path, f"geometry is not a readable USD layer: "
+                           f"{_tf_message(e)}") from None
+    if layer is None:
+        raise CaptureError(path, "geometry is not a readable USD layer")
+    # the raw paths as written, layer by layer (so the message names the culprit as written)
+    seen, todo = set(), [layer]
+    while todo:
+        lay = todo.pop()
+        if lay.identifier in seen:
+            continue
+        seen.add(lay.identifier)
+        where = lay.realPath or lay.identifier
+        if lay.realPath and not inside(lay.realPath):
+            raise CaptureError(path, f"geometry brings in the layer {where!r}, outside the "
+                               "capture directory")
+        for raw in lay.GetExternalReferences():
+            if not raw:
+                continue
+            resolved = lay.ComputeAbsolutePath(raw)
+            if "://" in resolved or not inside(resolved.split("[")[0]):
+                raise CaptureError(path, f"{os.path.basename(where)} refers to {raw!r}, outside "
+                                   "the capture directory (USD sublayers, references, payloads "
+                                   "and asset paths must stay inside the capture)")
+            try:
+                child = Sdf.Layer.FindOrOpen(resolved)
+            except Tf.ErrorException:
+                child = None
+            if child is not None:
+                todo.append(child)
+    # and what USD itself resolves (asset paths of every layer included)
+    try:
+        layers, assets, unresolved = UsdUtils.ComputeAllDependencies(os.fspath(path))
+    except Tf.ErrorException as e:
+        raise CaptureError(path, f"geometry's USD dependencies cannot be computed: "
+                           f"{_tf_message(e)}") from None
+    for lay in layers:
+        if lay.realPath and not inside(lay.realPath.split("[")[0]):
+            raise CaptureError(path, f"geometry brings in the layer {lay.realPath!r}, outside "
+                               "the capture directory")
+    for asset in assets:
+        if not inside(str(asset).split("[")[0]):
+            raise CaptureError(path, f"geometry refers to the asset {str(asset)!r}, outside the "
+                               "capture directory")
+    if unresolved:
+        first = str(unresolved[0])
+        if not inside(first.split("[")[0]):
+            raise CaptureError(path, f"geometry refers to {first!r}, outside the capture "
+                               "directory (USD asset paths must stay inside the capture)")
+        raise CaptureError(path, f"geometry refers to {str(unresolved[0])!r}, which does not "
+                           "resolve to a file in the capture directory")
 
 
 def _duplicate(directions: np.ndarray, tol: float = 1e-6):
@@ -564,3 +679,11 @@ class _Checker:
         except (ValueError, KeyError, IndexError) as e:
             self.fail(f"'{where}' pattern {v!r} cannot be formatted: {e}")
         return v
+
+
+def _tf_message(e) -> str:
+    """The useful part of a USD (Tf) error: the text after its source location, one line."""
+    text = " ".join(str(e).split())
+    if " : " in text:
+        text = text.split(" : ", 1)[1]
+    return text.strip("'\" ")[:300]

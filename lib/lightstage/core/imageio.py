@@ -23,6 +23,15 @@ import OpenImageIO as oiio
 from lightstage.core import writer
 from lightstage.core.errors import LightstageError
 
+# OpenImageIO would print errors nobody retrieved when the process exits, after our own message
+oiio.attribute("oiio:print_uncaught_errors", 0)
+
+
+def _one_line(text: str) -> str:
+    """An OpenImageIO error (often several lines, repeating) as one line for our message."""
+    lines = list(dict.fromkeys(line.strip() for line in (text or "").splitlines() if line.strip()))
+    return "; ".join(lines)[:500]
+
 
 @dataclass
 class ImageInfo:
@@ -40,7 +49,7 @@ def image_info(path, error=LightstageError) -> ImageInfo:
     """Header of an image file without reading its pixels."""
     inp = oiio.ImageInput.open(os.fspath(path))
     if inp is None:
-        raise error(path, f"cannot open image: {oiio.geterror() or 'unreadable'}")
+        raise error(path, f"cannot open image: {_one_line(oiio.geterror()) or 'unreadable'}")
     try:
         spec = inp.spec()
         attrs = {a.name: a.value for a in spec.extra_attribs}
@@ -68,12 +77,14 @@ def read_image(path, error=LightstageError, channels: int | None = None, *,
         raise error(path, "file not found")
     inp = oiio.ImageInput.open(path)
     if inp is None:
-        raise error(path, f"cannot read image: {oiio.geterror() or 'unreadable'}")
+        raise error(path, f"cannot read image: {_one_line(oiio.geterror()) or 'unreadable'}")
     try:
         spec = inp.spec()
         pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio_type)
         if pixels is None:
-            raise error(path, f"cannot read pixels: {inp.geterror() or 'truncated file'}")
+            problem = inp.geterror() or oiio.geterror() or "truncated file"
+            oiio.geterror()   # nothing left pending, which OpenImageIO would print at exit
+            raise error(path, f"cannot read pixels: {_one_line(problem)}")
         attrs = {a.name: a.value for a in spec.extra_attribs}
         info = ImageInfo(spec.width, spec.height, spec.nchannels, str(spec.format),
                          list(spec.channelnames), attrs)

@@ -93,7 +93,25 @@ class FrameDecoder:
             merged = total / np.maximum(weight, 1e-30)
             merged[none] = shortest[1][none]
             total = merged
-        frame = self.undistort(total.astype(np.float32))
-        frame /= (self.cap.intensity[light] * self.cap.color).astype(np.float32)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is refused just below
+            frame = self.undistort(total.astype(np.float32))
+            frame /= (self.cap.intensity[light] * self.cap.color).astype(np.float32)
+        self._check_range(frame, light)
         return frame
+
+    def _check_range(self, frame: np.ndarray, light: int) -> None:
+        """Refuse a frame whose calibrated values overflow float32 (a finite code divided by
+        a small intensity, a flat field or an exposure stop), or come so near its limit that
+        a sum over the lights would: the field would hold Inf."""
+        limit = np.finfo(np.float32).max / max(self.cap.n_lights, 1)
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.abs(frame) <= limit)
+        if bad.any():
+            y, x = np.argwhere(bad.any(axis=-1))[0]
+            path = self.cap.frame_path(self.spec.name, light, self.cap.exposures[0].frames)
+            raise CaptureError(path, f"{int(bad.any(axis=-1).sum())} pixel(s) overflow after "
+                               f"calibration (pixel x={x}, y={y} becomes {frame[y, x].max():.3g}; "
+                               f"intensity {self.cap.intensity[light].tolist()}, the limit is "
+                               f"{limit:.3g}, float32's largest value over {self.cap.n_lights} "
+                               "lights)")
 

@@ -20,6 +20,7 @@ by one frame and then by one pixel tile:
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -192,6 +193,12 @@ def unusable_lights(layout: CameraLayout, cap: Capture, thumbs: np.ndarray,
     valid = ~declared
     for kind in ("flare", "bar"):
         valid[flagged.get(kind, [])] = False
+    if not valid.any():
+        raise CaptureError(cap.manifest_path, f"camera {layout.camera!r}: none of its {n} lights "
+                           f"is usable ({len(flagged['declared'])} declared invalid, "
+                           f"{len(flagged.get('flare', []))} with flare, "
+                           f"{len(flagged.get('bar', []))} with the phi bar); nothing to fill "
+                           "the others from")
     log.info("camera %s: %d of %d lights usable; the others are filled from neighbours",
              layout.camera, int(valid.sum()), n)
     return flagged, valid
@@ -243,16 +250,25 @@ class LightMajorScratch:
     def create(cls, path: Path, n: int, n_ty: int, n_tx: int, tile: int) -> None:
         """Make the (sparse) file, sized for every light."""
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
         try:
-            os.ftruncate(fd, n * n_ty * n_tx * tile * tile * 3 * 4)
-        finally:
-            os.close(fd)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+            try:
+                _injected_fault("scratch", path)
+                os.ftruncate(fd, n * n_ty * n_tx * tile * tile * 3 * 4)
+            finally:
+                os.close(fd)
+        except OSError as e:
+            raise write_failed(path, e) from None
 
     def write_frame(self, light: int, tiles: np.ndarray) -> None:
         """``tiles (n_ty, n_tx, T, T, 3)`` float32 of one light."""
         data = np.ascontiguousarray(tiles, dtype=np.float32).tobytes()
-        os.pwrite(self.fd, data, light * self.frame_bytes)
+        try:
+            _injected_fault("scratch", self.path)
+            if os.pwrite(self.fd, data, light * self.frame_bytes) != len(data):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), os.fspath(self.path))
+        except OSError as e:
+            raise write_failed(self.path, e) from None
 
     def read_tile(self, ty: int, tx: int) -> np.ndarray:
         """Tile ``(ty, tx)`` of every light: ``(n, T, T, 3)`` float32."""
@@ -266,6 +282,30 @@ class LightMajorScratch:
 
     def close(self) -> None:
         os.close(self.fd)
+
+
+#: A test hook: ``LIGHTSTAGE_FAULT=<errno name>@<site>`` (e.g. ``ENOSPC@scratch``) makes the
+#: writes at that site fail with that error, as the file system would (``OSError``).
+FAULT_ENV = "LIGHTSTAGE_FAULT"
+
+
+def _injected_fault(site: str, path) -> None:
+    spec = os.environ.get(FAULT_ENV)
+    if not spec:
+        return
+    name, _, where = spec.partition("@")
+    if where == site and hasattr(errno, name):
+        code = getattr(errno, name)
+        raise OSError(code, os.strerror(code), os.fspath(path))
+
+
+def write_failed(path, e: OSError) -> LightstageError:
+    """The error for a failed write of ``path``: a full disk, a file too large for the file
+    system, a quota, said as such."""
+    problem = {errno.ENOSPC: "disk full (no space left on device)",
+               errno.EDQUOT: "disk quota exceeded",
+               errno.EFBIG: "file too large for the file system"}.get(e.errno, e.strerror)
+    return LightstageError(path, f"cannot write: {problem}")
 
 
 def _block_mean(img: np.ndarray, factor: int) -> np.ndarray:
