@@ -14,6 +14,7 @@ from lightstage.core.camera import Camera
 from lightstage.field.store import ReflectanceField
 from lightstage.plan import ingest
 from lightstage.core.mesh import Mesh
+from lightstage.texture.tangents import texel_uvs
 from lightstage.core.metrics import psnr
 from lightstage.core.raytrace import Tracer
 from lightstage.relight.weighted_sum import relight_functions
@@ -55,7 +56,7 @@ def test_texels_are_the_surface_points_under_their_uvs():
     mesh = uv_sphere()
     g = texture.texel_geometry(mesh, 128, 64)
     assert g.valid.all()                                    # the UV layout covers the square
-    uv = texture.texel_uvs(128, 64)
+    uv = texel_uvs(128, 64)
     d = sphere_uv_direction(uv)
     # on the faceted sphere: within its chordal error of the analytic point
     assert np.abs(g.points - 0.1 * d).max() < 0.1 * 3e-3
