@@ -655,6 +655,10 @@ def _edit_field(folder: Path, edit) -> None:
     layer = Sdf.Layer.FindOrOpen(str(folder / "head_payload.usd"))
     edit(layer.GetPrimAtPath("/head/field"), layer)
     layer.Save()
+    # a deliberate edit: record the payload's new size and checksum, so that the schema's
+    # checks (not the integrity record's) are what these tests see
+    from lightstage.asset import integrity
+    integrity.record(folder)
 
 
 def _shorter_solid_angles(prim, layer):

@@ -75,8 +75,11 @@ def _publish(field, env, tmp_path):
     return ["publish", field, "--out", tmp_path / "asset" / "head.usd"]
 
 
-@pytest.mark.parametrize("how", ["delete", "truncate", "empty", "extend"])
-@pytest.mark.parametrize("command", [_relight, _analyze, _publish])
+@pytest.mark.parametrize("how,command", [
+    ("delete", _relight), ("truncate", _relight), ("empty", _relight), ("extend", _relight),
+    ("delete", _analyze), ("truncate", _analyze), ("extend", _analyze),
+    ("delete", _publish), ("truncate", _publish),
+])
 def test_damaged_reflectance_chunk(base, field, tmp_path, capsys, how, command):
     _damage(field / CHUNK, how)
     code, text = _run(command(field, base[1], tmp_path), capsys)

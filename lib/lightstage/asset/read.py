@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage.asset import layout, plugin_path
+from lightstage.asset import integrity, layout, plugin_path
 from lightstage.asset.names import (BINDING_API, FIELD_TYPE, FILES, LAYER_FILES, LAYER_TYPE,
                                     PREVIEW_FILES, SCHEMA_VERSION, FileRole, Tokens,
                                     camera_from_model)
@@ -188,7 +188,9 @@ def read_bases(path) -> tuple[np.ndarray, np.ndarray | None]:
                     raise AssetError(path, "the .npz has no 'bases' array")
                 return z["bases"], (z["mean"] if "mean" in z else None)
         return np.load(path), None
-    except (OSError, ValueError) as e:
+    except AssetError:
+        raise
+    except Exception as e:     # OSError, ValueError, BadZipFile, EOFError, zlib.error, ...
         raise AssetError(path, f"cannot read bases: {e}") from None
 
 
@@ -199,20 +201,53 @@ def find_field(stage):
     return fields, meshes
 
 
-def open_stage(root: Path, load_payloads: bool = True):
+def open_stage(root: Path, load_payloads: bool = True, check_files: bool = True):
     """The asset's ``Usd.Stage``, re-reading layers this process had open from earlier
-    versions of the files (USD keeps one copy of each layer per process)."""
+    versions of the files (USD keeps one copy of each layer per process).
+
+    ``check_files``: every file the version folder records present and of its size, else
+    AssetError naming it (:mod:`lightstage.asset.integrity`; validate reports them itself).
+    A payload that does not load, and any USD composition error, is an AssetError."""
     from pxr import Usd
     root = Path(root)
     if not root.is_file():
         raise AssetError(root, "asset not found")
     reload_cached_layers(root, force=False)
-    stage = Usd.Stage.Open(os.fspath(root),
-                           Usd.Stage.LoadAll if load_payloads else Usd.Stage.LoadNone)
+    try:
+        stage = Usd.Stage.Open(os.fspath(root), Usd.Stage.LoadNone)
+    except Exception as e:      # a root layer USD cannot parse
+        raise AssetError(root, f"cannot open the USD stage: {_first_line(e)}") from None
     if stage is None:
         raise AssetError(root, "cannot open the USD stage")
-    layout.check_format(root, stage.GetRootLayer())
+    layer = stage.GetRootLayer()
+    layout.check_format(root, layer)
+    if check_files and dict(layer.customLayerData).get(layout.LAYER_DATA_KEY) is not None:
+        # every recorded file present and of its size, before USD or a reader opens one
+        integrity.check(layout.version_folder(root, layer))
+    if load_payloads:
+        try:
+            stage.Load()
+        except Exception as e:
+            raise AssetError(root, f"cannot load the payload: {_first_line(e)}") from None
+        errors = composition_errors(stage)
+        if errors:
+            raise AssetError(root, "USD composition errors: " + "; ".join(errors))
     return stage
+
+
+def composition_errors(stage) -> list[str]:
+    """The stage's composition errors (unresolved payloads and references, bad layers), each
+    naming the prim and the layer or file, as the user should see them."""
+    get = getattr(stage, "GetCompositionErrors", None)
+    if get is None:
+        return []
+    return [_first_line(e.GetErrorMessage() if hasattr(e, "GetErrorMessage") else e)
+            for e in get()]
+
+
+def _first_line(e) -> str:
+    text = str(e).strip()
+    return " ".join(text.split())[:500]
 
 
 def open_asset_view(path) -> AssetView:

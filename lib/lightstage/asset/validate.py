@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage.asset import layout, names, plugin_path, read
+from lightstage.asset import integrity, layout, names, plugin_path, read
 from lightstage.asset.names import Tokens
 from lightstage.core import imageio
 from lightstage.core.errors import AssetError
@@ -61,10 +61,58 @@ def validate(path, usd_rules: bool = True) -> list[Finding]:
     cannot be opened at all raises :class:`~lightstage.core.errors.AssetError`."""
     plugin_path.require(AssetError)
     root = layout.asset_root(path)
-    stage = read.open_stage(root)
+    stage = read.open_stage(root, check_files=False)   # data_findings reports each file
     findings = usd_findings(stage) if usd_rules else []
+    findings += data_findings(stage, root)
     findings += schema_findings(stage, root)
     return findings
+
+
+def data_findings(stage, root: Path) -> list[Finding]:
+    """Integrity of the version folder's files: each recorded file present, of its size and
+    its sha256 (:mod:`lightstage.asset.integrity`), and every image and bases file decoded
+    in full."""
+    c = _Collector()
+    layer = stage.GetRootLayer()
+    if dict(layer.customLayerData).get(layout.LAYER_DATA_KEY) is None:
+        return []
+    folder = layout.version_folder(root, layer)
+    try:
+        record = integrity.load(folder)
+    except AssetError as e:
+        c.error(str(e))
+        record = None
+    if record is None:
+        if not c.findings:
+            c.warning(f"{folder}: no record of the asset's files (published before it "
+                      "existed): no sizes or checksums to check")
+        names_ = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                        if p.is_file() and not p.name.startswith("."))
+    else:
+        names_ = sorted(record)
+    bad = set()
+    for path, problem in (integrity.problems(folder, checksums=True) if record else []):
+        c.error(f"{path}: {problem}")
+        bad.add(path)
+    for rel in names_:
+        p = folder / rel
+        if p in bad or not p.is_file():
+            continue
+        ext = p.suffix.lower()
+        try:
+            if ext in (".exr", ".png", ".tif", ".tiff", ".hdr", ".jpg"):
+                imageio.read_image(p, AssetError)
+            elif ext == ".npz":
+                with np.load(p) as z:
+                    for key in z.files:
+                        z[key]
+            elif ext == ".npy":
+                np.load(p)
+        except AssetError as e:
+            c.error(str(e))
+        except Exception as e:
+            c.error(f"{p}: cannot decode: {e}")
+    return c.findings
 
 
 def usd_validators():
@@ -356,7 +404,7 @@ def _check_bases(c: _Collector, path: Path, root: Path, n: int, k: int, tile: in
         return
     try:
         bases, mean = _bases_shapes(path)
-    except (OSError, ValueError, KeyError) as e:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         c.error(f"{rel}: cannot read bases: {e}")
         return
     if len(bases) not in (3, 4):

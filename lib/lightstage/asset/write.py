@@ -42,7 +42,7 @@ from typing import Iterable, Union
 import numpy as np
 
 from lightstage import __version__
-from lightstage.asset import layout, plugin_path
+from lightstage.asset import integrity, layout, plugin_path
 from lightstage.asset.names import (BINDING_API, COMPRESSION_METHODS, DEFAULT_COLOR_SPACE,
                                     DEFAULT_EXR_TILE, FIELD_TYPE, FILES, LAYER_FILES, LAYER_REQUIRED,
                                     LAYER_TYPE, MAP_KEYS, PER_LAYER, PREVIEW_FILES, REQUIRED,
@@ -260,6 +260,7 @@ def write_asset(out, asset: AssetData, *, inputs: Iterable = ()) -> Path:
         written = _write_files(tmp, asset, files)
         layer_files = _write_layer_files(tmp, asset)
         _write_payload(tmp, name, asset, written, layer_files)
+        integrity.record(tmp)           # every file's size and sha256 (files.json)
     try:
         _put_root_in_place(root, name, asset, f"{data.name}/{version}", inputs)
     except BaseException:

@@ -101,6 +101,7 @@ class SceneReader:
                 raise LightstageError(path, "cannot open USD stage")
         else:
             stage = stage_or_path
+        check_composition(stage)
         self.stage = stage
         self.working_space = working_space
         self.config = config
@@ -225,11 +226,42 @@ class SceneReader:
                 else:
                     fprim = self.stage.GetPrimAtPath(targets[0])
                     layer = _defining_layer(fprim)
+                    _check_face_files(prim, layer)
                     faces.append(FaceItem(str(prim.GetPath()), str(targets[0]), layer, world))
                     continue
             meshes.append(MeshItem(str(prim.GetPath()), _mesh(prim, t, world),
                                    _diffuse_color(prim, t)))
         return faces, meshes
+
+
+def _check_face_files(prim, layer: str) -> None:
+    """The face's asset files (those its version folder records) present and of their size,
+    else an error naming the prim and the file."""
+    from lightstage.asset import integrity
+    folder = Path(layer).parent
+    if not layer or not (folder / integrity.MANIFEST).is_file():
+        return
+    try:
+        integrity.check(folder)
+    except LightstageError as e:
+        raise LightstageError(e.path, f"face {prim.GetPath()}: {e.problem}") from None
+
+
+def check_composition(stage) -> None:
+    """USD composition errors are errors, not warnings: a referenced asset, payload or
+    sublayer that does not resolve or cannot be read would leave a face out of the picture.
+    Raises LightstageError naming the prim and the file."""
+    errors = stage.GetCompositionErrors() if hasattr(stage, "GetCompositionErrors") else []
+    if not errors:
+        return
+    lines = []
+    for e in errors:
+        site = getattr(e, "rootSite", None)
+        prim = str(getattr(site, "path", "")) if site is not None else ""
+        text = " ".join(str(e).split())
+        lines.append(f"{prim}: {text}" if prim else text)
+    raise LightstageError(stage.GetRootLayer().identifier,
+                          "USD composition error(s): " + "; ".join(lines))
 
 
 def _layer_frame(layer) -> tuple[float, str]:
