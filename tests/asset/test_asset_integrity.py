@@ -170,3 +170,12 @@ def test_check_raises_asset_error_naming_file(asset):
     with pytest.raises(AssetError) as e:
         integrity.check(asset / V)
     assert str(asset / COEF) in str(e.value)
+
+
+def test_relight_verify_checks_checksums(base, asset, tmp_path, capsys):
+    code, text = _run(_relight(asset, base[1], tmp_path) + ["--verify"], capsys)
+    assert code == 0, text
+    _damage(asset / SHADOW, "flip")
+    code, text = _run(_relight(asset, base[1], tmp_path) + ["--verify"], capsys)
+    assert code == 2, text
+    assert "shadow_maps.exr" in text and "checksum" in text and "Traceback" not in text

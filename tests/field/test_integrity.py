@@ -151,3 +151,14 @@ def test_old_field_without_record_opens_with_warning(field, caplog):
     _damage(field / CHUNK, "truncate")
     with pytest.raises(FieldError, match="bytes"):
         f.tile_view("left", f.tiles("left")[1])
+
+
+@pytest.mark.parametrize("command", [_relight, _analyze, _publish])
+def test_verify_flag_checks_checksums(base, field, tmp_path, capsys, command):
+    chunk = field / CHUNK
+    data = bytearray(chunk.read_bytes())
+    data[100] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    code, text = _run(command(field, base[1], tmp_path) + ["--verify"], capsys)
+    assert code == 2, text
+    assert str(chunk) in text and "checksum" in text and "Traceback" not in text

@@ -15,6 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from lightstage_tools.plan_args import add_plan_arguments, plan_options
+from lightstage_tools.verify import add_argument as add_verify_argument, verify
 
 STAGES = ("analyze",)
 
@@ -24,6 +25,7 @@ def add_arguments(p):
     p.add_argument("--maps", type=Path, metavar="DIR",
                    help="also write EXR maps and PNG pictures to DIR/<camera>/")
     add_plan_arguments(p, STAGES)
+    add_verify_argument(p)
 
 
 def run(args):
@@ -32,6 +34,8 @@ def run(args):
     from lightstage.field.store import ReflectanceField
     from lightstage.plan import analyze_field
     options = plan_options(args, STAGES)
+    if args.verify:
+        verify(args.field)
     if args.maps:                                      # refused before the analysis runs
         writer.check_output(args.maps, inputs=[args.field], kind=OUTPUT_KIND)
     analyze_field(args.field, options)

@@ -14,6 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from lightstage_tools.plan_args import add_plan_arguments, plan_options
+from lightstage_tools.verify import add_argument as add_verify_argument, verify
 
 STAGES = ("publish",)
 
@@ -23,9 +24,12 @@ def add_arguments(p):
                                             "analysed by 'lightstage analyze' if possible)")
     p.add_argument("--out", type=Path, required=True, help="the asset's root layer ASSET.usd")
     add_plan_arguments(p, STAGES)
+    add_verify_argument(p)
 
 
 def run(args):
     from lightstage.plan import publish_field
+    if args.verify:
+        verify(args.field)
     print(publish_field(args.field, args.out, plan_options(args, STAGES)))
     return 0

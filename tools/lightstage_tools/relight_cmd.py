@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from lightstage.core.errors import LightstageError
+from lightstage_tools.verify import add_argument as add_verify_argument, verify
 
 
 def _floats(text, what):
@@ -46,9 +47,12 @@ def add_arguments(p):
                    help="per-pixel modulation image multiplying the lighting of each pixel "
                         "(dappled light, a shaft of light; approximate: changes to the "
                         "indirect light are not considered)")
+    add_verify_argument(p)
 
 
 def run(args):
+    if args.verify:
+        verify(args.input)
     from lightstage.relight.lighting import Lighting
     from lightstage.render.relight_job import RelightJob
     rotations = _floats(args.rotate, "--rotate")
