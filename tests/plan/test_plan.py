@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightstage.asset import plugin_path
+from lightstage.asset import integrity, plugin_path
 from lightstage.field.store import ReflectanceField
 from lightstage.plan import PLAN, PlanOptions, Step, analyze_field, ingest, publish_field
 from lightstage.plan.options import ANALYZE
@@ -171,11 +171,26 @@ def both(request, tmp_path_factory, cluster):
     return request.param, cap, a, report.asset
 
 
+USD_LAYERS = (".usd", ".usda", ".usdc")
+
+
 def data_files(root: Path) -> dict[str, bytes]:
-    """Every file of the asset at ``root`` but its USD layers, by path relative to the root
-    layer's folder."""
-    return {str(p.relative_to(root.parent)): p.read_bytes() for p in root.parent.rglob("*")
-            if p.is_file() and p.suffix not in (".usd", ".usda", ".usdc")}
+    """Every file of the asset at ``root`` but its USD layers (compared attribute by attribute,
+    since they record the executor), by path relative to the root layer's folder; the version's
+    record of its files (``files.json``) without its entries for those layers."""
+    out = {}
+    for p in root.parent.rglob("*"):
+        if not p.is_file() or p.suffix in USD_LAYERS:
+            continue
+        data = p.read_bytes()
+        if p.name == integrity.MANIFEST:
+            record = json.loads(data)
+            files = record["files"]
+            for name in [n for n in files if Path(n).suffix in USD_LAYERS]:
+                del files[name]
+            data = json.dumps(record, sort_keys=True).encode()
+        out[str(p.relative_to(root.parent))] = data
+    return out
 
 
 def _plain(value):
