@@ -10,25 +10,17 @@ record existed still open, with a warning that they carry no checksums.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
 from pathlib import Path
 
 from lightstage.core.errors import AssetError
+from lightstage.core.writer import file_sha256
 
 MANIFEST = "files.json"
 log = logging.getLogger(__name__)
 _WARNED: set[str] = set()
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def record(folder) -> Path:
@@ -37,7 +29,7 @@ def record(folder) -> Path:
     files = {}
     for p in sorted(folder.rglob("*")):
         if p.is_file() and not p.name.startswith(".") and p.name != MANIFEST:
-            files[p.relative_to(folder).as_posix()] = [p.stat().st_size, sha256(p)]
+            files[p.relative_to(folder).as_posix()] = [p.stat().st_size, file_sha256(p)]
     out = folder / MANIFEST
     tmp = folder / (MANIFEST + ".tmp")
     tmp.write_text(json.dumps({"version": 1, "hash": "sha256", "files": files}, indent=1,
@@ -82,7 +74,7 @@ def problems(folder, checksums: bool = False) -> list[tuple[Path, str]]:
         if actual != size:
             out.append((p, f"is {actual} bytes, recorded as {size}: the asset is damaged "
                            "(truncated or extended)"))
-        elif checksums and sha256(p) != digest:
+        elif checksums and file_sha256(p) != digest:
             out.append((p, "checksum mismatch (sha256): the file was changed or damaged"))
     return out
 

@@ -59,6 +59,7 @@ import contextlib
 import ctypes
 import errno
 import fcntl
+import hashlib
 import json
 import os
 import secrets
@@ -540,3 +541,13 @@ def replace_piece(piece):
     except BaseException:
         temporary.remove()
         raise
+
+
+def file_sha256(path) -> str:
+    """The sha256 of a file's bytes, read in 4 MiB blocks (the checksum the field's and the
+    asset's integrity records keep)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -31,7 +31,6 @@ camera's scene-linear colour space, with the spec's radiometric convention.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import mmap
@@ -313,7 +312,8 @@ class ReflectanceField:
             if c.is_dir():
                 for f in sorted(c.rglob("*")):
                     if f.is_file():
-                        chunks[f.relative_to(c).as_posix()] = [f.stat().st_size, _sha256(f)]
+                        chunks[f.relative_to(c).as_posix()] = [f.stat().st_size,
+                                                               writer.file_sha256(f)]
             found[rel] = chunks
         if arrays is not None:
             for rel in list(old):
@@ -378,7 +378,7 @@ class ReflectanceField:
                 base = self.path / name / key / "c"
                 for ck, (size, digest) in sorted(chunks.items()):
                     _check_size(base / ck, size)
-                    if _sha256(base / ck) != digest:
+                    if writer.file_sha256(base / ck) != digest:
                         raise FieldError(base / ck, "chunk checksum mismatch (sha256): the "
                                                     "file was changed or damaged")
         return warnings
@@ -544,14 +544,6 @@ def _map_chunk(path: Path, shape) -> np.ndarray:
     with open(path, "rb") as f:
         m = mmap.mmap(f.fileno(), 0, flags=flags, prot=mmap.PROT_READ)
     return np.frombuffer(m, dtype="<f4").reshape(shape)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _check_size(path: Path, size: int) -> None:
