@@ -59,3 +59,34 @@ def shared_asset(tmp_path_factory, name: str, *, grid, size, seed: int, workers:
             assert publish_field(field, asset) == asset
             (root / ".done").touch()
     return field, asset
+
+
+def damage(path: Path, how: str, garbage: bytes = b"\x00garbage{") -> None:
+    """Damage a file as a disk, a copy or a user might: ``delete``, ``truncate`` (to half),
+    ``empty``, ``extend`` (100 zero bytes more), ``garbage`` (replaced by ``garbage``) or
+    ``flip`` (one byte changed, same size: only a checksum tells)."""
+    if how == "delete":
+        path.unlink()
+    elif how == "truncate":
+        os.truncate(path, path.stat().st_size // 2)
+    elif how == "empty":
+        os.truncate(path, 0)
+    elif how == "extend":
+        with open(path, "ab") as f:
+            f.write(b"\0" * 100)
+    elif how == "garbage":
+        path.write_bytes(garbage)
+    elif how == "flip":
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        path.write_bytes(bytes(data))
+    else:
+        raise ValueError(f"unknown damage {how!r}")
+
+
+def run_cli(argv, capsys) -> tuple[int, str]:
+    """``lightstage ARGV`` in this process: its exit code and everything it printed."""
+    from lightstage_tools.cli import main
+    code = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out + out.err

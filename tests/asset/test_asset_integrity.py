@@ -7,17 +7,16 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import damage, run_cli
 
 from lightstage.asset import integrity
 from lightstage.core import imageio
 from lightstage.core.errors import AssetError
-from lightstage_tools.cli import main
 
 V = Path("head.data/v0001")
 COEF = V / "field/left/diffuse_coefficients.exr"
@@ -50,25 +49,7 @@ def asset(base, tmp_path):
 
 
 def _damage(path: Path, how: str) -> None:
-    if how == "delete":
-        path.unlink()
-    elif how == "truncate":
-        os.truncate(path, path.stat().st_size // 2)
-    elif how == "extend":
-        with open(path, "ab") as f:
-            f.write(b"\0" * 100)
-    elif how == "garbage":
-        path.write_bytes(b"garbage, not USD\n")
-    elif how == "flip":                      # same size, other bytes: only the checksum tells
-        data = bytearray(path.read_bytes())
-        data[len(data) // 2] ^= 0xFF
-        path.write_bytes(bytes(data))
-
-
-def _run(argv, capsys):
-    code = main([str(a) for a in argv])
-    out = capsys.readouterr()
-    return code, out.out + out.err
+    damage(path, how, b"garbage, not USD\n")
 
 
 def _scene(folder: Path, asset: Path) -> Path:
@@ -110,7 +91,7 @@ def _render(asset, env, tmp_path):
 @pytest.mark.parametrize("command", [_validate, _relight, _render])
 def test_damaged_file(base, asset, tmp_path, capsys, piece, how, command):
     _damage(asset / piece, how)
-    code, text = _run(command(asset, base[1], tmp_path), capsys)
+    code, text = run_cli(command(asset, base[1], tmp_path), capsys)
     if command is _validate and piece != PAYLOAD:
         assert code == 1 and ": error: " in text, text     # validate's findings: exit 1
     else:
@@ -122,7 +103,7 @@ def test_damaged_file(base, asset, tmp_path, capsys, piece, how, command):
 @pytest.mark.parametrize("command", [_validate, _relight, _render])
 def test_garbage_root_layer(base, asset, tmp_path, capsys, command):
     _damage(asset / ROOT, "garbage")
-    code, text = _run(command(asset, base[1], tmp_path), capsys)
+    code, text = run_cli(command(asset, base[1], tmp_path), capsys)
     assert code == 2, text
     assert "head.usd" in text and "Traceback" not in text
 
@@ -130,14 +111,14 @@ def test_garbage_root_layer(base, asset, tmp_path, capsys, command):
 def test_render_missing_asset_names_prim_and_file(base, asset, tmp_path, capsys):
     argv = _render(asset, base[1], tmp_path)
     shutil.rmtree(asset)
-    code, text = _run(argv, capsys)
+    code, text = run_cli(argv, capsys)
     assert code == 2, text
     assert "/World/face" in text and "head.usd" in text and "Traceback" not in text
 
 
 def test_validate_checks_checksums(base, asset, tmp_path, capsys):
     _damage(asset / SHADOW, "flip")
-    code, text = _run(_validate(asset, base[1], tmp_path), capsys)
+    code, text = run_cli(_validate(asset, base[1], tmp_path), capsys)
     assert code == 1, text                   # a finding (error), as validate reports them
     assert "shadow_maps.exr" in text and "checksum" in text
 
@@ -146,7 +127,7 @@ def test_undamaged_copy_works(base, asset, tmp_path, capsys):
     record = json.loads((asset / V / integrity.MANIFEST).read_text())["files"]
     assert "head_payload.usd" in record and "field/left/diffuse_coefficients.exr" in record
     for command in (_validate, _relight, _render):
-        code, text = _run(command(asset, base[1], tmp_path), capsys)
+        code, text = run_cli(command(asset, base[1], tmp_path), capsys)
         assert code == 0, text
         assert "WARNING" not in text
 
@@ -154,14 +135,14 @@ def test_undamaged_copy_works(base, asset, tmp_path, capsys):
 def test_old_asset_without_record_opens_with_warning(base, asset, tmp_path, capsys, caplog):
     (asset / V / integrity.MANIFEST).unlink()
     with caplog.at_level(logging.WARNING):
-        code, text = _run(_relight(asset, base[1], tmp_path), capsys)
+        code, text = run_cli(_relight(asset, base[1], tmp_path), capsys)
     assert code == 0, text
     assert "no sizes or checksums" in caplog.text + text
-    code, text = _run(_validate(asset, base[1], tmp_path), capsys)
+    code, text = run_cli(_validate(asset, base[1], tmp_path), capsys)
     assert code == 0 and "no record" in text
     # without a record a truncated image is still found by validate's full decode
     _damage(asset / SHADOW, "truncate")
-    code, text = _run(_validate(asset, base[1], tmp_path), capsys)
+    code, text = run_cli(_validate(asset, base[1], tmp_path), capsys)
     assert code != 0 and "shadow_maps.exr" in text and "Traceback" not in text
 
 
@@ -173,9 +154,9 @@ def test_check_raises_asset_error_naming_file(asset):
 
 
 def test_relight_verify_checks_checksums(base, asset, tmp_path, capsys):
-    code, text = _run(_relight(asset, base[1], tmp_path) + ["--verify"], capsys)
+    code, text = run_cli(_relight(asset, base[1], tmp_path) + ["--verify"], capsys)
     assert code == 0, text
     _damage(asset / SHADOW, "flip")
-    code, text = _run(_relight(asset, base[1], tmp_path) + ["--verify"], capsys)
+    code, text = run_cli(_relight(asset, base[1], tmp_path) + ["--verify"], capsys)
     assert code == 2, text
     assert "shadow_maps.exr" in text and "checksum" in text and "Traceback" not in text

@@ -5,17 +5,16 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import damage, run_cli
 
 from lightstage.core import imageio
 from lightstage.core.errors import FieldError
 from lightstage.field.store import INTEGRITY, ReflectanceField
-from lightstage_tools.cli import main
 
 CHUNK = Path("left/reflectance/c/0/1/0/0")
 MASK = Path("left/mask/c/0/1")
@@ -43,26 +42,6 @@ def field(base, tmp_path):
     return copy
 
 
-def _damage(path: Path, how: str) -> None:
-    if how == "delete":
-        path.unlink()
-    elif how == "truncate":
-        os.truncate(path, path.stat().st_size // 2)
-    elif how == "empty":
-        os.truncate(path, 0)
-    elif how == "extend":
-        with open(path, "ab") as f:
-            f.write(b"\0" * 100)
-    elif how == "garbage":
-        path.write_bytes(b"\x00garbage{")
-
-
-def _run(argv, capsys):
-    code = main([str(a) for a in argv])
-    out = capsys.readouterr()
-    return code, out.out + out.err
-
-
 def _relight(field, env, tmp_path):
     return ["relight", field, "--env", env, "--out", tmp_path / "out.exr"]
 
@@ -81,8 +60,8 @@ def _publish(field, env, tmp_path):
     ("delete", _publish), ("truncate", _publish),
 ])
 def test_damaged_reflectance_chunk(base, field, tmp_path, capsys, how, command):
-    _damage(field / CHUNK, how)
-    code, text = _run(command(field, base[1], tmp_path), capsys)
+    damage(field / CHUNK, how)
+    code, text = run_cli(command(field, base[1], tmp_path), capsys)
     assert code == 2, text
     assert str(field / CHUNK) in text
     assert "Traceback" not in text
@@ -99,15 +78,15 @@ def test_damaged_reflectance_chunk(base, field, tmp_path, capsys, how, command):
     (Path("left") / INTEGRITY, "garbage", _relight),
 ])
 def test_damaged_pieces(base, field, tmp_path, capsys, piece, how, command):
-    _damage(field / piece, how)
-    code, text = _run(command(field, base[1], tmp_path), capsys)
+    damage(field / piece, how)
+    code, text = run_cli(command(field, base[1], tmp_path), capsys)
     assert code == 2, text
     assert str(field / piece) in text
     assert "Traceback" not in text
 
 
 def test_undamaged_copy_works(base, field, tmp_path, capsys):
-    code, text = _run(_relight(field, base[1], tmp_path), capsys)
+    code, text = run_cli(_relight(field, base[1], tmp_path), capsys)
     assert code == 0, text
     assert "WARNING" not in text
     assert ReflectanceField.open(field).verify() == []
@@ -148,7 +127,7 @@ def test_old_field_without_record_opens_with_warning(field, caplog):
     assert f.tile_view("left", f.tiles("left")[0]).any()
     assert f.verify()                       # warnings: nothing to check
     # a truncated raw chunk is still refused by its size
-    _damage(field / CHUNK, "truncate")
+    damage(field / CHUNK, "truncate")
     with pytest.raises(FieldError, match="bytes"):
         f.tile_view("left", f.tiles("left")[1])
 
@@ -159,6 +138,6 @@ def test_verify_flag_checks_checksums(base, field, tmp_path, capsys, command):
     data = bytearray(chunk.read_bytes())
     data[100] ^= 0xFF
     chunk.write_bytes(bytes(data))
-    code, text = _run(command(field, base[1], tmp_path) + ["--verify"], capsys)
+    code, text = run_cli(command(field, base[1], tmp_path) + ["--verify"], capsys)
     assert code == 2, text
     assert str(chunk) in text and "checksum" in text and "Traceback" not in text
