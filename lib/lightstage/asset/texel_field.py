@@ -77,7 +77,10 @@ class TexelLayer:
         return self.asset.view if self._view is None else self._view
 
     def _has(self, key: str) -> bool:
-        return self._source().files.get(key) is not None
+        """Whether the layer authors file ``key`` (one authored but missing is an error when
+        read, never taken for absent)."""
+        source = self._source()
+        return source.files.get(key) is not None or key in source.asset_paths
 
     def _image(self, key: str) -> np.ndarray:
         if key not in self._cache:

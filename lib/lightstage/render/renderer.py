@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +38,7 @@ from lightstage.asset.texel_field import open_texel_asset
 from lightstage.core import sphere
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
+from lightstage.core.errors import LightstageError
 from lightstage.core.log import get_logger
 from lightstage.core.mesh import Mesh
 from lightstage.core.raytrace import Tracer
@@ -149,6 +151,17 @@ class FaceAsset:
         return out
 
 
+@contextmanager
+def _naming_face(item: FaceItem):
+    """An error reading a face's asset names the face's prim as well as the file."""
+    try:
+        yield
+    except LightstageError as e:
+        if item.mesh_path in str(e.problem):
+            raise
+        raise LightstageError(e.path, f"face {item.mesh_path}: {e.problem}") from None
+
+
 class Renderer:
     """Items to images. One renderer keeps its caches across frames."""
 
@@ -163,7 +176,8 @@ class Renderer:
         key = item.layer
         if key not in self._faces:
             log.info("loading face asset %s", key)
-            self._faces[key] = FaceAsset(key)
+            with _naming_face(item):
+                self._faces[key] = FaceAsset(key)
         return self._faces[key]
 
     def _scene(self, items: RenderItems):
@@ -230,11 +244,12 @@ class Renderer:
                 continue
             if kind == "face":
                 item = items.faces[k]
-                if output == "beauty":
-                    rgb[sel] = self._shade_face(item, items.lights, camera, prim, bu, bv, stats,
-                                                tuple(components), cache)
-                else:
-                    rgb[sel] = self._map(item, output, prim, bu, bv)
+                with _naming_face(item):
+                    if output == "beauty":
+                        rgb[sel] = self._shade_face(item, items.lights, camera, prim, bu, bv,
+                                                    stats, tuple(components), cache)
+                    else:
+                        rgb[sel] = self._map(item, output, prim, bu, bv)
                 face_px[sel] = True
             else:
                 mesh = self._meshes[g]
