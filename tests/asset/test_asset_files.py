@@ -741,7 +741,7 @@ def test_validate_fails_on_a_broken_asset(published, tmp_path, capsys, corruptio
     damage, message = CORRUPTIONS[corruption]
     damage(folder)
     status, lines = run_validate(copy, capsys)
-    assert status == 1
+    assert status == 2
     assert all(line.startswith(f"{copy}: ") for line in lines)
     assert any(message in line and ": error: " in line for line in lines), lines
 
@@ -762,7 +762,7 @@ def test_validate_reports_usd_rules_too(published, tmp_path, capsys):
     layer.ClearDefaultPrim()
     layer.Save()
     status, lines = run_validate(copy, capsys)
-    assert status == 1
+    assert status == 2
     assert any("MissingDefaultPrim" in line for line in lines), lines
 
 

@@ -1,7 +1,7 @@
 """Asset integrity: every data file recorded with its size and sha256 (files.json); readers
 check presence and size, validate checks checksums and decodes everything; render fails on a
 face whose asset, payload or root layer is damaged. Each damage: exit 2 (validate lists its
-findings and exits 1, as for every invalid asset), the file named, no traceback."""
+findings and exits 2 too), the file named, no traceback."""
 
 from __future__ import annotations
 
@@ -92,10 +92,7 @@ def _render(asset, env, tmp_path):
 def test_damaged_file(base, asset, tmp_path, capsys, piece, how, command):
     _damage(asset / piece, how)
     code, text = run_cli(command(asset, base[1], tmp_path), capsys)
-    if command is _validate and piece != PAYLOAD:
-        assert code == 1 and ": error: " in text, text     # validate's findings: exit 1
-    else:
-        assert code == 2, text
+    assert code == 2, text
     assert str(piece.relative_to(V) if piece != ROOT else piece) in text
     assert "Traceback" not in text
 
@@ -119,7 +116,7 @@ def test_render_missing_asset_names_prim_and_file(base, asset, tmp_path, capsys)
 def test_validate_checks_checksums(base, asset, tmp_path, capsys):
     _damage(asset / SHADOW, "flip")
     code, text = run_cli(_validate(asset, base[1], tmp_path), capsys)
-    assert code == 1, text                   # a finding (error), as validate reports them
+    assert code == 2, text                   # a finding (error): the asset is bad input
     assert "shadow_maps.exr" in text and "checksum" in text
 
 

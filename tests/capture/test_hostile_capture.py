@@ -130,6 +130,27 @@ def usd_geometry(face_text):
     return edit
 
 
+OBJ = "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n"
+
+
+def obj_geometry(mtllib: str, mtl: str | None = None):
+    def edit(m, d):
+        (d.parent / "outside.mtl").write_text("newmtl skin\nKd 1 1 1\n")
+        if mtl is not None:
+            (d / "face.mtl").write_text("newmtl skin\n" + mtl + "\n")
+        (d / "face.obj").write_text(f"mtllib {mtllib}\nusemtl skin\n" + OBJ)
+        m["geometry"] = "face.obj"
+    return edit
+
+
+def gltf_geometry(uri: str):
+    def edit(m, d):
+        doc = {"asset": {"version": "2.0"}, "buffers": [{"uri": uri, "byteLength": 36}]}
+        (d / "face.gltf").write_text(json.dumps(doc))
+        m["geometry"] = "face.gltf"
+    return edit
+
+
 def disk_full(m, d):
     pass   # the fault is injected at the scratch writer (the `env` column)
 
@@ -165,6 +186,16 @@ CASES = [
      ["face.usda", "outside.usda", "outside the capture"], {}),
     ("usd-payload-outside", usd_geometry('#usda 1.0\ndef "face" (payload = @../outside.usda@) {}\n'),
      ["face.usda", "../outside.usda", "outside the capture"], {}),
+    ("obj-mtllib-outside", obj_geometry("../outside.mtl"),
+     ["face.obj", "../outside.mtl", "outside the capture"], {}),
+    ("obj-mtllib-absolute", obj_geometry("/etc/hostname"),
+     ["face.obj", "/etc/hostname", "outside the capture"], {}),
+    ("obj-texture-outside", obj_geometry("face.mtl", "map_Kd ../../../etc/hostname"),
+     ["face.mtl", "hostname", "outside the capture"], {}),
+    ("gltf-buffer-outside", gltf_geometry("../../etc/hostname"),
+     ["face.gltf", "hostname", "outside the capture"], {}),
+    ("gltf-buffer-url", gltf_geometry("http://example.com/face.bin"),
+     ["face.gltf", "http://example.com", "outside the capture"], {}),
     ("usd-asset-path-outside", usd_geometry(
         MESH + 'def Shader "tex" {\n    asset inputs:file = @../../../etc/hostname@\n}\n'),
      ["face.usda", "hostname", "outside the capture"], {}),
@@ -226,3 +257,13 @@ def test_unexpected_error_one_line_and_verbose_traceback(base, tmp_path, capsys,
     assert "-v" in err
     assert main(["ingest", str(base[0]), "--out", out, "-v"]) == 1
     assert "Traceback" in capsys.readouterr().err
+
+
+def test_self_contained_obj_geometry_accepted(base, tmp_path):
+    from lightstage.capture import manifest as capmod
+    cap = tmp_path / "cap"
+    shutil.copytree(base[0], cap, ignore=shutil.ignore_patterns("*.png", "left", "right"))
+    m = json.loads((cap / "capture.json").read_text())
+    obj_geometry("face.mtl", "map_Kd textures/skin.png")(m, cap)
+    (cap / "capture.json").write_text(json.dumps(m))
+    assert capmod.load(cap).geometry == cap / "face.obj"

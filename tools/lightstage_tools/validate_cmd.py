@@ -4,7 +4,8 @@ Runs USD's validators (what usdchecker checks: stage metadata, unresolvable asse
 material bindings, shader types, ...) and the schema's own checks (the field prim and the
 mesh bound to it, the light basis, every texture's presence, size and channel count, k and n
 consistent between attributes and files). Prints each finding as `ASSET: severity: problem`
-and exits with status 1 on any error (or any warning with --strict), 0 otherwise.
+and exits with status 2 on any error (a damaged or invalid asset is bad input, as for every
+command), 1 on warnings with --strict, 0 otherwise.
 """
 
 from __future__ import annotations
@@ -23,15 +24,16 @@ def add_arguments(p):
 
 def run(args):
     from lightstage.asset.validate import validate
-    failed = False
+    failed = invalid = False
     for asset in args.assets:
         findings = validate(asset, usd_rules=not args.no_usd_rules)
         for f in findings:
             print(f"{asset}: {f}")
         errors = sum(f.severity == "error" for f in findings)
         warnings = len(findings) - errors
-        failed |= errors > 0 or (args.strict and warnings > 0)
+        invalid |= errors > 0
+        failed |= args.strict and warnings > 0
         summary = "valid" if not errors else f"{errors} error(s)"
         print(f"{asset}: {summary}" + (f", {warnings} warning(s)" if warnings else ""),
               file=sys.stderr)
-    return 1 if failed else 0
+    return 2 if invalid else 1 if failed else 0

@@ -23,8 +23,11 @@ from lightstage.asset.names import (BINDING_API, FIELD_TYPE, FILES, LAYER_FILES,
 from lightstage.core import imageio
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
-from lightstage.core.errors import AssetError
+from lightstage.core.errors import AssetError, tf_message
+from lightstage.core.log import get_logger, native_messages
 from lightstage.core.mesh import Mesh
+
+log = get_logger(__name__)
 
 
 @dataclass
@@ -213,25 +216,26 @@ def open_stage(root: Path, load_payloads: bool = True, check_files: bool = True)
     if not root.is_file():
         raise AssetError(root, "asset not found")
     reload_cached_layers(root, force=False)
-    try:
-        stage = Usd.Stage.Open(os.fspath(root), Usd.Stage.LoadNone)
-    except Exception as e:      # a root layer USD cannot parse
-        raise AssetError(root, f"cannot open the USD stage: {_first_line(e)}") from None
-    if stage is None:
-        raise AssetError(root, "cannot open the USD stage")
-    layer = stage.GetRootLayer()
-    layout.check_format(root, layer)
-    if check_files and dict(layer.customLayerData).get(layout.LAYER_DATA_KEY) is not None:
-        # every recorded file present and of its size, before USD or a reader opens one
-        integrity.check(layout.version_folder(root, layer))
-    if load_payloads:
+    with native_messages(log, os.fspath(root)):
         try:
-            stage.Load()
-        except Exception as e:
-            raise AssetError(root, f"cannot load the payload: {_first_line(e)}") from None
-        errors = composition_errors(stage)
-        if errors:
-            raise AssetError(root, "USD composition errors: " + "; ".join(errors))
+            stage = Usd.Stage.Open(os.fspath(root), Usd.Stage.LoadNone)
+        except Exception as e:      # a root layer USD cannot parse
+            raise AssetError(root, f"cannot open the USD stage: {tf_message(e)}") from None
+        if stage is None:
+            raise AssetError(root, "cannot open the USD stage")
+        layer = stage.GetRootLayer()
+        layout.check_format(root, layer)
+        if check_files and dict(layer.customLayerData).get(layout.LAYER_DATA_KEY) is not None:
+            # every recorded file present and of its size, before USD or a reader opens one
+            integrity.check(layout.version_folder(root, layer))
+        if load_payloads:
+            try:
+                stage.Load()
+            except Exception as e:
+                raise AssetError(root, f"cannot load the payload: {tf_message(e)}") from None
+            errors = composition_errors(stage)
+            if errors:
+                raise AssetError(root, "USD composition errors: " + "; ".join(errors))
     return stage
 
 
@@ -241,13 +245,8 @@ def composition_errors(stage) -> list[str]:
     get = getattr(stage, "GetCompositionErrors", None)
     if get is None:
         return []
-    return [_first_line(e.GetErrorMessage() if hasattr(e, "GetErrorMessage") else e)
+    return [tf_message(e.GetErrorMessage() if hasattr(e, "GetErrorMessage") else e)
             for e in get()]
-
-
-def _first_line(e) -> str:
-    text = str(e).strip()
-    return " ".join(text.split())[:500]
 
 
 def open_asset_view(path) -> AssetView:

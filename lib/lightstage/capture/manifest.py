@@ -23,14 +23,15 @@ import os
 import string
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import unquote
 
 import numpy as np
 
 from lightstage.core import imageio, sphere
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
-from lightstage.core.errors import CaptureError
-from lightstage.core.log import get_logger
+from lightstage.core.errors import CaptureError, tf_message
+from lightstage.core.log import get_logger, native_messages
 
 log = get_logger(__name__)
 
@@ -367,6 +368,8 @@ def parse(manifest: dict, root: Path) -> Capture:
             raise CaptureError(geometry, f"unsupported geometry format {geometry.suffix!r}")
         if geometry.suffix.lower() in (".usd", ".usda", ".usdc", ".usdz"):
             check_usd_inside(root, geometry)
+        else:
+            check_mesh_inside(root, geometry)
     subject = m.string(manifest.get("subject", ""), "subject")
     # every frame pattern must stay inside the capture for every camera (files are checked
     # again, symlinks included, as they are read)
@@ -533,6 +536,11 @@ def check_usd_inside(root: Path, path: Path) -> None:
     (sublayers), every reference and payload, and every asset path (textures, ...) of every
     layer it brings in must resolve to a file inside the capture folder, as every other path
     of a capture must. USD composition would otherwise get around that confinement."""
+    with native_messages(log, os.fspath(path)):
+        _check_usd_inside(root, path)
+
+
+def _check_usd_inside(root: Path, path: Path) -> None:
     from pxr import Sdf, Tf, UsdUtils  # here: only USD geometry needs USD
     real_root = os.path.realpath(root)
 
@@ -544,7 +552,7 @@ def check_usd_inside(root: Path, path: Path) -> None:
         layer = Sdf.Layer.FindOrOpen(os.fspath(path))
     except Tf.ErrorException as e:
         raise CaptureError(path, f"geometry is not a readable USD layer: "
-                           f"{_tf_message(e)}") from None
+                           f"{tf_message(e)}") from None
     if layer is None:
         raise CaptureError(path, "geometry is not a readable USD layer")
     # the raw paths as written, layer by layer (so the message names the culprit as written)
@@ -577,7 +585,7 @@ def check_usd_inside(root: Path, path: Path) -> None:
         layers, assets, unresolved = UsdUtils.ComputeAllDependencies(os.fspath(path))
     except Tf.ErrorException as e:
         raise CaptureError(path, f"geometry's USD dependencies cannot be computed: "
-                           f"{_tf_message(e)}") from None
+                           f"{tf_message(e)}") from None
     for lay in layers:
         if lay.realPath and not inside(lay.realPath.split("[")[0]):
             raise CaptureError(path, f"geometry brings in the layer {lay.realPath!r}, outside "
@@ -593,6 +601,84 @@ def check_usd_inside(root: Path, path: Path) -> None:
                                "directory (USD asset paths must stay inside the capture)")
         raise CaptureError(path, f"geometry refers to {str(unresolved[0])!r}, which does not "
                            "resolve to a file in the capture directory")
+
+
+#: the statements of a Wavefront material library that name a file (the file is the last word)
+MTL_FILE_STATEMENTS = ("map_", "bump", "disp", "decal", "refl", "norm")
+
+
+def check_mesh_inside(root: Path, path: Path) -> None:
+    """A mesh file of the capture must be self-contained too: an OBJ's material libraries
+    (``mtllib``) and the texture files they name, and a glTF's external buffers and images,
+    must be files inside the capture folder (the mesh loader would otherwise read them from
+    anywhere). A data URI of a glTF is inside by definition."""
+    real_root = os.path.realpath(root)
+
+    def check(owner: Path, raw: str) -> None:
+        if "\x00" in raw:
+            raise CaptureError(path, f"{owner.name} names a file with a NUL character")
+        if "://" in raw or os.path.isabs(raw) or raw.startswith("~"):
+            raise CaptureError(path, f"{owner.name} refers to {raw!r}, outside the capture "
+                               "directory (mesh materials, textures and buffers must stay "
+                               "inside the capture)")
+        real = os.path.realpath(owner.parent / raw)
+        if os.path.commonpath([real_root, real]) != real_root:
+            raise CaptureError(path, f"{owner.name} refers to {raw!r}, outside the capture "
+                               "directory (mesh materials, textures and buffers must stay "
+                               "inside the capture)")
+
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        for mtl in _words_after(path, ("mtllib",), whole_rest=True):
+            for name in mtl.split():
+                check(path, name)
+                lib = path.parent / name
+                if lib.is_file():
+                    for tex in _words_after(lib, MTL_FILE_STATEMENTS):
+                        check(lib, tex)
+    elif suffix in (".gltf", ".glb"):
+        for uri in _gltf_uris(path):
+            if not uri.startswith("data:"):
+                check(path, unquote(uri))
+
+
+def _words_after(path: Path, statements: tuple[str, ...], whole_rest: bool = False):
+    """The file named by each line of ``path`` that starts with one of ``statements``: the
+    last word of the line (the rest of the line when ``whole_rest``)."""
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as e:
+        raise CaptureError(path, f"cannot read: {e.strerror}") from None
+    for line in text.splitlines():
+        words = line.split()
+        if len(words) > 1 and words[0].lower().startswith(statements):
+            yield " ".join(words[1:]) if whole_rest else words[-1]
+
+
+def _gltf_uris(path: Path) -> list[str]:
+    """The ``uri`` of every buffer and image of a glTF (``.gltf`` JSON or ``.glb``)."""
+    try:
+        data = path.read_bytes()
+        if path.suffix.lower() == ".glb":
+            # 12-byte header, then chunks (length, type); the first chunk is the JSON
+            if len(data) < 20 or data[:4] != b"glTF":
+                raise CaptureError(path, "not a binary glTF (no glTF header)")
+            length = int.from_bytes(data[12:16], "little")
+            data = data[20:20 + length]
+        doc = json.loads(data.decode("utf-8", "replace"))
+    except OSError as e:
+        raise CaptureError(path, f"cannot read: {e.strerror}") from None
+    except (ValueError, RecursionError):
+        raise CaptureError(path, "glTF JSON cannot be parsed") from None
+    if not isinstance(doc, dict):
+        raise CaptureError(path, "glTF JSON is not an object")
+    uris = []
+    for key in ("buffers", "images"):
+        items = doc.get(key) or []
+        for item in items if isinstance(items, list) else []:
+            if isinstance(item, dict) and isinstance(item.get("uri"), str):
+                uris.append(item["uri"])
+    return uris
 
 
 def _duplicate(directions: np.ndarray, tol: float = 1e-6):
@@ -679,11 +765,3 @@ class _Checker:
         except (ValueError, KeyError, IndexError) as e:
             self.fail(f"'{where}' pattern {v!r} cannot be formatted: {e}")
         return v
-
-
-def _tf_message(e) -> str:
-    """The useful part of a USD (Tf) error: the text after its source location, one line."""
-    text = " ".join(str(e).split())
-    if " : " in text:
-        text = text.split(" : ", 1)[1]
-    return text.strip("'\" ")[:300]

@@ -32,3 +32,12 @@ class FieldError(LightstageError):
 
 class AssetError(LightstageError):
     """A USD asset that cannot be published, opened or validated."""
+
+
+def tf_message(e) -> str:
+    """The useful part of a USD (Tf) error or diagnostic, on one line: the text after its source
+    location (``Error in 'pxr...::UsdStage::Open' at line N in file stage.cpp : 'text'``)."""
+    text = " ".join(str(e).split())
+    if " : " in text and (" in file " in text or text.startswith("Error in")):
+        text = text.split(" : ", 1)[1]
+    return text.strip("'\" ")[:500]

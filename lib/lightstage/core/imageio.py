@@ -22,6 +22,9 @@ import OpenImageIO as oiio
 
 from lightstage.core import writer
 from lightstage.core.errors import LightstageError
+from lightstage.core.log import get_logger, native_messages
+
+log = get_logger(__name__)
 
 # OpenImageIO would print errors nobody retrieved when the process exits, after our own message
 oiio.attribute("oiio:print_uncaught_errors", 0)
@@ -47,6 +50,11 @@ class ImageInfo:
 
 def image_info(path, error=LightstageError) -> ImageInfo:
     """Header of an image file without reading its pixels."""
+    with native_messages(log, os.fspath(path)):
+        return _image_info(path, error)
+
+
+def _image_info(path, error) -> ImageInfo:
     inp = oiio.ImageInput.open(os.fspath(path))
     if inp is None:
         raise error(path, f"cannot open image: {_one_line(oiio.geterror()) or 'unreadable'}")
@@ -75,21 +83,22 @@ def read_image(path, error=LightstageError, channels: int | None = None, *,
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise error(path, "file not found")
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        raise error(path, f"cannot read image: {_one_line(oiio.geterror()) or 'unreadable'}")
-    try:
-        spec = inp.spec()
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio_type)
-        if pixels is None:
-            problem = inp.geterror() or oiio.geterror() or "truncated file"
-            oiio.geterror()   # nothing left pending, which OpenImageIO would print at exit
-            raise error(path, f"cannot read pixels: {_one_line(problem)}")
-        attrs = {a.name: a.value for a in spec.extra_attribs}
-        info = ImageInfo(spec.width, spec.height, spec.nchannels, str(spec.format),
-                         list(spec.channelnames), attrs)
-    finally:
-        inp.close()
+    with native_messages(log, path):
+        inp = oiio.ImageInput.open(path)
+        if inp is None:
+            raise error(path, f"cannot read image: {_one_line(oiio.geterror()) or 'unreadable'}")
+        try:
+            spec = inp.spec()
+            pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio_type)
+            if pixels is None:
+                problem = inp.geterror() or oiio.geterror() or "truncated file"
+                oiio.geterror()   # nothing left pending, which OpenImageIO would print at exit
+                raise error(path, f"cannot read pixels: {_one_line(problem)}")
+            attrs = {a.name: a.value for a in spec.extra_attribs}
+            info = ImageInfo(spec.width, spec.height, spec.nchannels, str(spec.format),
+                             list(spec.channelnames), attrs)
+        finally:
+            inp.close()
     pixels = np.asarray(pixels, dtype=np_type).reshape(spec.height, spec.width, spec.nchannels)
     if channels is not None:
         if spec.nchannels < channels and not (spec.nchannels == 1 and channels == 3):

@@ -10,6 +10,9 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import tempfile
+import threading
+from contextlib import contextmanager
 
 from tqdm import tqdm
 
@@ -58,3 +61,73 @@ def progress(iterable=None, *, total: int | None = None, desc: str = "", unit: s
     """A tqdm progress bar over ``iterable`` (or a manual one when ``iterable`` is None)."""
     return tqdm(iterable, total=total, desc=desc, unit=unit, disable=not _progress_enabled(),
                 dynamic_ncols=True, leave=False)
+
+
+class _NativeStderr:
+    """The process's file descriptor 2 sent to a temporary file while any :func:`native_messages`
+    block runs (nested and concurrent blocks share one redirection)."""
+
+    lock = threading.Lock()
+    depth = 0
+    saved: int | None = None
+    sink = None
+    python_stderr = None
+
+
+@contextmanager
+def native_messages(logger: logging.Logger, source: str):
+    """Catch what C and C++ libraries (USD's diagnostics, libpng, OpenEXR) print straight on
+    stderr while the block runs, and log it through ``logger`` instead: as warnings naming
+    ``source`` when the block succeeds, at debug level (``-v`` shows it) when it raises, since
+    the error then says what went wrong. So no stray library line follows a clean error.
+
+    logger:  where the caught lines go
+    source:  what the block reads (a file), named in the logged lines
+    """
+    s = _NativeStderr
+    with s.lock:
+        if s.depth == 0:
+            try:
+                sys.stderr.flush()
+                s.sink = tempfile.TemporaryFile()
+                s.saved = os.dup(2)
+                os.dup2(s.sink.fileno(), 2)
+            except OSError:             # no descriptor 2, or none to spare: leave it as it is
+                s.sink = None
+            else:
+                if _writes_fd2(sys.stderr):  # Python's own output keeps going to the terminal
+                    s.python_stderr = sys.stderr
+                    sys.stderr = open(s.saved, "w", closefd=False, buffering=1,
+                                      encoding=getattr(sys.stderr, "encoding", None) or "utf-8",
+                                      errors="backslashreplace")
+        s.depth += 1
+    failed = True
+    try:
+        yield
+        failed = False
+    finally:
+        text = b""
+        with s.lock:
+            s.depth -= 1
+            if s.depth == 0 and s.sink is not None:
+                os.dup2(s.saved, 2)
+                os.close(s.saved)
+                if s.python_stderr is not None:
+                    sys.stderr.flush()
+                    sys.stderr = s.python_stderr
+                    s.python_stderr = None
+                s.sink.seek(0)
+                text = s.sink.read()
+                s.sink.close()
+                s.sink = None
+        level = logging.DEBUG if failed else logging.WARNING
+        for line in text.decode("utf-8", "replace").splitlines():
+            if line.strip():
+                logger.log(level, "%s: %s", source, line.strip())
+
+
+def _writes_fd2(stream) -> bool:
+    try:
+        return stream.fileno() == 2
+    except (AttributeError, OSError, ValueError):
+        return False

@@ -14,8 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from lightstage.core import writer
-from lightstage.core.errors import LightstageError
+from lightstage.core.errors import LightstageError, tf_message
+from lightstage.core.log import get_logger, native_messages
 from lightstage.core.sphere import normalize
+
+log = get_logger(__name__)
 
 
 @dataclass
@@ -152,7 +155,11 @@ def _concatenate(meshes: list[Mesh], name: str) -> Mesh:
 
 def _load_usd(path: Path, error) -> Mesh:
     from pxr import Usd, UsdGeom  # here: USD takes 0.2 s to load, only USD meshes need it
-    stage = Usd.Stage.Open(os.fspath(path))
+    with native_messages(log, os.fspath(path)):
+        try:
+            stage = Usd.Stage.Open(os.fspath(path))
+        except Exception as e:          # a layer USD cannot parse (Tf.ErrorException)
+            raise error(path, f"cannot open USD stage: {tf_message(e)}") from None
     if stage is None:
         raise error(path, "cannot open USD stage")
     meters = UsdGeom.GetStageMetersPerUnit(stage)

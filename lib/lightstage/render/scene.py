@@ -24,8 +24,8 @@ import numpy as np
 from lightstage.asset import plugin_path
 from lightstage.asset.names import Tokens
 from lightstage.core.camera import Camera
-from lightstage.core.errors import LightstageError
-from lightstage.core.log import get_logger
+from lightstage.core.errors import LightstageError, tf_message
+from lightstage.core.log import get_logger, native_messages
 from lightstage.core.mesh import Mesh
 from lightstage.render.usdcamera import camera_from_usd
 from lightstage.render.usdlights import LightRig, read_lights
@@ -96,12 +96,18 @@ class SceneReader:
             path = Path(stage_or_path)
             if not path.is_file():
                 raise LightstageError(path, "stage not found")
-            stage = Usd.Stage.Open(str(path))
-            if stage is None:
-                raise LightstageError(path, "cannot open USD stage")
+            with native_messages(log, str(path)):
+                try:
+                    stage = Usd.Stage.Open(str(path))
+                except Tf.ErrorException as e:
+                    raise LightstageError(path, f"cannot open USD stage: {tf_message(e)}") \
+                        from None
+                if stage is None:
+                    raise LightstageError(path, "cannot open USD stage")
+                check_composition(stage)
         else:
             stage = stage_or_path
-        check_composition(stage)
+            check_composition(stage)
         self.stage = stage
         self.working_space = working_space
         self.config = config
