@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -84,9 +85,43 @@ def damage(path: Path, how: str, garbage: bytes = b"\x00garbage{") -> None:
         raise ValueError(f"unknown damage {how!r}")
 
 
-def run_cli(argv, capsys) -> tuple[int, str]:
-    """``lightstage ARGV`` in this process: its exit code and everything it printed."""
+def run_cli(argv, capture) -> tuple[int, str]:
+    """``lightstage ARGV`` in this process: its exit code and everything it printed
+    (``capture``: pytest's ``capfd``, which sees what libraries print on the file descriptors
+    too, or ``capsys``)."""
     from lightstage_tools.cli import main
-    code = main([str(a) for a in argv])
-    out = capsys.readouterr()
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as e:             # argparse's usage errors (exit 2, as in a process)
+        code = e.code
+    out = capture.readouterr()
     return code, out.out + out.err
+
+
+def tree_hash(path: Path) -> str:
+    """sha256 over a file, or over a folder's names and file contents: "nothing lost" is this
+    hash unchanged by a refused command."""
+    path = Path(path)
+    h = hashlib.sha256()
+    if path.is_file():
+        h.update(path.read_bytes())
+        return h.hexdigest()
+    for p in sorted(path.rglob("*")):
+        h.update(str(p.relative_to(path)).encode())
+        if p.is_file():
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def assert_refused(code: int, text: str, *culprits) -> None:
+    """A hostile case's outcome: exit 2, every culprit (a file, a prim, a problem) named in the
+    one error line, no traceback, and no library line printed after the error."""
+    assert code == 2, text
+    assert "Traceback" not in text, text
+    errors = [line for line in text.splitlines() if ": error: " in line]
+    assert errors, text
+    for culprit in culprits:
+        assert any(str(culprit) in line for line in errors), (culprit, text)
+    last = text.strip().splitlines()[-1]
+    assert not last.startswith(("PNG", "EXR", "OpenImageIO", "libpng", "Warning:", "Error:")), \
+        text

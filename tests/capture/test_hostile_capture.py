@@ -5,15 +5,17 @@ at ``--out`` exactly as it was (and nothing aside). Run in-process through the C
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tree_hash
 
 from lightstage_tools.cli import main
+
+pytestmark = pytest.mark.hostile
 
 GRID, SIZE = (8, 4), (48, 32)
 N_LIGHTS = GRID[0] * GRID[1]
@@ -31,15 +33,6 @@ def base(tmp_path_factory) -> tuple[Path, Path]:
     field.parent.mkdir()
     assert main(["ingest", str(cap), "--out", str(field), "-q"]) == 0
     return cap, field
-
-
-def tree_hash(folder: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(folder.rglob("*")):
-        h.update(str(p.relative_to(folder)).encode())
-        if p.is_file():
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 # --- the edits: each takes (manifest dict, capture folder) and may return new manifest text ----
@@ -203,7 +196,7 @@ CASES = [
 
 
 @pytest.mark.parametrize("name,edit,expected,env", CASES, ids=[c[0] for c in CASES])
-def test_hostile_capture_refused(base, tmp_path, capsys, monkeypatch, name, edit, expected, env):
+def test_hostile_capture_refused(base, tmp_path, capfd, monkeypatch, name, edit, expected, env):
     cap0, previous = base
     cap = tmp_path / "cap"
     shutil.copytree(cap0, cap, ignore=shutil.ignore_patterns("*.png"))
@@ -213,11 +206,11 @@ def test_hostile_capture_refused(base, tmp_path, capsys, monkeypatch, name, edit
     for key, value in env.items():
         monkeypatch.setenv(key, value)
     before = tree_hash(previous)
-    capsys.readouterr()
+    capfd.readouterr()
 
     rc = main(["ingest", str(cap), "--out", str(previous), "-q"])
 
-    out, err = capsys.readouterr()
+    out, err = capfd.readouterr()
     assert rc == 2, err
     assert "Traceback" not in out + err
     message = [line for line in err.splitlines() if line.startswith("lightstage ingest: error:")]
@@ -243,7 +236,7 @@ def test_self_contained_usd_geometry_accepted(base, tmp_path):
     assert capmod.load(cap).geometry == cap / "face.usda"
 
 
-def test_unexpected_error_one_line_and_verbose_traceback(base, tmp_path, capsys, monkeypatch):
+def test_unexpected_error_one_line_and_verbose_traceback(base, tmp_path, capfd, monkeypatch):
     import lightstage.plan as plan
 
     def broken(*args, **kwargs):
@@ -251,12 +244,12 @@ def test_unexpected_error_one_line_and_verbose_traceback(base, tmp_path, capsys,
     monkeypatch.setattr(plan, "ingest", broken)
     out = str(tmp_path / "field")
     assert main(["ingest", str(base[0]), "--out", out]) == 1
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     assert "Traceback" not in err
     assert "internal error: RuntimeError: something nobody foresaw" in err
     assert "-v" in err
     assert main(["ingest", str(base[0]), "--out", out, "-v"]) == 1
-    assert "Traceback" in capsys.readouterr().err
+    assert "Traceback" in capfd.readouterr().err
 
 
 def test_self_contained_obj_geometry_accepted(base, tmp_path):

@@ -10,11 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import damage, run_cli
+from conftest import assert_refused, damage, run_cli, tree_hash
 
 from lightstage.core import imageio
 from lightstage.core.errors import FieldError
 from lightstage.field.store import INTEGRITY, ReflectanceField
+from lightstage_tools.cli import main
+
+pytestmark = pytest.mark.hostile
 
 CHUNK = Path("left/reflectance/c/0/1/0/0")
 MASK = Path("left/mask/c/0/1")
@@ -23,8 +26,9 @@ MAP = Path("left/maps/normal/c/0/1/0")
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    """A tiny analysed field and an environment map, made once for the module."""
-    from lightstage.plan import PlanOptions, analyze_field, ingest
+    """A tiny analysed field, an environment map, and each command's previous output (what a
+    refused command must leave exactly as it was), made once for the module."""
+    from lightstage.plan import PlanOptions, analyze_field, ingest, publish_field
     from lightstage.simulate.stage import SimulationOptions, simulate
     root = tmp_path_factory.mktemp("integrity")
     cap = simulate(SimulationOptions(out=root / "cap", grid=(8, 4), size=(48, 32)))
@@ -32,26 +36,44 @@ def base(tmp_path_factory):
     analyze_field(field, PlanOptions(workers=1))
     env = root / "env.exr"
     imageio.write_image(env, np.ones((16, 32, 3), np.float32))
-    return Path(field), env
+    previous = root / "previous"
+    previous.mkdir()
+    assert main(["relight", str(field), "--env", str(env), "--out", str(previous / "out.exr"),
+                 "-q"]) == 0
+    publish_field(field, previous / "asset" / "head.usd")
+    return Path(field), env, previous
 
 
 @pytest.fixture
 def field(base, tmp_path):
     copy = tmp_path / "field"
     shutil.copytree(base[0], copy)
+    shutil.copytree(base[2], tmp_path, dirs_exist_ok=True)   # the previous outputs
     return copy
 
 
+# each command: its arguments, and what it must leave as it was when refused (the field
+# itself for analyze, which writes into it)
 def _relight(field, env, tmp_path):
-    return ["relight", field, "--env", env, "--out", tmp_path / "out.exr"]
+    return ["relight", field, "--env", env, "--out", tmp_path / "out.exr"], tmp_path / "out.exr"
 
 
 def _analyze(field, env, tmp_path):
-    return ["analyze", field]
+    return ["analyze", field], field
 
 
 def _publish(field, env, tmp_path):
-    return ["publish", field, "--out", tmp_path / "asset" / "head.usd"]
+    return (["publish", field, "--out", tmp_path / "asset" / "head.usd"], tmp_path / "asset")
+
+
+def refused(command, field, env, tmp_path, capfd, culprit, extra=()):
+    """Run ``command`` on the damaged field: refused, naming ``culprit``, nothing lost."""
+    argv, previous = command(field, env, tmp_path)
+    before = tree_hash(previous)
+    code, text = run_cli(argv + list(extra), capfd)
+    assert_refused(code, text, culprit)
+    assert tree_hash(previous) == before, "a refused command changed its previous output"
+    return text
 
 
 @pytest.mark.parametrize("how,command", [
@@ -59,12 +81,9 @@ def _publish(field, env, tmp_path):
     ("delete", _analyze), ("truncate", _analyze), ("extend", _analyze),
     ("delete", _publish), ("truncate", _publish),
 ])
-def test_damaged_reflectance_chunk(base, field, tmp_path, capsys, how, command):
+def test_damaged_reflectance_chunk(base, field, tmp_path, capfd, how, command):
     damage(field / CHUNK, how)
-    code, text = run_cli(command(field, base[1], tmp_path), capsys)
-    assert code == 2, text
-    assert str(field / CHUNK) in text
-    assert "Traceback" not in text
+    refused(command, field, base[1], tmp_path, capfd, field / CHUNK)
 
 
 @pytest.mark.parametrize("piece,how,command", [
@@ -77,16 +96,13 @@ def test_damaged_reflectance_chunk(base, field, tmp_path, capsys, how, command):
     (Path("left/zarr.json"), "garbage", _relight),
     (Path("left") / INTEGRITY, "garbage", _relight),
 ])
-def test_damaged_pieces(base, field, tmp_path, capsys, piece, how, command):
+def test_damaged_pieces(base, field, tmp_path, capfd, piece, how, command):
     damage(field / piece, how)
-    code, text = run_cli(command(field, base[1], tmp_path), capsys)
-    assert code == 2, text
-    assert str(field / piece) in text
-    assert "Traceback" not in text
+    refused(command, field, base[1], tmp_path, capfd, field / piece)
 
 
-def test_undamaged_copy_works(base, field, tmp_path, capsys):
-    code, text = run_cli(_relight(field, base[1], tmp_path), capsys)
+def test_undamaged_copy_works(base, field, tmp_path, capfd):
+    code, text = run_cli(_relight(field, base[1], tmp_path)[0], capfd)
     assert code == 0, text
     assert "WARNING" not in text
     assert ReflectanceField.open(field).verify() == []
@@ -133,11 +149,10 @@ def test_old_field_without_record_opens_with_warning(field, caplog):
 
 
 @pytest.mark.parametrize("command", [_relight, _analyze, _publish])
-def test_verify_flag_checks_checksums(base, field, tmp_path, capsys, command):
+def test_verify_flag_checks_checksums(base, field, tmp_path, capfd, command):
     chunk = field / CHUNK
     data = bytearray(chunk.read_bytes())
     data[100] ^= 0xFF
     chunk.write_bytes(bytes(data))
-    code, text = run_cli(command(field, base[1], tmp_path) + ["--verify"], capsys)
-    assert code == 2, text
-    assert str(chunk) in text and "checksum" in text and "Traceback" not in text
+    text = refused(command, field, base[1], tmp_path, capfd, chunk, ["--verify"])
+    assert "checksum" in text

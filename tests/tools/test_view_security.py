@@ -33,6 +33,8 @@ MAX_TOTAL = 300 << 10
 SECRET = "SECRET-CONTENT-do-not-echo"
 
 
+pytestmark = pytest.mark.hostile
+
 @pytest.fixture(scope="module")
 def asset(tmp_path_factory) -> Path:
     """A tiny published asset (8 x 4 lights at 48 x 36)."""

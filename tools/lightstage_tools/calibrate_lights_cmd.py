@@ -16,16 +16,7 @@ import sys
 from pathlib import Path
 
 from lightstage.core.errors import LightstageError
-
-
-def _floats(text: str, what: str, n: int) -> list[float]:
-    try:
-        vals = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise LightstageError(None, f"{what} {text!r} is not a list of numbers") from None
-    if len(vals) != n:
-        raise LightstageError(None, f"{what} {text!r} needs {n} comma-separated values")
-    return vals
+from lightstage_tools.argtypes import number, numbers
 
 
 def add_arguments(p):
@@ -42,7 +33,7 @@ def add_arguments(p):
                         "--sphere-center and --sphere-radius)")
     p.add_argument("--sphere-center", metavar="X,Y,Z",
                    help="the ball's centre in camera coordinates (x right, y down, z forward), m")
-    p.add_argument("--sphere-radius", type=float, help="the ball's radius, metres")
+    p.add_argument("--sphere-radius", type=number(0), help="the ball's radius, metres")
 
 
 def run(args):
@@ -60,9 +51,9 @@ def run(args):
             raise LightstageError(None, "--pinhole needs --sphere-center and --sphere-radius")
         if args.sphere_radius <= 0:
             raise LightstageError(None, "--sphere-radius must be positive")
-        fx, fy, cx, cy = _floats(args.pinhole, "--pinhole", 4)
+        fx, fy, cx, cy = numbers(args.pinhole, "--pinhole", 4)
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        sphere = lightcal.PinholeSphere(K, np.array(_floats(args.sphere_center,
+        sphere = lightcal.PinholeSphere(K, np.array(numbers(args.sphere_center,
                                                             "--sphere-center", 3)),
                                         args.sphere_radius)
     elif args.sphere_center is not None or args.sphere_radius is not None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from lightstage.core.errors import LightstageError
+from lightstage_tools.argtypes import number
 
 
 def add_arguments(p):
@@ -16,8 +17,8 @@ def add_arguments(p):
     p.add_argument("--exposures", required=True,
                    help="exposure times T1,T2,... (one per image, any proportional unit)")
     p.add_argument("--out", type=Path, required=True, help="response CSV to write")
-    p.add_argument("--samples", type=int, default=200, help="pixels sampled (default 200)")
-    p.add_argument("--smoothness", type=float, default=10.0, help="curve smoothness (lambda)")
+    p.add_argument("--samples", type=number(1, 10**7, integer=True), default=200, help="pixels sampled (default 200)")
+    p.add_argument("--smoothness", type=number(0), default=10.0, help="curve smoothness (lambda)")
 
 
 def run(args):

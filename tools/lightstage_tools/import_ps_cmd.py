@@ -16,6 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from lightstage.core.errors import LightstageError
+from lightstage_tools.argtypes import number
 
 
 def add_arguments(p):
@@ -25,10 +26,10 @@ def add_arguments(p):
     p.add_argument("--set", dest="set_name",
                    help="which Seitz set, when DIR holds several listings (e.g. buddha)")
     p.add_argument("--camera", default="front", help="the camera's name (default front)")
-    p.add_argument("--image-width", type=float, default=0.1,
+    p.add_argument("--image-width", type=number(0), default=0.1,
                    help="width of the image in the stage frame, metres: fixes K's pixels per "
                         "metre (default 0.1)")
-    p.add_argument("--scale", type=float, default=1.0,
+    p.add_argument("--scale", type=number(0), default=1.0,
                    help="multiply every pixel value by this (default 1: values kept as they are)")
     p.add_argument("--lights", type=Path,
                    help="light directions to use instead of the set's: a calibrate-lights JSON "

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from lightstage_tools.argtypes import number
+
 
 def add_arguments(p):
     p.add_argument("matte", type=Path, help="MATTE.exr from 'lightstage matte'")
@@ -19,8 +21,8 @@ def add_arguments(p):
     p.add_argument("--env", type=Path, required=True, help="lighting environment (lat-long, "
                                                           "angular probe or mirrored ball)")
     p.add_argument("--env-layout", default="auto", choices=["auto", "latlong", "angular", "mirrorball"])
-    p.add_argument("--rotate", type=float, default=0.0, help="rotation about +Y, degrees")
-    p.add_argument("--exposure", type=float, default=0.0, help="exposure in stops")
+    p.add_argument("--rotate", type=number(), default=0.0, help="rotation about +Y, degrees")
+    p.add_argument("--exposure", type=number(-64, 64), default=0.0, help="exposure in stops")
     p.add_argument("--background", type=Path,
                    help="background image over the matte region (default: cut from --env)")
     p.add_argument("--out", type=Path, required=True, help="OUT.exr (scene-linear)")

@@ -12,14 +12,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from lightstage.core.errors import LightstageError
+from lightstage_tools.argtypes import number, numbers
 from lightstage_tools.verify import add_argument as add_verify_argument, verify
-
-
-def _floats(text, what):
-    try:
-        return [float(x) for x in str(text).split(",") if x != ""]
-    except ValueError:
-        raise LightstageError(None, f"{what} {text!r} is not a list of numbers") from None
 
 
 def add_arguments(p):
@@ -31,9 +25,10 @@ def add_arguments(p):
     p.add_argument("--env-colorspace", help="colour space of the maps (default: from the file, "
                                             "else Linear Rec.709 (sRGB))")
     p.add_argument("--rotate", default="0", help="rotation(s) about +Y in degrees, e.g. 0,90,180")
-    p.add_argument("--turntable", type=int, help="N rotations evenly over 360 degrees")
-    p.add_argument("--exposure", type=float, default=0.0, help="exposure in stops")
-    p.add_argument("--intensity", type=float, default=1.0, help="radiance scale")
+    p.add_argument("--turntable", type=number(1, 3600, integer=True),
+                   help="N rotations evenly over 360 degrees (1 to 3600)")
+    p.add_argument("--exposure", type=number(-64, 64), default=0.0, help="exposure in stops")
+    p.add_argument("--intensity", type=number(0), default=1.0, help="radiance scale")
     p.add_argument("--camera", help="only this camera of the field")
     p.add_argument("--out", type=Path, required=True, help="OUT.exr (scene-linear)")
     p.add_argument("--display", type=Path, help="also write a display image (PNG) through OCIO")
@@ -55,13 +50,13 @@ def run(args):
         verify(args.input)
     from lightstage.relight.lighting import Lighting
     from lightstage.render.relight_job import RelightJob
-    rotations = _floats(args.rotate, "--rotate")
+    rotations = numbers(args.rotate, "--rotate")
     if args.turntable:
         if args.turntable < 1:
             raise LightstageError(None, "--turntable needs at least 1 step")
         rotations = [r + 360.0 * k / args.turntable for r in rotations for k in range(args.turntable)]
     job = RelightJob(args.input, camera=args.camera, ocio=args.ocio,
-                     clothing_color=_floats(args.clothing_color, "--clothing-color")
+                     clothing_color=numbers(args.clothing_color, "--clothing-color")
                      if args.clothing_color else None, local_light=args.local_light)
     lightings = [Lighting.load(env, job.color_space, rotation=r, exposure=args.exposure,
                                intensity=args.intensity, layout=args.env_layout,

@@ -14,6 +14,10 @@ from pathlib import Path
 from lightstage.core.errors import LightstageError
 
 
+#: the largest image side ``--res`` takes (a 32k frame is 12 GB of float RGB)
+MAX_SIDE = 32768
+
+
 def add_arguments(p):
     p.add_argument("stage", type=Path, help="USD stage (e.g. a shot referencing the asset)")
     p.add_argument("--camera", help="camera prim path (default: the render settings', else the first)")
@@ -37,12 +41,18 @@ def run(args):
             assert len(res) == 2 and min(res) > 0
         except (ValueError, AssertionError):
             raise LightstageError(None, f"--res {args.res!r} is not WxH") from None
+        if max(res) > MAX_SIDE:
+            raise LightstageError(None, f"--res {args.res!r}: a side is at most {MAX_SIDE} "
+                                  "pixels")
     frames = None
     if args.frames:
         try:
             a, b = (int(x) for x in args.frames.split(":"))
         except ValueError:
             raise LightstageError(None, f"--frames {args.frames!r} is not A:B") from None
+        if b < a:
+            raise LightstageError(None, f"--frames {args.frames!r}: the last frame is before "
+                                  "the first")
         frames = (a, b)
     job = RenderJob(args.stage, args.camera, res, args.ocio)
     job.run(args.out, args.display, frames, args.display_name, args.view, args.looks)

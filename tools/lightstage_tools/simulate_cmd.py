@@ -18,6 +18,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from lightstage.core.errors import LightstageError
+from lightstage_tools.argtypes import numbers
 
 
 def _pair(text: str, sep: str, what: str) -> tuple[int, int]:
@@ -28,16 +29,6 @@ def _pair(text: str, sep: str, what: str) -> tuple[int, int]:
     if a < 1 or b < 1:
         raise LightstageError(None, f"{what} {text!r} must be positive")
     return a, b
-
-
-def _floats(text: str, what: str, n: int | None = None) -> list[float]:
-    try:
-        vals = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise LightstageError(None, f"{what} {text!r} is not a list of numbers") from None
-    if n is not None and len(vals) != n:
-        raise LightstageError(None, f"{what} {text!r} needs {n} values")
-    return vals
 
 
 def add_arguments(p):
@@ -91,7 +82,7 @@ def _clothing(text: str | None):
     named = {"white": WHITE_ALBEDO, "black": BLACK_ALBEDO}
     if text.lower() in named:
         return tuple(named[text.lower()])
-    vals = _floats(text, "--clothing")
+    vals = numbers(text, "--clothing")
     if len(vals) == 1:
         vals = vals * 3
     if len(vals) != 3 or min(vals) < 0 or max(vals) > 1:
@@ -108,7 +99,7 @@ def _object(text: str | None):
         raise LightstageError(None, f"--object {text!r}: the object is glass or chrome")
     if not place:
         return kind, None, None
-    vals = _floats(place, "--object position", 4)
+    vals = numbers(place, "--object position", 4)
     if vals[3] <= 0:
         raise LightstageError(None, f"--object {text!r}: the radius must be positive")
     return kind, tuple(vals[:3]), vals[3]
@@ -117,10 +108,10 @@ def _object(text: str | None):
 def run(args):
     from lightstage.simulate.stage import SimulationOptions, parse_cameras, simulate
     kind, centre, radius = _object(args.object)
-    bits = tuple(int(b) for b in _floats(args.matte_bits, "--matte-bits", 2))
+    bits = tuple(int(b) for b in numbers(args.matte_bits, "--matte-bits", 2))
     if min(bits) < 1 or max(bits) > 16:
         raise LightstageError(None, f"--matte-bits {args.matte_bits!r} must be 1 to 16")
-    region = tuple(_floats(args.matte_region, "--matte-region", 4))
+    region = tuple(numbers(args.matte_region, "--matte-region", 4))
     if not (region[0] < region[1] and region[2] < region[3]):
         raise LightstageError(None, f"--matte-region {args.matte_region!r} is empty")
     if args.cloth_bounce < 1:
@@ -130,9 +121,9 @@ def run(args):
         grid=None if args.lights else _pair(args.grid, "x", "--grid"),
         lights=args.lights, size=_pair(args.size, "x", "--size"),
         cameras=parse_cameras(args.cameras),
-        light_color=tuple(_floats(args.light_color, "--light-color", 3)),
+        light_color=tuple(numbers(args.light_color, "--light-color", 3)),
         artifacts=args.artifacts,
-        exposures=_floats(args.exposures, "--exposures") if args.exposures else None,
+        exposures=numbers(args.exposures, "--exposures") if args.exposures else None,
         seed=args.seed, encoding=args.encoding, format=args.format,
         clothing=_clothing(args.clothing), cloth_bounce=args.cloth_bounce,
         backdrop=args.backdrop, object=kind, object_center=centre, object_radius=radius,

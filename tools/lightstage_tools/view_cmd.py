@@ -18,11 +18,12 @@ import signal
 from pathlib import Path
 
 from lightstage.core.errors import LightstageError
+from lightstage_tools.argtypes import number
 
 
 def add_arguments(p):
     p.add_argument("asset", type=Path, help="published asset (ASSET/ASSET.usd or its folder)")
-    p.add_argument("--port", type=int, default=8765,
+    p.add_argument("--port", type=number(0, 65535, integer=True), default=8765,
                    help="TCP port (default 8765; 0 picks a free one)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1: this machine only)")

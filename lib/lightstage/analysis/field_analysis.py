@@ -70,7 +70,10 @@ def separation_of(field: ReflectanceField, camera: str, requested: str = "auto")
 def prepare_camera(field: ReflectanceField, camera: str, eta: float,
                    options: AnalysisOptions, separation: str = "auto") -> None:
     """Create the camera's analysis maps (replacing earlier ones) and record what this analysis
-    decides (``eta``, separation, options) in the camera's ``analysis`` attributes."""
+    decides (``eta``, separation, options) in the camera's ``analysis`` attributes. The
+    camera's input chunks are checked present and whole first: damaged input is refused
+    before the earlier maps are replaced."""
+    field.check_sizes(camera, skip=("maps",))
     n = len(field.basis)
     for key, (channels, dtype) in MAPS.items():
         field.create_map(camera, key, (n,) if channels is None else channels, dtype=dtype,

@@ -79,13 +79,14 @@ class AssetView:
         return 0 if self.basis is None else len(self.basis)
 
     def image(self, key: str) -> np.ndarray:
-        """Pixels ``float32 (H, W, C)`` of the image ``key`` (e.g. ``albedo``)."""
-        return imageio.read_image(self._file(key), AssetError)[0]
+        """Pixels ``float32 (H, W, C)`` of the image ``key`` (e.g. ``albedo``), of the texel
+        resolution (else AssetError naming the file)."""
+        return read_texel_image(self._file(key), self.texel_resolution)
 
     def shadow_bits(self) -> np.ndarray:
         """The packed shadow map, ``uint32 (H, W, ceil(n / 32))`` (see
         :func:`unpack_shadow_bits`)."""
-        return imageio.read_image(self._file("shadow_maps"), AssetError, dtype="uint32")[0]
+        return read_texel_image(self._file("shadow_maps"), self.texel_resolution, "uint32")
 
     def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
         """``(bases, mean or None)`` of the ``diffuse`` or ``specular`` component."""
@@ -136,14 +137,16 @@ class LayerView:
     files: dict[str, Path | None]
     asset_paths: dict[str, str]
     analysis: dict
+    texel_resolution: tuple[int, int] | None = None      # the field's (width, height)
 
     def image(self, key: str) -> np.ndarray:
-        """Pixels ``float32 (H, W, C)`` of the layer's image ``key`` (e.g. ``coverage``)."""
-        return imageio.read_image(self._file(key), AssetError)[0]
+        """Pixels ``float32 (H, W, C)`` of the layer's image ``key`` (e.g. ``coverage``), of the
+        texel resolution (else AssetError naming the file)."""
+        return read_texel_image(self._file(key), self.texel_resolution)
 
     def shadow_bits(self) -> np.ndarray:
         """The layer's packed shadow map, ``uint32 (H, W, ceil(n / 32))``."""
-        return imageio.read_image(self._file("shadow_maps"), AssetError, dtype="uint32")[0]
+        return read_texel_image(self._file("shadow_maps"), self.texel_resolution, "uint32")
 
     def bases(self, component: str) -> tuple[np.ndarray, np.ndarray | None]:
         """``(bases, mean or None)`` of the layer's ``diffuse`` or ``specular`` component."""
@@ -157,6 +160,18 @@ class LayerView:
                              + (f" ({self.asset_paths[key]} not found)"
                                 if key in self.asset_paths else ""))
         return p
+
+
+def read_texel_image(path: Path, texel_resolution, dtype: str = "float") -> np.ndarray:
+    """Pixels of a per-texel image of the asset, which must be ``texel_resolution`` (width,
+    height) in size: an image of another size is an AssetError naming the file."""
+    pixels = imageio.read_image(path, AssetError, dtype=dtype)[0]
+    if texel_resolution is not None:
+        W, H = texel_resolution
+        if pixels.shape[:2] != (H, W):
+            raise AssetError(path, f"is {pixels.shape[1]}x{pixels.shape[0]}; the field's texel "
+                             f"resolution is {W}x{H}")
+    return pixels
 
 
 def _asset_files(prim, roles: dict[str, FileRole]) -> tuple[dict, dict]:
@@ -270,6 +285,10 @@ def open_asset_view(path) -> AssetView:
     mesh = bound[0] if bound else None
     get = lambda name: prim.GetAttribute(name).Get()  # noqa: E731
     files, asset_paths = _asset_files(prim, FILES)
+    texel_resolution = tuple(int(x) for x in get(Tokens.texelResolution) or ())
+    if len(texel_resolution) != 2 or min(texel_resolution) < 1:
+        raise AssetError(root, f"{Tokens.texelResolution} is {texel_resolution}, not a width "
+                         "and a height")
     directory = layout.version_folder(root, stage.GetRootLayer())
     preview = {}
     for name, rel in PREVIEW_FILES.items():
@@ -311,7 +330,8 @@ def open_asset_view(path) -> AssetView:
             raise AssetError(root, f"{layer.GetPath()}: {Tokens.layerAnalysis} is not "
                                    "JSON") from None
         layers.append(LayerView(root, layer.GetName(), str(layer.GetPath()), camera_name,
-                                by_name.get(camera_name), layer_files, layer_paths, analysis))
+                                by_name.get(camera_name), layer_files, layer_paths, analysis,
+                                texel_resolution))
     info = Usd.ModelAPI(stage.GetDefaultPrim()) if stage.GetDefaultPrim() else None
     return AssetView(
         root=root, directory=directory, format=layout.check_format(root, stage.GetRootLayer()),
@@ -320,7 +340,7 @@ def open_asset_view(path) -> AssetView:
         field_path=str(prim.GetPath()), mesh_path=str(mesh.GetPath()) if mesh else None,
         uv_primvar=(mesh.GetAttribute(Tokens.uvPrimvar).Get() if mesh else None) or "st",
         schema_version=version,
-        texel_resolution=tuple(int(x) for x in get(Tokens.texelResolution)),
+        texel_resolution=texel_resolution,
         basis=basis, light_color=np.asarray(get(Tokens.lightColor), dtype=np.float64),
         color_space=get(Tokens.colorSpace), eta=float(get(Tokens.eta)),
         compression=str(get(Tokens.compressionMethod)),

@@ -30,7 +30,7 @@ log = get_logger(__name__)
 oiio.attribute("oiio:print_uncaught_errors", 0)
 
 
-def _one_line(text: str) -> str:
+def one_line(text: str) -> str:
     """An OpenImageIO error (often several lines, repeating) as one line for our message."""
     lines = list(dict.fromkeys(line.strip() for line in (text or "").splitlines() if line.strip()))
     return "; ".join(lines)[:500]
@@ -48,6 +48,19 @@ class ImageInfo:
     attributes: dict = field(default_factory=dict)
 
 
+def existing_file(path, error=LightstageError) -> str:
+    """``path`` as a string when it names an existing file; else ``error`` saying why (a NUL
+    in the path, a folder, nothing there)."""
+    path = os.fspath(path)
+    if "\x00" in path:
+        raise error(path.replace("\x00", "\\0"), "the path has a NUL character")
+    if os.path.isdir(path):
+        raise error(path, "is a folder, not an image file")
+    if not os.path.isfile(path):
+        raise error(path, "file not found")
+    return path
+
+
 def image_info(path, error=LightstageError) -> ImageInfo:
     """Header of an image file without reading its pixels."""
     with native_messages(log, os.fspath(path)):
@@ -57,7 +70,7 @@ def image_info(path, error=LightstageError) -> ImageInfo:
 def _image_info(path, error) -> ImageInfo:
     inp = oiio.ImageInput.open(os.fspath(path))
     if inp is None:
-        raise error(path, f"cannot open image: {_one_line(oiio.geterror()) or 'unreadable'}")
+        raise error(path, f"cannot open image: {one_line(oiio.geterror()) or 'unreadable'}")
     try:
         spec = inp.spec()
         attrs = {a.name: a.value for a in spec.extra_attribs}
@@ -80,20 +93,18 @@ def read_image(path, error=LightstageError, channels: int | None = None, *,
     (integers as stored, so packed bits survive).
     """
     oiio_type, np_type = _READ_TYPES[dtype]
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise error(path, "file not found")
+    path = existing_file(path, error)
     with native_messages(log, path):
         inp = oiio.ImageInput.open(path)
         if inp is None:
-            raise error(path, f"cannot read image: {_one_line(oiio.geterror()) or 'unreadable'}")
+            raise error(path, f"cannot read image: {one_line(oiio.geterror()) or 'unreadable'}")
         try:
             spec = inp.spec()
             pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio_type)
             if pixels is None:
                 problem = inp.geterror() or oiio.geterror() or "truncated file"
                 oiio.geterror()   # nothing left pending, which OpenImageIO would print at exit
-                raise error(path, f"cannot read pixels: {_one_line(problem)}")
+                raise error(path, f"cannot read pixels: {one_line(problem)}")
             attrs = {a.name: a.value for a in spec.extra_attribs}
             info = ImageInfo(spec.width, spec.height, spec.nchannels, str(spec.format),
                              list(spec.channelnames), attrs)

@@ -326,6 +326,20 @@ class ReflectanceField:
         os.replace(tmp, cam_dir / INTEGRITY)
         self._integrity.pop(name, None)
 
+    def check_sizes(self, name: str, skip=()) -> None:
+        """Every recorded chunk of the camera's arrays present and of its recorded size (a stat
+        each), else FieldError naming the first bad one; arrays under a prefix in ``skip`` are
+        not checked. A step that replaces results (analysis its maps) checks its inputs so
+        first, so that damaged input is refused before anything earlier is replaced."""
+        index = self._index(name)
+        for rel, chunks in sorted((index or {}).items()):
+            if any(rel == p or rel.startswith(p + "/") for p in skip):
+                continue
+            self._array(name, rel)              # its metadata readable
+            base = self.path / name / rel / "c"
+            for ck, entry in sorted(chunks.items()):
+                _check_size(base / ck, entry[0])
+
     def _read_index_file(self, name: str):
         try:
             return self._index(name)

@@ -68,6 +68,9 @@ class RelightJob:
                                                       if display is not None else [])
         for path in targets:
             writer.check_file_output(path, inputs=inputs)       # before any work
+        if display is not None:         # an unknown display, view or look: before any work too
+            colour.display(np.zeros((1, 1, 3), np.float32), self.color_space, display_name, view,
+                           looks, config=self.config)
         basis = self.target.basis
         maps = np.stack([l.light_map(basis) for l in lightings])            # (K, n, 3)
         weights = eq4_weights(basis, maps)

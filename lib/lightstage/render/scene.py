@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from lightstage.asset import plugin_path
-from lightstage.asset.names import Tokens
+from lightstage.asset.names import FIELD_TYPE, Tokens
 from lightstage.core.camera import Camera
 from lightstage.core.errors import LightstageError, tf_message
 from lightstage.core.log import get_logger, native_messages
@@ -37,6 +37,9 @@ def stage_from_usd(stage) -> np.ndarray:
     """4x4 from the USD stage's world (its units, its up axis) to metres with +Y up."""
     from pxr import UsdGeom
     m = UsdGeom.GetStageMetersPerUnit(stage)
+    if not (np.isfinite(m) and m > 0):
+        raise LightstageError(stage.GetRootLayer().identifier,
+                              f"metersPerUnit is {m}; it must be a positive number")
     M = np.eye(4) * m
     M[3, 3] = 1.0
     if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z:
@@ -181,9 +184,14 @@ class SceneReader:
         path = path or items_settings.camera or (cams[0] if cams else None)
         if path is None:
             raise LightstageError(self.stage.GetRootLayer().identifier, "the stage has no camera")
+        from pxr import UsdGeom
         prim = self.stage.GetPrimAtPath(path)
         if not prim:
             raise LightstageError(self.stage.GetRootLayer().identifier, f"no camera at {path}")
+        if not prim.IsA(UsdGeom.Camera):
+            raise LightstageError(self.stage.GetRootLayer().identifier,
+                                  f"{path} is a {prim.GetTypeName() or 'typeless prim'}, not a "
+                                  "camera")
         W, H = resolution or items_settings.resolution
         t = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
         return camera_from_usd(prim, t, W, H, stage_from_usd(self.stage), prim.GetName())
@@ -231,6 +239,12 @@ class SceneReader:
                                 prim.GetPath())
                 else:
                     fprim = self.stage.GetPrimAtPath(targets[0])
+                    if not fprim or fprim.GetTypeName() != FIELD_TYPE:
+                        raise LightstageError(
+                            _defining_layer(prim), f"face {prim.GetPath()}: its field "
+                            f"{targets[0]} is " + ("not on the stage" if not fprim else
+                                                   f"a {fprim.GetTypeName() or 'typeless prim'}"
+                                                   f", not a {FIELD_TYPE}"))
                     layer = _defining_layer(fprim)
                     _check_face_files(prim, layer)
                     faces.append(FaceItem(str(prim.GetPath()), str(targets[0]), layer, world))
@@ -324,6 +338,17 @@ def _mesh(prim, t, world) -> Mesh:
     points = np.asarray(m.GetPointsAttr().Get(t) or [], dtype=np.float64).reshape(-1, 3)
     counts = np.asarray(m.GetFaceVertexCountsAttr().Get(t) or [], dtype=np.int64)
     indices = np.asarray(m.GetFaceVertexIndicesAttr().Get(t) or [], dtype=np.int64)
+    where = _defining_layer(prim)
+    if not np.isfinite(points).all():
+        raise LightstageError(where, f"mesh {prim.GetPath()}: points has "
+                              f"{int((~np.isfinite(points)).any(1).sum())} non-finite point(s)")
+    if counts.sum() != len(indices) or (counts < 0).any():
+        raise LightstageError(where, f"mesh {prim.GetPath()}: faceVertexCounts add up to "
+                              f"{int(counts.sum())} but faceVertexIndices has {len(indices)}")
+    if len(indices) and (indices.min() < 0 or indices.max() >= len(points)):
+        bad = int(indices[(indices < 0) | (indices >= len(points))][0])
+        raise LightstageError(where, f"mesh {prim.GetPath()}: faceVertexIndices has index "
+                              f"{bad}, out of range for {len(points)} points")
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     tris = [np.stack([np.full(c - 2, indices[s]), indices[s + 1:s + c - 1],
                       indices[s + 2:s + c]], axis=1) for s, c in zip(starts, counts) if c >= 3]

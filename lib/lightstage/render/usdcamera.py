@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from lightstage.core.camera import Camera
+from lightstage.core.errors import LightstageError
 
 FLIP = np.diag([1.0, -1.0, -1.0, 1.0])   # OpenCV camera axes from USD camera axes
 
@@ -49,6 +50,7 @@ def camera_from_usd(prim, time, width: int, height: int, stage_from_usd: np.ndar
     g = cam.GetCamera(time)
     if g.projection != g.Perspective:
         raise NotImplementedError("orthographic USD cameras are not supported")
+    _check_camera(prim, g)
     K = intrinsics(g.focalLength, g.horizontalAperture, g.verticalAperture,
                    g.horizontalApertureOffset, g.verticalApertureOffset, width, height)
     world_from_camera_usd = np.array(g.transform, dtype=np.float64).T   # Gf is row-vector
@@ -59,6 +61,27 @@ def camera_from_usd(prim, time, width: int, height: int, stage_from_usd: np.ndar
     world_from_camera[:3, :3] = R / scale
     camera_from_world = FLIP @ np.linalg.inv(world_from_camera)
     return Camera(name or prim.GetName(), width, height, K, camera_from_world)
+
+
+def _check_camera(prim, g) -> None:
+    """A camera whose numbers cannot make an image is an error naming the prim and the
+    attribute: a non-finite transform, a focal length or aperture that is not positive, a
+    clipping range that is not ``0 < near < far``."""
+    where = prim.GetStage().GetRootLayer().identifier
+    transform = np.array(g.transform, dtype=np.float64)
+    if not np.isfinite(transform).all():
+        raise LightstageError(where, f"camera {prim.GetPath()}: its transform is not finite")
+    for name, value in (("focalLength", g.focalLength),
+                        ("horizontalAperture", g.horizontalAperture),
+                        ("verticalAperture", g.verticalAperture)):
+        if not (np.isfinite(value) and value > 0):
+            raise LightstageError(where, f"camera {prim.GetPath()}: {name} is {value}; it must "
+                                  "be positive (focal length and aperture in tenths of a scene "
+                                  "unit)")
+    near, far = g.clippingRange.min, g.clippingRange.max
+    if not (np.isfinite(near) and near > 0 and near < far):
+        raise LightstageError(where, f"camera {prim.GetPath()}: clippingRange ({near}, {far}) "
+                              "must be 0 < near < far")
 
 
 def define_camera(stage, path: str, camera: Camera, usd_from_stage: np.ndarray | None = None,

@@ -37,6 +37,7 @@ import numpy as np
 
 from lightstage.core import colour, sphere
 from lightstage.core.basis import LightBasis
+from lightstage.core.errors import LightstageError
 from lightstage.core.frame import frame_from_z
 from lightstage.core.log import get_logger
 from lightstage.relight import environment
@@ -148,13 +149,26 @@ def load_texture(path: str, layout: str, colorspace: str | None, working_space: 
 
 
 def _emission(light, time) -> np.ndarray:
+    """``color * intensity * 2^exposure``; a value that is not a finite number (or a negative
+    one) is an error naming the light and the attribute."""
     intensity = light.GetIntensityAttr().Get(time)
     exposure = light.GetExposureAttr().Get(time)
     color = np.asarray(light.GetColorAttr().Get(time), dtype=np.float64)
+    for name, value in (("intensity", intensity), ("exposure", exposure), ("color", color)):
+        _check_light_value(light, name, value, lo=None if name == "exposure" else 0.0)
     if light.GetEnableColorTemperatureAttr().Get(time):
         log.warning("%s: colour temperature is not supported; using inputs:color only",
                     light.GetPrim().GetPath())
     return color * float(intensity) * 2.0 ** float(exposure)
+
+
+def _check_light_value(light, name: str, value, lo=None) -> None:
+    value = np.asarray(value, dtype=np.float64)
+    if not np.isfinite(value).all() or (lo is not None and (value < lo).any()):
+        prim = light.GetPrim()
+        raise LightstageError(prim.GetStage().GetRootLayer().identifier,
+                              f"light {prim.GetPath()}: inputs:{name} is {value.tolist()}; it "
+                              "must be finite" + ("" if lo is None else f" and at least {lo}"))
 
 
 def read_lights(stage, time, stage_from_usd: np.ndarray, working_space: str,
@@ -194,6 +208,7 @@ def read_lights(stage, time, stage_from_usd: np.ndarray, working_space: str,
         if prim.IsA(UsdLux.DistantLight):
             light = UsdLux.DistantLight(prim)
             radiance = _emission(light, time)
+            _check_light_value(light, "angle", light.GetAngleAttr().Get(time), lo=0.0)
             half = np.radians(float(light.GetAngleAttr().Get(time))) / 2
             direction = sphere.normalize(R[:, 2])           # emits along -Z: light sits at +Z
             item = ConeItem(str(prim.GetPath()), direction, half, radiance)
@@ -205,6 +220,7 @@ def read_lights(stage, time, stage_from_usd: np.ndarray, working_space: str,
             radiance = _emission(light, time)
             centre = world[:3, 3]
             # the radius in metres: the prim's scale and the stage's unit are both in `world`
+            _check_light_value(light, "radius", light.GetRadiusAttr().Get(time), lo=0.0)
             r = float(light.GetRadiusAttr().Get(time)) * np.cbrt(abs(np.linalg.det(world[:3, :3])))
             d = np.linalg.norm(centre)
             if d <= r:
