@@ -17,11 +17,11 @@ and the chroma-shift slopes of the texels computed so far (they do not depend on
 per camera view (the last :data:`VIEW_CACHE` views), the rays' hits, each hit's texel
 footprint, the layers' blend shares and the operators on the lighting of the texels a layer
 fills in from another camera's view (:mod:`lightstage.render.shading`: the specular one, and
-the slope one once the lighting changes at that view; each kept up to
-:data:`OPERATOR_BYTES`). A camera move then costs the rays, the specular operator of the
-visible texels and the slopes of newly seen ones; a dome turn or an exposure change at an
-unchanged view costs the relighting alone: ``k`` multiply-adds per texel from the
-coefficients and a pass over the operators.
+the slope one once the lighting changes at that view; each built in chunks and kept, sparse,
+when its dense form is at most :data:`OPERATOR_BYTES`). A camera move then costs the rays,
+the specular operator of the visible texels and the slopes of newly seen ones; a dome turn or
+an exposure change at an unchanged view costs the relighting alone: ``k`` multiply-adds per
+texel from the coefficients and a pass over the operators.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
     CHUNK_BYTES, build_slope, build_specular, light_lookup, relight_slope, relight_specular,
-    shift_factor,
+    shift_factor, sparse_operator,
 )
 from lightstage.render.usdlights import LightRig
 
@@ -66,8 +66,9 @@ FALLBACK_GRID = (32, 16)
 #: Camera views whose lighting-independent work the renderer keeps (see the module doc).
 VIEW_CACHE = 2
 #: A layer's operators on the lighting for a view (:mod:`.shading`: ``texels x lights`` and
-#: ``3 x texels x lights`` float32) are kept for the next lighting when each is at most this
-#: size; larger ones are built in chunks each time (memory bounded).
+#: ``3 x texels x lights`` float32) are kept for the next lighting when each would be at most
+#: this size dense; they are kept sparse (:func:`.shading.sparse_operator`: about a third and
+#: five eighths of that), and always built in chunks (memory bounded), larger ones each time.
 OPERATOR_BYTES = 512 << 20
 
 
@@ -394,8 +395,8 @@ class Renderer:
 
     def _specular(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The specular part by the view's operator (:func:`.shading.specular_operator`),
-        kept in ``entry`` for the next lighting when it fits :data:`OPERATOR_BYTES` (a dome
-        turn then costs one pass over it), else built in chunks each time."""
+        built in chunks and kept in ``entry`` (sparse) for the next lighting when its dense
+        form fits :data:`OPERATOR_BYTES` (a dome turn then costs one pass over it)."""
         ro, qo, v0o, vno, no = entry["other"]
         layer, n = fa.asset.layers[entry["c"]], len(fa.basis)
 
@@ -403,45 +404,61 @@ class Renderer:
             S, lit = layer.decode_specular(ro[sl], qo[sl])
             return build_specular(S, lit, no[sl], v0o[sl], vno[sl], fa.basis, fa.eta, fa.lut)
 
-        if "specular_op" not in entry and 4 * len(ro) * n <= OPERATOR_BYTES:
-            entry["specular_op"] = build(slice(None))
-        if "specular_op" in entry:
-            return relight_specular(entry["specular_op"], fa.light_map[None], WHITE)[0]
-        out = np.empty((len(ro), 3))
-        for sl in _chunks(len(ro), CHUNK_BYTES // (8 * n)):
-            out[sl] = relight_specular(build(sl), fa.light_map[None], WHITE)[0]
-        return out
+        return _through_operator(entry, "specular_op", len(ro), 4 * n, 8 * n, build,
+                                 lambda op: relight_specular(op, fa.light_map[None], WHITE)[0])
 
     def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The chroma-shift slopes of the entry's texels under the asset's lighting, from the
         layer's per-lighting cache (a camera move computes only newly seen texels); when
         none is known (the lighting changed) the view's slope operator
-        (:func:`.shading.chroma_slope_operator`) is built and kept in ``entry`` if it fits
-        :data:`OPERATOR_BYTES`, so the next lighting costs one pass over it."""
+        (:func:`.shading.chroma_slope_operator`) is built in chunks and kept in ``entry``
+        (sparse) if its dense form fits :data:`OPERATOR_BYTES`, so the next lighting costs
+        one pass over it."""
         ro, qo, v0o, vno, no = entry["other"]
         layer, n = fa.asset.layers[entry["c"]], len(fa.basis)
         cache, done = fa.slopes(entry["c"])
         todo = np.flatnonzero(~done[ro, qo])
         if not len(todo):
             return cache[ro, qo]
+        keep = "slope_op" in entry or len(todo) == len(ro)     # all of them, by the operator
+        idx = np.arange(len(ro)) if keep else todo
 
-        def build(idx):
-            return build_slope(layer.decode_diffuse(ro[idx], qo[idx]), no[idx], v0o[idx],
-                               fa.alpha0[ro[idx], qo[idx]], fa.alpha1[ro[idx], qo[idx]],
-                               fa.basis, WHITE)
+        def build(sl):
+            r, q = ro[idx[sl]], qo[idx[sl]]
+            return build_slope(layer.decode_diffuse(r, q), no[idx[sl]], v0o[idx[sl]],
+                               fa.alpha0[r, q], fa.alpha1[r, q], fa.basis, WHITE)
 
-        if ("slope_op" not in entry and len(todo) == len(ro)
-                and 12 * len(ro) * n <= OPERATOR_BYTES):
-            entry["slope_op"] = build(slice(None))
-        if "slope_op" in entry:
-            cache[ro, qo] = relight_slope(entry["slope_op"], fa.light_map[None])[0]
-            done[ro, qo] = True
-            return cache[ro, qo]
-        for sl in _chunks(len(todo), CHUNK_BYTES // (24 * n)):
-            idx = todo[sl]
-            cache[ro[idx], qo[idx]] = relight_slope(build(idx), fa.light_map[None])[0]
-        done[ro[todo], qo[todo]] = True
+        cache[ro[idx], qo[idx]] = _through_operator(
+            entry, "slope_op", len(idx), 12 * n, 24 * n, build,
+            lambda op: relight_slope(op, fa.light_map[None])[0], keep)
+        done[ro[idx], qo[idx]] = True
         return cache[ro, qo]
+
+
+def _through_operator(entry: dict, name: str, m: int, op_bytes: int, chunk_bytes: int,
+                      build, relight, keep: bool = True) -> np.ndarray:
+    """``(m, 3)``: ``relight`` applied to the operator on the lighting of ``m`` texels.
+    A kept one (``entry[name]``: its chunks' slices and sparse operators) is used as it is;
+    else ``build(slice)`` makes it for chunks of texels whose operator and inputs
+    (``chunk_bytes`` a texel) fit :data:`.shading.CHUNK_BYTES`, each relit and, when ``keep``
+    and the whole dense operator (``op_bytes`` a texel) fits :data:`OPERATOR_BYTES`, kept in
+    ``entry`` in the sparse form of :func:`.shading.sparse_operator` (its memory bounded by
+    a chunk while it is built, never by the whole dense operator)."""
+    out = np.empty((m, 3))
+    if name in entry:
+        for sl, op in entry[name]:
+            out[sl] = relight(op)
+        return out
+    kept = [] if keep and op_bytes * m <= OPERATOR_BYTES else None
+    for sl in _chunks(m, CHUNK_BYTES // chunk_bytes):
+        op = build(sl)
+        out[sl] = relight(op)
+        if kept is not None:
+            kept.append((sl, sparse_operator(op)))
+        del op
+    if kept is not None:
+        entry[name] = kept
+    return out
 
 
 def _chunks(m: int, step: int):

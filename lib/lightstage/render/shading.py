@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+import scipy.sparse
 
 from lightstage.core.basis import LightBasis
 from lightstage.core.brdf_jit import fresnel, vgroove_g
@@ -40,14 +41,16 @@ from lightstage.core.skin import WHITE
 
 #: Cells per side of the octahedral direction -> light table (about 1.2e-5 sr a cell).
 LUT_WIDTH = 1024
+#: Rows of the table looked up together (:func:`light_lookup`).
+LUT_BAND = 64
 
 
-def octahedral_directions(width: int) -> np.ndarray:
+def octahedral_directions(width: int, rows: slice = slice(None)) -> np.ndarray:
     """Unit directions ``(width, width, 3)`` of the cell centres of an octahedral map (the
     inverse of :func:`_lookup`'s mapping: ``u = x / |d|_1``, ``v = z / |d|_1`` on the upper
-    half, the lower half folded over the diagonals)."""
+    half, the lower half folded over the diagonals); ``rows``: a band of the map's rows."""
     c = (np.arange(width) + 0.5) / width * 2.0 - 1.0
-    v, u = np.meshgrid(c, c, indexing="ij")
+    v, u = np.meshgrid(c[rows], c, indexing="ij")
     y = 1.0 - np.abs(u) - np.abs(v)
     lower = y < 0
     fu = np.where(lower, (1.0 - np.abs(v)) * np.where(u >= 0, 1.0, -1.0), u)
@@ -58,9 +61,14 @@ def octahedral_directions(width: int) -> np.ndarray:
 
 def light_lookup(basis: LightBasis, width: int = LUT_WIDTH) -> np.ndarray:
     """Nearest light of every cell of a ``width x width`` octahedral map (``int32``), for the
-    kernel's direction -> cell lookups (no trigonometry per look-up)."""
-    d = octahedral_directions(width).reshape(-1, 3)
-    return basis.nearest(d).astype(np.int32).reshape(width, width)
+    kernel's direction -> cell lookups (no trigonometry per look-up). Made by bands of
+    :data:`LUT_BAND` rows: the whole map's directions and their temporaries would be some
+    150 MiB of float64 for a 4 MiB table."""
+    lut = np.empty((width, width), np.int32)
+    for r0 in range(0, width, LUT_BAND):
+        band = slice(r0, min(r0 + LUT_BAND, width))
+        lut[band] = basis.nearest(octahedral_directions(width, band))
+    return lut
 
 
 @numba.njit(cache=True, inline="always")
@@ -206,15 +214,39 @@ def build_specular(S, lit, normal, v0, vn, basis: LightBasis, eta: float,
     return Bs
 
 
+def sparse_operator(op: np.ndarray):
+    """An operator of :func:`build_specular` ``(T, n)`` or :func:`build_slope` ``(3, T, n)``
+    in the form kept for later lightings: a CSR matrix ``(T, n)`` float32, or for the slope a
+    tuple of one per channel sharing one nonzero pattern (where any channel is nonzero; int32
+    indices). :func:`relight_specular` and :func:`relight_slope` take either form, with the
+    same values to float rounding. A slope operator is zero for about half its entries (the
+    lights below a texel's horizon, or where its sample is 0), a specular one for five in six
+    (outside the lobe, or shadowed): 16 bytes a nonzero shared by the three channels against
+    12 an entry, 8 bytes against 4."""
+    planes = op if op.ndim == 3 else op[None]
+    mask = planes[0] != 0
+    for p in planes[1:]:
+        mask |= p != 0
+    T, n = mask.shape
+    indptr = np.zeros(T + 1, np.int32)
+    np.cumsum(mask.sum(1), out=indptr[1:])
+    indices = np.broadcast_to(np.arange(n, dtype=np.int32), (T, n))[mask]
+    mats = tuple(scipy.sparse.csr_matrix((p[mask], indices, indptr), shape=(T, n), copy=False)
+                 for p in planes)
+    return mats if op.ndim == 3 else mats[0]
+
+
 def _maps(light_maps, n) -> np.ndarray:
     return np.asarray(light_maps, dtype=np.float32).reshape(-1, n, 3)
 
 
-def relight_slope(G: np.ndarray, light_maps: np.ndarray) -> np.ndarray:
+def relight_slope(G, light_maps: np.ndarray) -> np.ndarray:
     """``slope (K, T, 3)`` float64 = ``sum_l G[c, t, l] Lbar[k, l, c]`` under light maps
-    ``(K, n, 3)``: one float32 matrix product per channel (a pass over ``G``)."""
-    lm = _maps(light_maps, G.shape[2])
-    out = np.empty((len(lm), G.shape[1], 3))
+    ``(K, n, 3)``: one float32 matrix product per channel (a pass over ``G``, dense or as
+    :func:`sparse_operator` keeps it)."""
+    T, n = G[0].shape
+    lm = _maps(light_maps, n)
+    out = np.empty((len(lm), T, 3))
     for c in range(3):
         out[:, :, c] = (G[c] @ np.ascontiguousarray(lm[:, :, c].T)).T
     return out
@@ -222,11 +254,12 @@ def relight_slope(G: np.ndarray, light_maps: np.ndarray) -> np.ndarray:
 
 def relight_specular(Bs: np.ndarray, light_maps: np.ndarray, s_rgb=None) -> np.ndarray:
     """``(K, T, 3)`` float64: the specular part ``s_c sum_p Bs[t, p] Lbar[k, p, c]`` under
-    light maps ``(K, n, 3)`` (one matrix product)."""
+    light maps ``(K, n, 3)`` (one matrix product; ``Bs`` dense or as :func:`sparse_operator`
+    keeps it)."""
     lm = _maps(light_maps, Bs.shape[1])
     s_rgb = np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
     K, n = lm.shape[:2]
-    out = (Bs @ lm.transpose(1, 0, 2).reshape(n, K * 3)).reshape(len(Bs), K, 3)
+    out = np.asarray(Bs @ lm.transpose(1, 0, 2).reshape(n, K * 3)).reshape(Bs.shape[0], K, 3)
     return out.transpose(1, 0, 2).astype(np.float64) * s_rgb
 
 
