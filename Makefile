@@ -7,7 +7,7 @@ OUT    := out
 # the test suite runs on both cores; set JOBS=1 to run it serially
 JOBS   ?= 2
 
-.PHONY: venv browser demo test bench schema clean
+.PHONY: venv browser demo test hostile bench schema clean
 
 venv: $(STAMP)
 
@@ -26,6 +26,9 @@ browser:
 
 test: venv browser
 	$(PY) -m pytest -n $(JOBS) --durations=15 tests
+
+hostile: venv browser
+	$(PY) -m pytest -n $(JOBS) -m hostile tests
 
 bench: venv browser
 	$(PY) -m lightstage_tools.bench --out $(OUT)/bench
