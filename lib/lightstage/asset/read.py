@@ -332,6 +332,14 @@ def open_asset_view(path) -> AssetView:
         layers.append(LayerView(root, layer.GetName(), str(layer.GetPath()), camera_name,
                                 by_name.get(camera_name), layer_files, layer_paths, analysis,
                                 texel_resolution))
+    # every file the field and its layers author must be there (for an asset without file
+    # records this is the only check before a reader needs the file)
+    for where, roles, found, authored in [(str(prim.GetPath()), FILES, files, asset_paths)] + [
+            (lay.prim_path, LAYER_FILES, lay.files, lay.asset_paths) for lay in layers]:
+        for key, path in authored.items():
+            if found.get(key) is None:
+                raise AssetError(directory / path, f"{where} {roles[key].attribute}: file not "
+                                 "found")
     info = Usd.ModelAPI(stage.GetDefaultPrim()) if stage.GetDefaultPrim() else None
     return AssetView(
         root=root, directory=directory, format=layout.check_format(root, stage.GetRootLayer()),

@@ -323,7 +323,7 @@ class _ValueCheck:
         if self.bad:
             return None
         weight = self.solid_angle[r0:r0 + len(pixels)]
-        if pixels.min() < 0:
+        if _any_negative(pixels):
             neg = pixels < 0
             self.negative += float(np.einsum("hwc,h->", np.where(neg, -pixels, 0.0), weight))
             self.neg_pixels += int(neg.any(axis=2).sum())
@@ -351,6 +351,14 @@ class _ValueCheck:
                           "colour space?)")
             log.warning("%s: clamped %d slightly negative pixel value(s) (down to %.3g, %.2g%% "
                         "of the energy) to 0", path, self.neg_values, self.lowest, 100 * share)
+
+
+def _any_negative(pixels: np.ndarray) -> bool:
+    """Whether any value of finite ``pixels`` is below zero. For half floats on their bits
+    (sign set and not -0: above 0x8000), ten times faster than numpy's half-float ``min``."""
+    if pixels.dtype == np.float16:
+        return bool((pixels.view(np.uint16) > 0x8000).any())
+    return bool(pixels.min() < 0)
 
 
 @dataclass(frozen=True, eq=False)
