@@ -239,7 +239,7 @@ FRESH_PROCESS_CHECK = """
     del unloaded, head
     stage = Usd.Stage.Open(root)
     field = stage.GetPrimAtPath("/head/field")
-    mesh = stage.GetPrimAtPath("/head/Geom/face")
+    mesh = stage.GetPrimAtPath("/head/Geometry/face")
     out["fieldType"] = field.GetTypeName()
     out["fieldSchemaKnown"] = field.GetPrimTypeInfo().GetSchemaType().typeName
     out["apiApplied"] = mesh.HasAPI("LightStageFieldBindingAPI")
@@ -273,8 +273,18 @@ FRESH_PROCESS_CHECK = """
                    and m.name != "usdUtilsValidators:RootPackageValidator")
     ctx = UsdValidation.ValidationContext(reg.GetOrLoadValidatorsByName(names))
     out["validators"] = len(names)
-    out["usdErrors"] = [e.GetErrorAsString() for e in ctx.Validate(stage)
-                        if e.GetType() == UsdValidation.ValidationErrorType.Error]
+    errors = [e for e in ctx.Validate(stage)
+              if e.GetType() == UsdValidation.ValidationErrorType.Error]
+    # usd-core has no MaterialX node definitions: the looks' ND_* shader ids are unknown to
+    # Sdr (README); those findings are listed apart, with the ids
+    def nd_id(e):
+        sites = [s.GetProperty().GetPrim() if s.IsProperty() else s.GetPrim()
+                 for s in e.GetSites()]
+        ids = {UsdShade.Shader(p).GetIdAttr().Get() for p in sites if p}
+        return ids.pop() if e.GetIdentifier().endswith(".MissingShaderIdInRegistry") and \
+            len(ids) == 1 else None
+    out["ndIds"] = sorted({nd_id(e) for e in errors if nd_id(e)})
+    out["usdErrors"] = [e.GetErrorAsString() for e in errors if not nd_id(e)]
     print(json.dumps(out))
 """
 
@@ -304,11 +314,16 @@ def test_a_plain_usd_process_opens_the_asset(published, tmp_path):
     assert (out["defaultPrim"], out["kind"], out["upAxis"], out["mpu"]) == ("head", "component",
                                                                             "Y", 1.0)
     assert out["validators"] > 10 and out["usdErrors"] == []
+    import MaterialX as mx
+    lib = mx.createDocument()
+    mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), lib)
+    assert "ND_open_pbr_surface_surfaceshader" in out["ndIds"]
+    assert all(i.startswith("ND_") and lib.getNodeDef(i) is not None for i in out["ndIds"])
     assert out["paths"]
     for attr, (authored, resolved) in out["paths"].items():
         assert authored.startswith("./"), (attr, authored)
         assert Path(resolved) == version / authored[2:] and Path(resolved).is_file(), attr
-    assert out["material"] == "/head/Looks/preview" and out["surface"] == "UsdPreviewSurface"
+    assert out["material"] == "/head/Materials/fitted" and out["surface"] == "UsdPreviewSurface"
     assert out["normalTexture"] == ["./preview/normal_tangent.exr", "raw", [2, 2, 2, 1],
                                     [-1, -1, -1, 0]]
     # LoadNone: the root prim and its extentsHint, no payload layer opened, no field
@@ -687,9 +702,9 @@ def _newer_version(prim, layer):
 
 
 def _target_mesh(prim, layer):
-    mesh = layer.GetPrimAtPath("/head/Geom/face")
+    mesh = layer.GetPrimAtPath("/head/Geometry/face")
     rel = mesh.relationships["lightStage:field"]
-    rel.targetPathList.explicitItems = ["/head/Looks/preview"]
+    rel.targetPathList.explicitItems = ["/head/Materials/fitted"]
 
 
 CORRUPTIONS = {
@@ -724,7 +739,7 @@ CORRUPTIONS = {
     "grid does not hold the lights": (lambda c: _edit_field(c, _bad_grid),
                                       "lightStage:basis:grid 8x3 does not hold 32 lights"),
     "binding targets a material": (lambda c: _edit_field(c, _target_mesh),
-                                   "lightStage:field targets /head/Looks/preview, which is not a "
+                                   "lightStage:field targets /head/Materials/fitted, which is not a "
                                    "LightStageReflectanceField"),
     "newer schema version": (lambda c: _edit_field(c, _newer_version),
                              "lightStage:schemaVersion 2 is newer than this reader (1)"),

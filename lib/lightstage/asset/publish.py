@@ -62,13 +62,15 @@ def make_baker(field: ReflectanceField, mesh=None, resolution: int | None = None
 
 def publish_layers(field: ReflectanceField, baker: Baker, layers: list[compress.CompressedLayer],
                    out, *, compression: str, k: int, version: str, mesh=None,
-                   executor: str) -> Path:
+                   executor: str, previews=()) -> Path:
     """Publish compressed layers (with the bake's maps) as the asset whose root layer is
     ``out`` (``X.usd``, its data in ``X.data/``: :mod:`lightstage.asset.layout`); the field is
-    the input it may not replace."""
+    the input it may not replace. ``previews``: environment maps to bake relit preview looks
+    under (:mod:`lightstage.asset.look`)."""
     data = asset_data(field, baker, layers, baker.maps(), out, compression=compression, k=k,
                       version=version, mesh=mesh, executor=executor)
-    return write.write_asset(out, data, inputs=[field.path])
+    data.previews = list(previews)
+    return write.write_asset(out, data, inputs=[field.path, *previews])
 
 
 def field_eta(field: ReflectanceField) -> float:

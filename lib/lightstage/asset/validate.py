@@ -7,6 +7,12 @@
   metersPerUnit), unresolvable asset paths, material bindings, shader input types, normal-map
   texture settings, attribute types against the schemas, composition errors. (usd-core 26.11
   ships no ``UsdUtils.ComplianceChecker``; its rules live on as these validators.)
+  They run with every variant of the root prim's variant sets (the ``look`` variants)
+  selected in turn (:func:`variant_findings`). One exemption: usd-core ships no MaterialX
+  node definitions, so ShaderSdrCompliance cannot resolve the ``ND_*`` ids of the looks'
+  MaterialX networks; its MissingShaderIdInRegistry finding is dropped for an id that *is* a node definition of MaterialX's standard libraries
+  (:func:`exempt`), and :func:`mtlx_findings` checks those shaders instead (the id, each
+  input's name and type against the node definition).
 - **The schema's**: one LightStageReflectanceField (and, for a layered field, each
   LightStageFieldLayer its ``lightStage:layers`` lists, with the same file checks, a source
   camera from the provenance and a 1-channel coverage); a mesh with LightStageFieldBindingAPI whose
@@ -30,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage.asset import integrity, layout, names, plugin_path, read
+from lightstage.asset import integrity, layout, mtlx, names, plugin_path, read
 from lightstage.asset.names import Tokens
 from lightstage.core import imageio
 from lightstage.core.errors import AssetError
@@ -62,7 +68,7 @@ def validate(path, usd_rules: bool = True) -> list[Finding]:
     plugin_path.require(AssetError)
     root = layout.asset_root(path)
     stage = read.open_stage(root, check_files=False)   # data_findings reports each file
-    findings = usd_findings(stage) if usd_rules else []
+    findings = variant_findings(stage) if usd_rules else []
     findings += data_findings(stage, root)
     findings += schema_findings(stage, root)
     return findings
@@ -135,11 +141,86 @@ def usd_findings(stage) -> list[Finding]:
     for e in context.Validate(stage):
         if e.GetType() in severity:
             prims = [s.GetPrim() for s in e.GetSites() if s.GetPrim()]
+            if exempt(e.GetIdentifier(), [s.GetProperty().GetPrim() if s.IsProperty()
+                                          else s.GetPrim() for s in e.GetSites()]):
+                continue
             sites = ", ".join(str(p.GetPath()) for p in prims if not p.IsPseudoRoot())
             out.append(Finding(severity[e.GetType()],
                                f"[{e.GetIdentifier()}] {e.GetMessage()}"
                                + (f" (at {sites})" if sites else "")))
     return out
+
+
+def variant_findings(stage) -> list[Finding]:
+    """USD's rules (:func:`usd_findings`, :func:`mtlx_findings`) on the stage as opened and
+    with each other variant of the root prim's variant sets selected (in the session layer,
+    restored after); a finding of a variant alone names it."""
+    findings = usd_findings(stage) + mtlx_findings(stage)
+    root = stage.GetDefaultPrim()
+    if not root:
+        return findings
+    seen = {f.problem for f in findings}
+    from pxr import Usd
+    with Usd.EditContext(stage, stage.GetSessionLayer()):
+        for set_name in root.GetVariantSets().GetNames():
+            vset = root.GetVariantSets().GetVariantSet(set_name)
+            selected = vset.GetVariantSelection()
+            for variant in vset.GetVariantNames():
+                if variant == selected:
+                    continue
+                vset.SetVariantSelection(variant)
+                for f in usd_findings(stage) + mtlx_findings(stage):
+                    if f.problem not in seen:
+                        findings.append(Finding(f.severity, f"{f.problem} (with {set_name} = "
+                                                            f"{variant})"))
+                vset.ClearVariantSelection()
+    return findings
+
+
+#: the one USD finding exempted, for MaterialX ids only (module doc)
+EXEMPT_FINDING = f"{mtlx.EXEMPT_VALIDATOR}.MissingShaderIdInRegistry"
+
+
+def exempt(identifier: str, prims) -> bool:
+    """Whether a USD finding is the exempted one: ShaderSdrCompliance not finding in its
+    registry a shader id that is a node definition of MaterialX's standard libraries."""
+    from pxr import UsdShade
+    if str(identifier) != EXEMPT_FINDING or not prims or not all(prims):
+        return False
+    ids = [UsdShade.Shader(p).GetIdAttr().Get() if p.IsA(UsdShade.Shader) else None
+           for p in prims]
+    return all(isinstance(i, str) and i.startswith("ND_") and mtlx.is_node_definition(i)
+               for i in ids)
+
+
+def mtlx_findings(stage) -> list[Finding]:
+    """The MaterialX shaders (ids ``ND_*``) checked against MaterialX's standard libraries, as
+    ShaderSdrCompliance checks the shaders it knows: the id a node definition, each input one
+    of its inputs, of the type UsdMtlx gives that input's MaterialX type."""
+    from pxr import UsdShade
+    c = _Collector()
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdShade.Shader):
+            continue
+        shader = UsdShade.Shader(prim)
+        sid = shader.GetIdAttr().Get()
+        if not (isinstance(sid, str) and sid.startswith("ND_")):
+            continue
+        if not mtlx.is_node_definition(sid):
+            c.error(f"{prim.GetPath()}: info:id {sid} is not a node definition of MaterialX's "
+                    "standard libraries")
+            continue
+        for port in shader.GetInputs():
+            name = port.GetBaseName()
+            try:
+                want = mtlx.sdf_type(mtlx.input_type(sid, name))
+            except AssetError:
+                c.error(f"{prim.GetPath()}: {sid} has no input {name!r}")
+                continue
+            if port.GetTypeName() != want:
+                c.error(f"{prim.GetPath()}: inputs:{name} is {port.GetTypeName()}, {sid} "
+                        f"declares {want}")
+    return c.findings
 
 
 class _Collector:

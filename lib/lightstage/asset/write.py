@@ -7,13 +7,16 @@ in which order: :mod:`lightstage.asset.layout`)::
 
     NAME.usd                       root layer (crate): /NAME, kind component, assetInfo,
                                    extentsHint, the lightstage marker in customLayerData, and
-                                   a payload ./NAME.data/vNNNN/NAME_payload.usd
+                                   a payload ./NAME.data/vNNNN/NAME_payload.usd; the
+                                   ``look`` variant set (:mod:`lightstage.asset.look`)
     NAME.data/vNNNN/               the version's folder, holding:
     NAME_payload.usd               payload layer (crate):
-                                     /NAME/Geom/face      Mesh, LightStageFieldBindingAPI,
-                                                          the preview material bound
+                                     /NAME/Geometry/face  Mesh, LightStageFieldBindingAPI,
+                                                          the fitted material bound
                                      /NAME/field          LightStageReflectanceField
-                                     /NAME/Looks/preview  UsdPreviewSurface material
+                                     /NAME/Materials/...  fitted (UsdPreviewSurface and
+                                                          MaterialX OpenPBR), ... (look)
+    NAME_look.mtlx, look/...       the MaterialX document, its textures, relit previews
     field/diffuse_coefficients.exr k-channel tiled half EXR (and specular_coefficients.exr)
     field/diffuse_bases.npy        the bases (.npy, or .npz with a mean; and specular_...)
     field/specular_view_directions.exr, field/shadow_maps.exr
@@ -42,7 +45,9 @@ from typing import Iterable, Union
 import numpy as np
 
 from lightstage import __version__
-from lightstage.asset import integrity, layout, plugin_path
+from lightstage.asset import integrity, layout, look, plugin_path
+from lightstage.asset.look import (sdr_type as _sdr_type, usd_input as _input,
+                                   usd_shader as _shader)
 from lightstage.asset.names import (BINDING_API, COMPRESSION_METHODS, DEFAULT_COLOR_SPACE,
                                     DEFAULT_EXR_TILE, FIELD_TYPE, FILES, LAYER_FILES, LAYER_REQUIRED,
                                     LAYER_TYPE, MAP_KEYS, PER_LAYER, PREVIEW_FILES, REQUIRED,
@@ -200,6 +205,8 @@ class AssetData:
     layers:             per-camera :class:`LayerData` (a layered field); the field-level
                         coefficient, bases, view-direction and shadow-map files are then
                         left unset (:data:`PER_LAYER`)
+    previews:           environment files to bake relit preview looks under (the ``look``
+                        variants ``relit_<stem>``, :mod:`lightstage.asset.look`)
     """
 
     mesh: Mesh
@@ -223,6 +230,7 @@ class AssetData:
     version: str = "1"
     uv_primvar: str = "st"
     layers: list[LayerData] = field(default_factory=list)
+    previews: list = field(default_factory=list)
 
     def files(self) -> dict[str, TextureData | BasesData]:
         """Every file to write, by :data:`FILES` key (absent ones left out)."""
@@ -260,6 +268,7 @@ def write_asset(out, asset: AssetData, *, inputs: Iterable = ()) -> Path:
         written = _write_files(tmp, asset, files)
         layer_files = _write_layer_files(tmp, asset)
         _write_payload(tmp, name, asset, written, layer_files)
+        look.bake_previews(tmp, name, asset)   # relit by the payload just written
         integrity.record(tmp)           # every file's size and sha256 (files.json)
     try:
         _put_root_in_place(root, name, asset, f"{data.name}/{version}", inputs)
@@ -520,11 +529,12 @@ def _write_payload(folder: Path, name: str, asset: AssetData, written: dict[str,
     stage = Usd.Stage.Open(layer)
     _stage_metadata(stage, root_path)
     UsdGeom.Xform.Define(stage, root_path)
-    mesh_prim = _write_mesh(stage, root_path.AppendPath("Geom/face"), asset)
+    mesh_prim = _write_mesh(stage, look.mesh_path(root_path), asset)
     field_prim = _write_field(stage, root_path.AppendChild("field"), asset, written,
                               layer_files)
-    material = _write_preview_material(stage, root_path.AppendPath("Looks/preview"), asset,
-                                       written)
+    material = _write_preview_material(stage, look.material_path(root_path, look.FITTED),
+                                       asset, written)
+    look.write_looks(stage, folder, root_path, material, asset, written)
     mesh_prim.ApplyAPI(BINDING_API)
     binding = mesh_prim.CreateRelationship(Tokens.field, custom=False)
     binding.SetTargets([field_prim.GetPath()])
@@ -556,6 +566,7 @@ def _write_root(path: Path, name: str, asset: AssetData, data_version: str) -> N
     lo, hi = asset.mesh.bounds
     UsdGeom.ModelAPI.Apply(root).SetExtentsHint(Vt.Vec3fArray([Gf.Vec3f(*lo), Gf.Vec3f(*hi)]))
     root.GetPayloads().AddPayload(Sdf.Payload(f"./{data_version}/{layout.payload_name(name)}"))
+    look.author_variants(stage, root_path, asset)
     layer.documentation = (f"lightstage asset {name}: a face's reflectance field "
                            "(Debevec et al. 2000) with a preview material")
     layer.Save()
@@ -666,11 +677,13 @@ def _write_preview_material(stage, path, asset: AssetData, written: dict[str, st
     reader = _shader(stage, path.AppendChild("uvReader"), "UsdPrimvarReader_float2")
     _input(reader, "varname").ConnectToSource(st_name)
 
-    def texture(name: str, file: str, output: str, **inputs):
+    def texture(name: str, file: str, output: str, colour: bool = False, **inputs):
         tex = _shader(stage, path.AppendChild(name), "UsdUVTexture")
-        _input(tex, "file").Set(Sdf.AssetPath(f"./{file}"))
+        look.tag_texture(_input(tex, "file"), file, asset.color_space, colour)
         _input(tex, "st").ConnectToSource(reader.ConnectableAPI(), "result")
-        _input(tex, "sourceColorSpace").Set("raw")   # linear data, no transfer function
+        # linear EXRs: colour in the asset's space ("auto": float data has no transfer
+        # function; "raw" would read as non-colour data, e.g. in Blender), data "raw"
+        _input(tex, "sourceColorSpace").Set("auto" if colour else "raw")
         for key, value in inputs.items():
             _input(tex, key).Set(value)
         return tex, output
@@ -680,7 +693,7 @@ def _write_preview_material(stage, path, asset: AssetData, written: dict[str, st
         out = tex.CreateOutput(output, _sdr_type("UsdUVTexture", output, output=True))
         _input(surface, input_name).ConnectToSource(out)
 
-    connect("diffuseColor", texture("albedoTexture", written["albedo"], "rgb"))
+    connect("diffuseColor", texture("albedoTexture", written["albedo"], "rgb", colour=True))
     connect("normal", texture("normalTexture", written["preview_normal"], "rgb",
                               scale=(2.0, 2.0, 2.0, 1.0), bias=(-1.0, -1.0, -1.0, 0.0)))
     if "preview_roughness" in written:
@@ -689,23 +702,3 @@ def _write_preview_material(stage, path, asset: AssetData, written: dict[str, st
     _input(surface, "metallic").Set(0.0)
     return material
 
-
-def _shader(stage, path, shader_id: str):
-    from pxr import UsdShade
-    shader = UsdShade.Shader.Define(stage, path)
-    shader.CreateIdAttr(shader_id)
-    return shader
-
-
-def _sdr_type(shader_id: str, name: str, output: bool = False):
-    """The Sdf value type Sdr declares for a shader's input or output."""
-    from pxr import Sdf, Sdr
-    node = Sdr.Registry().GetShaderNodeByIdentifier(shader_id)
-    prop = node.GetShaderOutput(name) if output else node.GetShaderInput(name)
-    return Sdf.ValueTypeNames.Find(str(prop.GetTypeAsSdfType().GetSdfType()))
-
-
-def _input(shader, name: str):
-    """The shader's input ``name``, created with the type its Sdr definition declares."""
-    shader_id = shader.GetIdAttr().Get()
-    return shader.CreateInput(name, _sdr_type(shader_id, name))

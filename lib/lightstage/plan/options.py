@@ -15,7 +15,7 @@ from pathlib import Path
 
 from lightstage.analysis.field_analysis import SEPARATIONS
 from lightstage.analysis.functions import AnalysisOptions
-from lightstage.core import brdf
+from lightstage.core import brdf, imageio
 from lightstage.core.errors import LightstageError
 from lightstage.field.store import DEFAULT_TILE
 from lightstage.texture import compress
@@ -63,6 +63,12 @@ class PlanOptions:
     resolution: int | None = _option(None, (PUBLISH,), "texture edge in texels (default: "
                                      "about one texel per camera pixel on the face)", type=int)
     version: str = _option("1", (PUBLISH,), "the asset's version (assetInfo)")
+    preview_env: list | None = _option(None, (PUBLISH,), "environment map to bake a relit "
+                                       "preview look under (the asset's 'look' variant "
+                                       "relit_<name>; repeat for several; 'none' for no "
+                                       "previews; default: the shipped maps "
+                                       "lightstage/data/envmaps)", flag="--preview-env",
+                                       action="append")
     # how the work is cut into pieces and run
     workers: int = _option(2, (ANALYZE, PUBLISH), "worker processes running the tile steps "
                            "(1: this process)", type=int)
@@ -96,8 +102,23 @@ class PlanOptions:
             bad("--compression", self.compression, f"choose from {', '.join(compress.METHODS)}")
         if self.separation not in SEPARATIONS:
             bad("--separation", self.separation, f"choose from {', '.join(SEPARATIONS)}")
+        for env in self.preview_envs():
+            if not env.is_file():
+                raise LightstageError(env, "--preview-env: not found" if not env.exists()
+                                      else "--preview-env: not a file")
+            imageio.image_info(env, LightstageError)       # unreadable: exit 2 naming it
         self.analysis.backend = self.backend
         return self
+
+    def preview_envs(self) -> list[Path]:
+        """The environments the asset's relit previews are baked under (``--preview-env``;
+        none for ``none``; default the shipped maps)."""
+        from lightstage.asset.look import default_preview_envs
+        if self.preview_env is None:
+            return default_preview_envs()
+        if [str(e).lower() for e in self.preview_env] == ["none"]:
+            return []
+        return [Path(e) for e in self.preview_env]
 
 
 def command_line_options(stages) -> list:

@@ -320,7 +320,8 @@ def _publish(context, camera, piece, baked):
     o = context.options
     return str(publishing.publish_layers(
         field, baker, layers, context.out, compression=o.compression, k=o.k,
-        version=o.version, mesh=o.mesh, executor=context.executor))
+        version=o.version, mesh=o.mesh, executor=context.executor,
+        previews=o.preview_envs()))
 
 
 def _has_passes(context: Context, camera: str) -> bool:
