@@ -29,11 +29,12 @@ uniform environment of radiance 1. OpenPBR's dielectric specular is a microfacet
 ``eta``: specular_ior) with its Fresnel scaled by ``w`` (specular_weight). *Roughness*: both
 distributions are normalised (``int D n.h dw = 1``); equal peak height ``D(theta_h = 0) =
 1 / (pi m^2) = 1 / (pi alpha^2)`` gives ``alpha = m``, so ``r = sqrt(m)`` (GGX has longer
-tails; the preview's UsdPreviewSurface roughness is the same ``sqrt(m)``). *Weight*: with the distributions matched, both lobes reflect ``w E_1(m, eta)``
-under that uniform environment, ``E_1`` the energy of the unit lobe (``rho_s = 1``), so
-``w = E / E_1(m, eta)`` (``E_1`` integrated numerically at normal view, :func:`lobe_energy`;
-about ``F_eta(0) = 0.028`` for skin's 1.4 at small ``m``); without an energy map ``w = rho_s``
-(the same identity); neither: 1. The weight is kept in ``[0, 1 / E_1]`` (reflectance <= 1).
+tails; the preview's UsdPreviewSurface roughness is the same ``sqrt(m)``). *Weight*: with the
+distributions matched, both lobes reflect ``w E_1(m, eta)`` under that uniform environment,
+``E_1`` the energy of the unit lobe (``rho_s = 1``), so ``w = E / E_1(m, eta)`` (``E_1``
+integrated numerically at normal view, :func:`lobe_energy`; about ``F_eta(0) = 0.028`` for
+skin's 1.4 at small ``m``); without an energy map ``w = rho_s`` (the same identity); neither: 1.
+The weight is kept in ``[0, 1 / E_1]`` (reflectance <= 1).
 """
 
 from __future__ import annotations
