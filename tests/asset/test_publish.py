@@ -30,7 +30,7 @@ from lightstage.asset import layout, read, texel_field as texrelight
 from lightstage.core import writer
 from lightstage.plan import PlanOptions, ingest, publish_field
 from lightstage.texture.bake import WHITE, Baker
-from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD
+from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD, specular_k
 from lightstage.field.store import ReflectanceField
 from lightstage.core.metrics import psnr
 from lightstage.relight.weighted_sum import eq4_weights, relight_functions
@@ -71,13 +71,16 @@ def published(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_the_asset_is_20x_smaller_than_the_raw_field(published):
+def test_the_asset_is_60x_smaller_than_the_raw_field(published):
+    """Every file of the asset counted (root layer, payload, maps, previews); 104x on the
+    benchmark's capture (docs/compression.md)."""
     field_path, asset = published
     field = ReflectanceField.open(field_path)
     n = len(field.basis)
     raw = sum(field.camera(c).width * field.camera(c).height * n * 3 * 2 for c in field.cameras)
-    size = sum(p.stat().st_size for p in layout.data_folder(asset).rglob("*") if p.is_file())
-    assert raw / size >= 20, f"{raw / size:.1f}x ({size / 1e6:.1f} MB for {raw / 1e6:.0f} MB)"
+    size = asset.stat().st_size + sum(p.stat().st_size for p in
+                                      layout.data_folder(asset).rglob("*") if p.is_file())
+    assert raw / size >= 60, f"{raw / size:.1f}x ({size / 1e6:.1f} MB for {raw / 1e6:.0f} MB)"
 
 
 @pytest.mark.slow
@@ -87,7 +90,9 @@ def test_relit_asset_matches_the_uncompressed_texel_field_to_40_db(published):
     assert view.compression == DEFAULT_METHOD and view.k == DEFAULT_K
     assert [l.camera_name for l in view.layers] == ["left", "right"]
     basis = view.basis
-    maps = np.stack([environment.project(environment.load(p), basis) for p in ENVMAPS])
+    from lightstage_tools.benchmarks.bench_compress import sun_environment
+    envs = [environment.load(p) for p in ENVMAPS] + [sun_environment(64)]
+    maps = np.stack([environment.project(e, basis) for e in envs])
     weights = eq4_weights(basis, maps)
     relit = view.relight(weights)
     baker = Baker(field_path)                 # the same bake publish made, never compressed
@@ -96,9 +101,11 @@ def test_relit_asset_matches_the_uncompressed_texel_field_to_40_db(published):
     covered = view.image("coverage")[..., 0] > 0
     assert covered.sum() > 5000
     assert np.all(relit[:, ~covered] == 0)
-    for k, path in enumerate(ENVMAPS):
+    # the shipped environments, then the sharp sun: one light's error shows (37.5 dB on the
+    # benchmark's capture)
+    for k, name in enumerate([p.name for p in ENVMAPS] + ["sun"]):
         value = psnr(relit[k], reference[k], covered)
-        assert value >= 40.0, f"{path.name}: {value:.2f} dB"
+        assert value >= (40.0 if k < len(ENVMAPS) else 35.0), f"{name}: {value:.2f} dB"
 
 
 @pytest.mark.slow
@@ -121,12 +128,12 @@ def test_layers_decode_to_the_baked_functions(published):
     assert np.allclose(relight_functions(R_got, w), layer.relight(w)[:, got.rows, got.cols],
                        rtol=1e-3, atol=1e-5)
     # and close to the bake: per function a few per cent (k = 48 of 6144 dimensions), under
-    # a uniform sky under one per cent
+    # a uniform sky about one per cent (1.07%: the 8-bit coefficient codes)
     rel = np.linalg.norm(R_got - R_want, axis=(1, 2)) / np.linalg.norm(R_want, axis=(1, 2))
     assert np.median(rel) < 0.15
     sky = np.repeat(view.basis.solid_angles[None, :, None], 3, axis=2)
     a, b = relight_functions(R_got, sky)[0], relight_functions(R_want, sky)[0]
-    assert np.median(np.abs(a - b) / b) < 0.01
+    assert np.median(np.abs(a - b) / b) < 0.015
     assert np.allclose(got.diffuse + got.specular[..., None] * WHITE, R_got, atol=1e-6)
     # the analysis' specular part is there and not trivial
     assert want.specular.max() > 0 and not want.shadow.all()
@@ -145,7 +152,9 @@ def test_coefficients_are_tiled_half_float_zip_exrs(published):
             inp = oiio.ImageInput.open(str(layer.files[key]))
             spec = inp.spec()
             inp.close()
-            assert spec.nchannels == DEFAULT_K
+            # the specular component has its own, lower rank
+            assert spec.nchannels == (DEFAULT_K if key == "diffuse_coefficients"
+                                      else specular_k(DEFAULT_K))
             assert spec.format == oiio.TypeDesc(oiio.HALF)
             assert (spec.tile_width, spec.tile_height) == (64, 64)
             assert spec.get_string_attribute("compression") in ("zip", "zips")

@@ -33,7 +33,7 @@ def test_pca_reproduces_data_of_its_own_rank(basis, rng=np.random.default_rng(1)
     n = len(basis)
     for C, m in ((3, 900), (1, 40)):            # randomised SVD, and the exact small path
         F = low_rank(rng, m, n, C, rank=6)
-        enc = compress.PCACodec(basis, 6).encode(F)
+        enc = compress.PCACodec(basis, 6, coefficient_bits=None, basis_bits=None).encode(F)
         assert enc.bases.shape == (6, n, C) and enc.mean.shape == (n, C)
         rec = np.tensordot(compress.quantise(enc.coefficients), enc.bases, axes=(1, 0)) + enc.mean
         # half-float storage: relative error of a few 1e-4
@@ -44,14 +44,68 @@ def test_pca_error_is_that_of_the_optimal_truncation(basis, rng=np.random.defaul
     n = len(basis)
     F = low_rank(rng, 1500, n, 3, rank=40) + rng.normal(0, 1e-3, (1500, n, 3)).astype(np.float32)
     k = 12
-    enc = compress.PCACodec(basis, k).encode(F)
-    rec = np.tensordot(enc.coefficients, enc.bases, axes=(1, 0)) + enc.mean
     X = F.reshape(len(F), -1).astype(np.float64)
     Xc = X - X.mean(axis=0)
     s = np.linalg.svd(Xc, compute_uv=False)
     optimal = np.sqrt(np.sum(s[k:] ** 2))                      # Eckart-Young
+    enc = compress.PCACodec(basis, k, coefficient_bits=None, basis_bits=None).encode(F)
+    rec = np.tensordot(enc.coefficients, enc.bases, axes=(1, 0)) + enc.mean
     error = np.linalg.norm((rec.reshape(len(F), -1) - X))
     assert optimal <= error <= 1.02 * optimal
+    # quantised (the default): the coefficients' noise is QUANTISATION_NOISE of the truncation
+    # error's energy, the 8-bit bases add little: within sqrt(1 + noise) of the optimum (3%)
+    enc = compress.PCACodec(basis, k).encode(F)
+    rec = np.tensordot(enc.coefficients, enc.bases, axes=(1, 0)) + enc.mean
+    error = np.linalg.norm((rec.reshape(len(F), -1) - X))
+    assert optimal <= error <= 1.03 * np.sqrt(1.0 + compress.QUANTISATION_NOISE) * optimal
+
+
+def test_quantised_pca_stores_small_integer_codes(basis, rng=np.random.default_rng(7)):
+    """Coefficients: codes of at most COEFFICIENT_BITS bits times a power of two per
+    coefficient; bases: BASIS_BITS-bit codes times a power of two per vector; both exact in a
+    half float (what the EXR and the .npz store), and the reconstruction close to the data
+    for exactly low-rank data (no truncation error: the 8-bit ranges set the steps)."""
+    n = len(basis)
+    F = low_rank(rng, 700, n, 3, rank=5)
+    enc = compress.PCACodec(basis, 8).encode(F)
+    a, B = enc.coefficients, enc.bases.reshape(8, -1)
+    assert np.array_equal(compress.quantise(a), a) and np.array_equal(compress.quantise(B), B)
+    for j in range(8):
+        live = a[:, j][a[:, j] != 0]
+        if len(live):
+            unit = np.min(np.abs(live))
+            codes = a[:, j] / 2.0 ** np.floor(np.log2(unit))
+            assert np.allclose(codes, np.round(codes)) and np.abs(codes).max() <= 127
+        b = B[j][B[j] != 0]
+        if len(b):
+            codes = B[j] / 2.0 ** np.floor(np.log2(np.min(np.abs(b))))
+            assert (np.allclose(codes, np.round(codes))
+                    and np.abs(codes).max() <= 2 ** (compress.BASIS_BITS - 1) - 1)
+    rec = np.tensordot(a, enc.bases, axes=(1, 0)) + enc.mean
+    X = F.reshape(len(F), -1)
+    snr = 10 * np.log10(np.sum((X - X.mean(0)) ** 2) / np.sum((rec.reshape(len(F), -1) - X) ** 2))
+    # 8-bit codes on both sides of the product, steps set by the peaks (peak / rms ~ 3.5):
+    # about 6 dB a bit less 11 dB each, 36 to 38 dB together
+    assert snr > 34
+
+
+def test_power_of_two_codes_are_exact_half_floats(rng=np.random.default_rng(8)):
+    x = rng.normal(size=(4, 300)) * np.array([[1e-3], [1.0], [30.0], [1e-6]])
+    for bits in (8, 10):
+        q = compress.power_of_two_codes(x, bits)
+        assert np.array_equal(q.astype(np.float16).astype(np.float32), q)
+        top = 2 ** (bits - 1) - 1
+        for row, xr in zip(q, x):
+            # the smallest power that holds the row, but no finer than half's 2^-24
+            step = 2.0 ** max(np.ceil(np.log2(np.abs(xr).max() / top)), -24)
+            assert np.abs(row - xr).max() <= 0.5 * step + 1e-6 * np.abs(xr).max()
+            assert np.abs(row / step).max() <= top
+
+
+def test_specular_rank(basis):
+    assert compress.specular_k(compress.DEFAULT_K) == round(compress.DEFAULT_K
+                                                           * compress.SPECULAR_RANK)
+    assert compress.specular_k(1) == 1
 
 
 def test_zigzag_is_jpegs_order():

@@ -167,7 +167,10 @@ def expected_channels(key: str, n_lights: int, k: int, bases: int | None = None
 
 def bases_counts(method: str, k: int, channels: int) -> tuple[int, ...]:
     """How many bases a bases file of ``channels`` colour channels may hold: k, or for
-    ``dct`` also C k (k frequencies per colour channel)."""
+    ``dct`` also C k (k frequencies per colour channel); for ``pca`` 1 to k (k is the diffuse
+    rank, the specular component's may be lower)."""
+    if method == "pca":
+        return tuple(range(1, int(k) + 1))
     return (k, channels * k) if method == "dct" else (k,)
 
 

@@ -441,8 +441,10 @@ def _check_files(c: _Collector, field, root: Path, texels, n: int, k: int, tile:
             c.error(f"{rel}: is {info.width} x {info.height}, the texel resolution is "
                     f"{width} x {height}")
         want = names.expected_channels(key, n, k)
-        if key.endswith("_coefficients") and method == "dct" and info.channels in (k, 3 * k):
-            pass  # k frequencies per colour channel; checked against the bases below
+        if (key.endswith("_coefficients") and method in ("dct", "pca")
+                and info.channels in names.bases_counts(method, k, 3)):
+            pass  # dct: k frequencies per colour channel; pca: a specular rank up to k;
+            # checked against the bases below
         elif info.channels != want:
             if key.endswith("_coefficients"):
                 c.error(f"{rel}: has {info.channels} channel(s) but lightStage:compression:k "

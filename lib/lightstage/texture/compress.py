@@ -62,11 +62,42 @@ DEFAULT_METHOD = "pca"
 DEFAULT_K = 48
 #: texels per edge of a PCA tile (and of the coefficient EXRs' tiles)
 PCA_TILE = 64
+#: the specular component's PCA rank as a fraction of the diffuse ``k`` (one channel, and
+#: smoother over the face: it needs fewer components for the same relit error)
+SPECULAR_RANK = 0.5
+#: PCA coefficients: integer codes of at most this many bits (sign included) per tile and
+#: coefficient, the step folded into the bases
+COEFFICIENT_BITS = 8
+#: PCA bases: integer codes of this many bits per basis vector, times a power of two
+BASIS_BITS = 8
+#: the coefficients' quantisation noise as a fraction of the tile's truncation error (energy):
+#: 0.1 costs about 0.4 dB of relit PSNR
+QUANTISATION_NOISE = 0.1
 
 
 def quantise(x: np.ndarray) -> np.ndarray:
     """Round to half precision (as stored), returned as float32."""
     return np.asarray(x, dtype=np.float32).astype(np.float16).astype(np.float32)
+
+
+def specular_k(k: int) -> int:
+    """The specular component's rank for a diffuse rank ``k`` (:data:`SPECULAR_RANK`)."""
+    return max(1, int(round(k * SPECULAR_RANK)))
+
+
+def power_of_two_codes(x: np.ndarray, bits: int, axis: int = -1) -> np.ndarray:
+    """``x`` rounded to signed integer codes of ``bits`` bits times a power of two per slice
+    along ``axis`` (the smallest that holds the slice's largest magnitude). With ``bits`` at
+    most 11 and the powers in half's range, every value is exactly a half float: stored as
+    halves, the values keep only ``bits`` significant bits (which deflate packs), and no
+    reader needs a scale."""
+    x = np.asarray(x, dtype=np.float64)
+    top = 2 ** (bits - 1) - 1
+    peak = np.max(np.abs(x), axis=axis, keepdims=True)
+    e = np.ceil(np.log2(np.maximum(peak, 1e-30) / top))
+    e = np.clip(e, -24, 15)                      # half's subnormal step .. its largest power
+    step = np.exp2(e)
+    return (np.clip(np.round(x / step), -top, top) * step).astype(np.float32)
 
 
 @dataclass
@@ -146,11 +177,16 @@ class PCACodec:
     method = "pca"
 
     def __init__(self, basis: LightBasis, k: int, oversample: int = 10, iterations: int = 2,
-                 solid_angle: bool = False):
+                 solid_angle: bool = False, coefficient_bits: int | None = COEFFICIENT_BITS,
+                 basis_bits: int | None = BASIS_BITS, noise: float = QUANTISATION_NOISE):
         if k < 1:
             raise ValueError(f"k = {k}: at least one component")
+        for bits in (coefficient_bits, basis_bits):
+            if bits is not None and not 2 <= bits <= 11:
+                raise ValueError(f"{bits} bits: between 2 and 11 (exact in a half float)")
         self.basis, self.k = basis, int(k)
         self.oversample, self.iterations = oversample, iterations
+        self.coefficient_bits, self.basis_bits, self.noise = coefficient_bits, basis_bits, noise
         self.tile = PCA_TILE
         self._metric = (np.sqrt(basis.solid_angles) if solid_angle
                         else np.ones(len(basis))).astype(np.float32)
@@ -169,13 +205,43 @@ class PCACodec:
         if not flat:
             X *= metric
         axes = principal_axes(X, self.k, self.oversample, self.iterations)  # (k, n C)
-        bases = quantise(axes if flat else axes / metric)               # back to plain values
+        plain = axes if flat else axes / metric                         # back to plain values
+        if self.coefficient_bits is not None:
+            steps = self._steps(X, axes)
+            # what the coefficient keeps: code 2^p stays exact in a half float
+            power = np.exp2(np.clip(np.floor(np.log2(steps)), -24, 8))
+            plain = plain * (steps / power)[:, None]
+        bases = (quantise(plain) if self.basis_bits is None
+                 else power_of_two_codes(plain, self.basis_bits))
         # coefficients of the stored (rounded) bases: least squares in the metric
         Bm = bases if flat else bases * metric                          # (k, n C)
-        gram = (Bm @ Bm.T).astype(np.float64) + 1e-12 * np.eye(self.k)
+        gram = (Bm @ Bm.T).astype(np.float64)
+        gram += np.eye(self.k) * (1e-12 * max(np.trace(gram), 1e-300) / self.k)
         coefficients = np.linalg.lstsq(gram, (Bm @ X.T).astype(np.float64), rcond=None)[0].T
+        if self.coefficient_bits is not None:
+            top = 2 ** (self.coefficient_bits - 1) - 1
+            coefficients = np.clip(np.round(coefficients / power), -top, top) * power
         return Encoded(coefficients.astype(np.float32), bases.reshape(self.k, n, C),
                        mean.reshape(n, C))
+
+    def _steps(self, X: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """The quantisation step of each coefficient ``(k,)`` of a tile (``X`` centred, in
+        the metric; ``axes`` orthonormal rows): a uniform step ``d`` for all, whose noise
+        ``k d^2 / 12`` per texel is :attr:`noise` times the tile's mean truncation error,
+        widened where a coefficient's range needs more than :attr:`coefficient_bits` bits
+        (the relit error of the noise is the same in every coefficient: the axes are
+        orthonormal). :meth:`encode` folds the step into the bases but for its power of two
+        ``2^p``, which the stored coefficient keeps (``code 2^p``, exact in a half float), so
+        both keep the magnitudes of unit bases and of true coefficients."""
+        A = X @ axes.T                                                   # (m, k)
+        live = np.any(axes != 0, axis=1)
+        truncation = max(float(np.mean(np.sum(X.astype(np.float64) ** 2, axis=1)
+                                       - np.sum(A.astype(np.float64) ** 2, axis=1))), 0.0)
+        k = max(int(live.sum()), 1)
+        step = np.sqrt(12.0 * self.noise * truncation / k)
+        top = 2 ** (self.coefficient_bits - 1) - 1
+        steps = np.maximum(step, np.max(np.abs(A), axis=0, initial=0.0) / top)
+        return np.where(steps > 0, steps, 1.0).astype(np.float64)
 
 
 # -- DCT --------------------------------------------------------------------------------------------
@@ -259,10 +325,11 @@ def dct_relight_coefficients(codec: DCTCodec, weights: np.ndarray) -> np.ndarray
     return spectrum[:, codec.frequencies[:, 0], codec.frequencies[:, 1], :]
 
 
-def make_codec(method: str, basis: LightBasis, k: int):
-    """The codec of ``method`` (``pca`` or ``dct``) with ``k`` coefficients."""
+def make_codec(method: str, basis: LightBasis, k: int, **options):
+    """The codec of ``method`` (``pca`` or ``dct``) with ``k`` coefficients; ``options`` go
+    to :class:`PCACodec` (``coefficient_bits``, ``basis_bits``, ``noise``)."""
     if method == "pca":
-        return PCACodec(basis, k)
+        return PCACodec(basis, k, **options)
     if method == "dct":
         return DCTCodec(basis, k)
     raise LightstageError(None, f"unknown compression {method!r} (choose from "
@@ -577,19 +644,26 @@ def unpack_shadow_bits(bits: np.ndarray, n_lights: int) -> np.ndarray:
 
 
 def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DEFAULT_K,
-                   tiles=None) -> CompressedLayer:
+                   tiles=None, specular_rank: int | None = None, **options) -> CompressedLayer:
     """Bake and compress one camera's layer tile by tile (memory: one tile's functions).
+    ``specular_rank``: the PCA rank of the specular component (default :func:`specular_k`);
+    ``options``: the PCA's quantisation (:func:`make_codec`).
 
     tiles: only these texel tiles (the others stay empty): a share of the work, the pieces
     added up by :meth:`CompressedLayer.merge` (their texels and tiles are disjoint, so the sum
     is exactly the whole layer's)."""
-    codec = make_codec(method, baker.basis, k)
+    if method != "pca" and (options or specular_rank is not None):
+        raise ValueError("a specular rank and quantisation options are the PCA's")
+    codec = make_codec(method, baker.basis, k, **options)
     if codec.tile and codec.tile != baker.tile:
         raise ValueError(f"the bake's tile ({baker.tile}) must be the PCA tile ({codec.tile})")
+    # PCA: the specular component has its own, lower rank (SPECULAR_RANK)
+    specular_codec = (make_codec(method, baker.basis, specular_rank or specular_k(k), **options)
+                      if method == "pca" else codec)
     resolution = baker.texel_resolution
     W, H = resolution
     diffuse = ComponentEncoder(codec, resolution, 3)
-    specular = ComponentEncoder(codec, resolution, 1, colour=WHITE)
+    specular = ComponentEncoder(specular_codec, resolution, 1, colour=WHITE)
     views = np.zeros((H, W, 3), np.float32)
     n = len(baker.basis)
     bits = np.zeros((H, W, shadow_channels(n)), np.uint32)

@@ -1,16 +1,19 @@
-"""Texture space and compression (docs/compression.md): the table of compression ratio
-against relit PSNR for k = 4 ... 64 and both methods, publish times, and relighting the
-published asset at 1024 x 1024 texels, compressed and uncompressed.
+"""Texture space and compression (docs/compression.md): the rate-distortion table (asset
+size against relit PSNR for each method and setting, :data:`SETTINGS`), publish times, and
+relighting the published asset at 1024 x 1024 texels, compressed and uncompressed.
 
-Data: a simulated capture, the paper's 64 x 32 grid, two cameras at 160 x 120, ingested and
-analysed. The compression ratio is the raw half-float image-space field of all cameras
-(H x W x lights x 3 x 2 bytes each) over the whole published asset folder; the PSNR compares
-the relit texture of the published asset with the relit uncompressed texel field (the same
-bake, never compressed), over the covered texels, under the two environments shipped in
-lightstage/data/envmaps.
+Data: a simulated capture, the paper's 64 x 32 grid, two cameras at 160 x 120 (and at the
+paper's 720 x 480, :data:`PAPER_SIZE`), ingested and analysed, cached under ``--out``. The
+compression ratio is the raw half-float image-space field of all cameras (H x W x lights x
+3 x 2 bytes each) over every file of the published asset (root layer, payload, maps, layer
+files and the previews a default publish bakes); the PSNR compares the relit texture of the
+published asset with the relit uncompressed texel field (the same bake, never compressed),
+over the covered texels, under the two environments shipped in lightstage/data/envmaps and a
+generated sharp sun (:func:`sun_environment`).
 
-Run alone: ``python -m lightstage_tools.bench --only compress`` (about 10 minutes on 2 cores);
-``python -m lightstage_tools.benchmarks.bench_compress --table`` prints only the table.
+Run alone: ``python -m lightstage_tools.bench --only compress``;
+``python -m lightstage_tools.benchmarks.bench_compress --table [--size 720x480]`` prints only
+the table.
 """
 
 from __future__ import annotations
@@ -25,16 +28,15 @@ import numpy as np
 
 from .common import capture
 
-KS = (4, 8, 16, 32, 48, 64)          # 48: the default
-METHODS = ("pca", "dct")
 BIG = 1024
 
 
-def prepared_field(work: Path) -> Path:
-    """The analysed field of the benchmark capture (made once, reused)."""
+def prepared_field(work: Path, size: tuple[int, int] = (160, 120)) -> Path:
+    """The analysed field of the benchmark capture at ``size`` (made once, reused)."""
     from lightstage.plan import PlanOptions, analyze_field, ingest
-    cap = capture(work, "cap160", "--grid", "64x32", "--size", "160x120")
-    field = work / "field160"
+    w = int(size[0])
+    cap = capture(work, f"cap{w}", "--grid", "64x32", "--size", f"{size[0]}x{size[1]}")
+    field = work / f"field{w}"
     stamp = field / ".bench-analysed"
     if not stamp.is_file() or stamp.stat().st_mtime < (cap / "capture.json").stat().st_mtime:
         shutil.rmtree(field, ignore_errors=True)
@@ -53,60 +55,123 @@ def raw_bytes(field) -> int:
     return sum(field.camera(c).width * field.camera(c).height * n * 3 * 2 for c in field.cameras)
 
 
+#: the generated sharp sun: a disc of this radius (degrees) and radiance over a dim sky
+SUN_RADIUS_DEG = 1.5
+SUN_RADIANCE = 20000.0
+SUN_DIRECTION = (0.4, 0.5, 1.0)          # stage frame: up +Y, the face toward +Z
+
+
+def sun_environment(height: int = 256):
+    """A lat-long ``height x 2 height`` environment with one small very bright disc (a sharp
+    sun, smaller than a light cell of the 64 x 32 grid) over a sky of radiance 0.02: it
+    relights each texel by essentially one light, where every light sample's error shows."""
+    from lightstage.core import sphere
+    from lightstage.relight.environment import Environment
+    d = sphere.latlong_directions(2 * height, height)
+    pixels = np.full((height, 2 * height, 3), 0.02, np.float32)
+    sun = sphere.normalize(np.asarray(SUN_DIRECTION, np.float64))
+    pixels[d @ sun > np.cos(np.radians(SUN_RADIUS_DEG))] = SUN_RADIANCE
+    return Environment(pixels, source="generated sun")
+
+
 def environment_weights(basis):
+    """The eq. 4 weights of the two shipped environments and the generated sun."""
     from lightstage.relight import environment
     from lightstage.relight.weighted_sum import eq4_weights
     paths = sorted(Path(str(resources.files("lightstage") / "data" / "envmaps")).glob("*.hdr"))
-    maps = np.stack([environment.project(environment.load(p), basis) for p in paths])
-    return [p.stem for p in paths], eq4_weights(basis, maps)
+    envs = [environment.load(p) for p in paths] + [sun_environment()]
+    maps = np.stack([environment.project(e, basis) for e in envs])
+    return [p.stem for p in paths] + ["sun"], eq4_weights(basis, maps)
 
 
-def table(work: Path, report=None) -> list[dict]:
-    """Publish at every (method, k); returns the rows of the table."""
+#: the rate-distortion table's settings: (label, method, k, specular rank or None, PCA options)
+SETTINGS = (
+    ("pca k=48, half coefficients and bases, specular 48 (before)", "pca", 48, 48,
+     {"coefficient_bits": None, "basis_bits": None}),
+    *((f"pca k={k}" + (" (default)" if k == 48 else ""), "pca", k, None, {})
+      for k in (16, 32, 48, 64, 96)),
+    ("pca k=48, specular 48", "pca", 48, 48, {}),
+    ("pca k=48, 6-bit coefficients", "pca", 48, None, {"coefficient_bits": 6}),
+    ("pca k=48, 10-bit bases", "pca", 48, None, {"basis_bits": 10}),
+    ("pca k=48, 6-bit bases", "pca", 48, None, {"basis_bits": 6}),
+    *((f"dct k={k}", "dct", k, None, {}) for k in (16, 48, 64)),
+)
+#: the paper's capture size (2 cameras x 720 x 480 x 2048 lights), and the settings of
+#: SETTINGS measured there (before; pca k = 32, 48, 64): each publish bakes 2 x ~170 000 texels
+PAPER_SIZE = (720, 480)
+PAPER_SETTINGS = (0, 2, 3, 4)
+
+
+def asset_bytes(root: Path) -> dict[str, int]:
+    """Bytes of every file of the published asset (root layer and its data folder, previews
+    included), by kind: coefficients, bases, shadow maps, the rest."""
+    from lightstage.asset.layout import data_folder
+    out = {"coefficients": 0, "bases": 0, "shadows": 0, "other": root.stat().st_size}
+    for p in data_folder(root).rglob("*"):
+        if not p.is_file():
+            continue
+        kind = ("coefficients" if "_coefficients" in p.name else "bases" if "_bases" in p.name
+                else "shadows" if p.name.startswith("shadow_maps") else "other")
+        out[kind] += p.stat().st_size
+    return out
+
+
+def table(work: Path, report=None, size=(160, 120), settings=SETTINGS) -> list[dict]:
+    """Publish at every setting; returns the rows of the table."""
     from lightstage.asset import texel_field as texrelight
-    from lightstage.texture.bake import Baker
+    from lightstage.asset.publish import make_baker, publish_layers
+    from lightstage.texture.compress import compress_layer
     from lightstage.field.store import ReflectanceField
     from lightstage.core.metrics import psnr
-    from lightstage.asset.layout import data_folder
-    from lightstage.plan import PlanOptions, publish_field
-    field_path = prepared_field(work)
+    from lightstage.plan import PlanOptions
+    previews = PlanOptions().preview_envs()         # what a default publish bakes, counted
+    field_path = prepared_field(work, size)
     field = ReflectanceField.open(field_path)
     names, weights = environment_weights(field.basis)
-    reference = texrelight.relight_baked(Baker(field), weights)
+    baker = make_baker(field)
+    reference = texrelight.relight_baked(baker, weights)
     raw = raw_bytes(field)
     rows = []
-    for method in METHODS:
-        for k in KS:
-            out = work / "assets" / f"{method}{k}" / "head.usd"
-            t0 = time.perf_counter()
-            root = publish_field(field_path, out, PlanOptions(compression=method, k=k))
-            seconds = time.perf_counter() - t0
-            asset = texrelight.open_texel_asset(root)
-            relit = asset.relight(weights)
-            covered = asset.image("coverage")[..., 0] > 0
-            values = [psnr(relit[i], reference[i], covered) for i in range(len(names))]
-            size = root.stat().st_size + folder_bytes(data_folder(root))
-            rows.append({"method": method, "k": k, "ratio": raw / size, "mb": size / 1e6,
-                         "psnr": values, "seconds": seconds})
-            if report is not None:
-                report.add(f"{method} k={k}: compression ratio", raw / size, "x",
-                           f"{size / 1e6:.1f} MB")
-                for name, v in zip(names, values):
-                    report.add(f"{method} k={k}: PSNR {name}", v, "dB")
-                report.add(f"{method} k={k}: publish time", seconds, "s")
-            shutil.rmtree(out.parent, ignore_errors=True)
+    for label, method, k, ks, options in settings:
+        out = work / "assets" / f"rd{len(rows)}" / "head.usd"
+        shutil.rmtree(out.parent, ignore_errors=True)
+        t0 = time.perf_counter()
+        layers = [compress_layer(baker, c, method, k, specular_rank=ks, **options)
+                  for c in field.cameras]
+        root = publish_layers(field, baker, layers, out, compression=method, k=k,
+                              version="1", executor="bench", previews=previews)
+        seconds = time.perf_counter() - t0
+        asset = texrelight.open_texel_asset(root)
+        relit = asset.relight(weights)
+        covered = asset.image("coverage")[..., 0] > 0
+        values = [psnr(relit[i], reference[i], covered) for i in range(len(names))]
+        parts = asset_bytes(root)
+        total = sum(parts.values())
+        rows.append({"label": label, "method": method, "k": k, "ratio": raw / total,
+                     "mb": total / 1e6, "parts": {p: b / 1e6 for p, b in parts.items()},
+                     "psnr": values, "seconds": seconds})
+        print(markdown(rows[-1:], names, raw, header=not len(rows) - 1), flush=True)
+        if report is not None:
+            report.add(f"{label}: compression ratio", raw / total, "x", f"{total / 1e6:.2f} MB")
+            for name, v in zip(names, values):
+                report.add(f"{label}: PSNR {name}", v, "dB")
+            report.add(f"{label}: publish time", seconds, "s")
+        shutil.rmtree(out.parent, ignore_errors=True)
     print(markdown(rows, names, raw), flush=True)
     return rows
 
 
-def markdown(rows, names, raw) -> str:
-    lines = [f"raw half-float image-space field: {raw / 1e6:.0f} MB", "",
-             "| method | k | asset (MB) | ratio | " + " | ".join(f"PSNR {n} (dB)" for n in names)
-             + " | publish (s) |",
-             "| --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in names) + " | ---: |"]
+def markdown(rows, names, raw, header=True) -> str:
+    lines = ([f"raw half-float image-space field: {raw / 1e6:.0f} MB", "",
+              "| setting | asset (MB) | coefficients | bases | shadows | other | ratio | "
+              + " | ".join(f"{n} (dB)" for n in names) + " |",
+              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | "
+              + " | ".join("---:" for _ in names) + " |"] if header else [])
     for r in rows:
-        lines.append(f"| {r['method']} | {r['k']} | {r['mb']:.1f} | {r['ratio']:.0f}x | "
-                     + " | ".join(f"{v:.1f}" for v in r["psnr"]) + f" | {r['seconds']:.0f} |")
+        p = r["parts"]
+        lines.append(f"| {r['label']} | {r['mb']:.2f} | {p['coefficients']:.2f} | "
+                     f"{p['bases']:.2f} | {p['shadows']:.2f} | {p['other']:.2f} | "
+                     f"{r['ratio']:.0f}x | " + " | ".join(f"{v:.1f}" for v in r["psnr"]) + " |")
     return "\n".join(lines)
 
 
@@ -174,6 +239,7 @@ def run(work: Path, report):
                time.perf_counter() - t0, "s")
     big_texture(work, report)
     table(work, report)
+    table(work, report, size=PAPER_SIZE, settings=[SETTINGS[i] for i in PAPER_SETTINGS])
 
 
 if __name__ == "__main__":
@@ -182,11 +248,17 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/bench/compress"))
     parser.add_argument("--table", action="store_true", help="only the table")
+    parser.add_argument("--size", default="160x120", help="the capture's size (WxH) of "
+                        "--table; 720x480 is the paper's")
+    parser.add_argument("--settings", default=None, help="comma-separated indices into "
+                        "SETTINGS (default: all)")
     args = parser.parse_args()
     log.configure(-1)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.table:
-        table(args.out)
+        chosen = (SETTINGS if args.settings is None
+                  else tuple(SETTINGS[int(i)] for i in args.settings.split(",")))
+        table(args.out, size=tuple(int(x) for x in args.size.split("x")), settings=chosen)
     else:
         from lightstage_tools.bench import Report
         run(args.out, Report())
