@@ -718,7 +718,9 @@ CORRUPTIONS = {
     "coefficients disagree with k": (
         lambda c: imageio.write_image(c / "field/specular_coefficients.exr",
                                       np.zeros((H, W, K - 1)), dtype="half"),
-        "field/specular_coefficients.exr: has 3 channel(s) but lightStage:compression:k is 4"),
+        # (a PCA specular rank may be below k: the count is checked against the bases)
+        "field/specular_coefficients.exr: has 3 channel(s) but head.data/v0001/field/"
+        "specular_bases.npy holds 4 bases"),
     "bases disagree with k": (
         lambda c: np.save(c / "field/specular_bases.npy", np.zeros((K + 1, 32, 1), np.float32)),
         "field/specular_bases.npy: holds 5 bases but lightStage:compression:k is 4"),

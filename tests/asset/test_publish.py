@@ -71,16 +71,16 @@ def published(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_the_asset_is_60x_smaller_than_the_raw_field(published):
-    """Every file of the asset counted (root layer, payload, maps, previews); 104x on the
-    benchmark's capture (docs/compression.md)."""
+def test_the_asset_is_50x_smaller_than_the_raw_field(published):
+    """Every file of the asset counted (root layer, payload, maps, previews); 65x on the
+    benchmark's capture at this size, 148x at the paper's 720 x 480 (docs/compression.md)."""
     field_path, asset = published
     field = ReflectanceField.open(field_path)
     n = len(field.basis)
     raw = sum(field.camera(c).width * field.camera(c).height * n * 3 * 2 for c in field.cameras)
     size = asset.stat().st_size + sum(p.stat().st_size for p in
                                       layout.data_folder(asset).rglob("*") if p.is_file())
-    assert raw / size >= 60, f"{raw / size:.1f}x ({size / 1e6:.1f} MB for {raw / 1e6:.0f} MB)"
+    assert raw / size >= 50, f"{raw / size:.1f}x ({size / 1e6:.1f} MB for {raw / 1e6:.0f} MB)"
 
 
 @pytest.mark.slow
@@ -101,11 +101,11 @@ def test_relit_asset_matches_the_uncompressed_texel_field_to_40_db(published):
     covered = view.image("coverage")[..., 0] > 0
     assert covered.sum() > 5000
     assert np.all(relit[:, ~covered] == 0)
-    # the shipped environments, then the sharp sun: one light's error shows (37.5 dB on the
-    # benchmark's capture)
+    # the shipped environments, then the sharp sun: one light's error shows (44.9, 52.5 and
+    # 41.0 dB on the benchmark's capture at this size)
     for k, name in enumerate([p.name for p in ENVMAPS] + ["sun"]):
         value = psnr(relit[k], reference[k], covered)
-        assert value >= (40.0 if k < len(ENVMAPS) else 35.0), f"{name}: {value:.2f} dB"
+        assert value >= (42.0 if k < len(ENVMAPS) else 38.0), f"{name}: {value:.2f} dB"
 
 
 @pytest.mark.slow
@@ -127,7 +127,7 @@ def test_layers_decode_to_the_baked_functions(published):
     w = np.random.default_rng(0).uniform(0, 1, (2, len(view.basis), 3))
     assert np.allclose(relight_functions(R_got, w), layer.relight(w)[:, got.rows, got.cols],
                        rtol=1e-3, atol=1e-5)
-    # and close to the bake: per function a few per cent (k = 48 of 6144 dimensions), under
+    # and close to the bake: per function a few per cent (k = 96 of 6144 dimensions), under
     # a uniform sky about one per cent (1.07%: the 8-bit coefficient codes)
     rel = np.linalg.norm(R_got - R_want, axis=(1, 2)) / np.linalg.norm(R_want, axis=(1, 2))
     assert np.median(rel) < 0.15

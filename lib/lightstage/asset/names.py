@@ -167,9 +167,9 @@ def expected_channels(key: str, n_lights: int, k: int, bases: int | None = None
 
 def bases_counts(method: str, k: int, channels: int) -> tuple[int, ...]:
     """How many bases a bases file of ``channels`` colour channels may hold: k, or for
-    ``dct`` also C k (k frequencies per colour channel); for ``pca`` 1 to k (k is the diffuse
-    rank, the specular component's may be lower)."""
-    if method == "pca":
+    ``dct`` also C k (k frequencies per colour channel); for ``pca`` and one channel (the
+    specular component, whose rank may be lower than the diffuse k) 1 to k."""
+    if method == "pca" and channels == 1:
         return tuple(range(1, int(k) + 1))
     return (k, channels * k) if method == "dct" else (k,)
 

@@ -442,7 +442,8 @@ def _check_files(c: _Collector, field, root: Path, texels, n: int, k: int, tile:
                     f"{width} x {height}")
         want = names.expected_channels(key, n, k)
         if (key.endswith("_coefficients") and method in ("dct", "pca")
-                and info.channels in names.bases_counts(method, k, 3)):
+                and info.channels in names.bases_counts(
+                    method, k, 1 if key.startswith("specular") and method == "pca" else 3)):
             pass  # dct: k frequencies per colour channel; pca: a specular rank up to k;
             # checked against the bases below
         elif info.channels != want:

@@ -59,7 +59,7 @@ from lightstage.core.skin import WHITE
 METHODS = ("pca", "dct")
 #: the defaults of `lightstage publish` (chosen from the table in docs/compression.md)
 DEFAULT_METHOD = "pca"
-DEFAULT_K = 48
+DEFAULT_K = 96
 #: texels per edge of a PCA tile (and of the coefficient EXRs' tiles)
 PCA_TILE = 64
 #: the specular component's PCA rank as a fraction of the diffuse ``k`` (one channel, and

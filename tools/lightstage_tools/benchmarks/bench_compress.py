@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lightstage.texture.compress import DEFAULT_K
+
 from .common import capture
 
 BIG = 1024
@@ -84,11 +86,12 @@ def environment_weights(basis):
     return [p.stem for p in paths] + ["sun"], eq4_weights(basis, maps)
 
 
-#: the rate-distortion table's settings: (label, method, k, specular rank or None, PCA options)
+#: the rate-distortion table's settings: (label, method, k, specular rank or None, PCA options);
+#: the variations change one thing from pca k = 48
 SETTINGS = (
     ("pca k=48, half coefficients and bases, specular 48 (before)", "pca", 48, 48,
      {"coefficient_bits": None, "basis_bits": None}),
-    *((f"pca k={k}" + (" (default)" if k == 48 else ""), "pca", k, None, {})
+    *((f"pca k={k}" + (" (default)" if k == DEFAULT_K else ""), "pca", k, None, {})
       for k in (16, 32, 48, 64, 96)),
     ("pca k=48, specular 48", "pca", 48, 48, {}),
     ("pca k=48, 6-bit coefficients", "pca", 48, None, {"coefficient_bits": 6}),
@@ -97,9 +100,9 @@ SETTINGS = (
     *((f"dct k={k}", "dct", k, None, {}) for k in (16, 48, 64)),
 )
 #: the paper's capture size (2 cameras x 720 x 480 x 2048 lights), and the settings of
-#: SETTINGS measured there (before; pca k = 32, 48, 64): each publish bakes 2 x ~170 000 texels
+#: SETTINGS measured there (before; pca k = 48, 64, 96): each publish bakes 2 x ~170 000 texels
 PAPER_SIZE = (720, 480)
-PAPER_SETTINGS = (0, 2, 3, 4)
+PAPER_SETTINGS = (0, 3, 4, 5)
 
 
 def asset_bytes(root: Path) -> dict[str, int]:
