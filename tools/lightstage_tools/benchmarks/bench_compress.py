@@ -100,7 +100,7 @@ SETTINGS = (
     *((f"dct k={k}", "dct", k, None, {}) for k in (16, 48, 64)),
 )
 #: the paper's capture size (2 cameras x 720 x 480 x 2048 lights), and the settings of
-#: SETTINGS measured there (before; pca k = 48, 64, 96): each publish bakes 2 x ~170 000 texels
+#: SETTINGS measured there (before; pca k = 48, 64, 96): each publish bakes 2 x ~134 000 texels
 PAPER_SIZE = (720, 480)
 PAPER_SETTINGS = (0, 3, 4, 5)
 
