@@ -125,3 +125,23 @@ def assert_refused(code: int, text: str, *culprits) -> None:
     last = text.strip().splitlines()[-1]
     assert not last.startswith(("PNG", "EXR", "OpenImageIO", "libpng", "Warning:", "Error:")), \
         text
+
+
+def shot_stage(folder: Path, asset: Path, env: Path, name: str = "shot.usda"):
+    """A saved shot ``folder / name`` (its path): the asset referenced at /World/face, a camera
+    at /World/cam 0.6 m in front of it, a dome light at /World/dome with the lat-long ``env``."""
+    from lightstage.asset import plugin_path
+    plugin_path.register()
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
+    stage = Usd.Stage.CreateNew(str(Path(folder) / name))
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetDefaultPrim(stage.DefinePrim("/World", "Xform"))
+    stage.DefinePrim("/World/face").GetReferences().AddReference(str(asset))
+    cam = UsdGeom.Camera.Define(stage, "/World/cam")
+    UsdGeom.Xformable(cam).AddTranslateOp().Set(Gf.Vec3d(0, 0, 0.6))
+    dome = UsdLux.DomeLight.Define(stage, "/World/dome")
+    dome.CreateTextureFileAttr(Sdf.AssetPath(str(env)))
+    dome.CreateTextureFormatAttr("latlong")
+    stage.GetRootLayer().Save()
+    return Path(stage.GetRootLayer().realPath)

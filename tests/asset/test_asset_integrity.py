@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import assert_refused, damage, run_cli, tree_hash
+from conftest import assert_refused, damage, run_cli, shot_stage, tree_hash
 
 from lightstage.asset import integrity
 from lightstage.core import imageio
@@ -65,23 +65,6 @@ def _damage(path: Path, how: str) -> None:
     damage(path, how, b"garbage, not USD\n")
 
 
-def _scene(folder: Path, asset: Path) -> Path:
-    """A stage referencing the asset at /World/face, with a camera and a dome light."""
-    from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
-    path = folder / "shot.usda"
-    stage = Usd.Stage.CreateNew(str(path))
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    stage.DefinePrim("/World/face").GetReferences().AddReference(str(asset))
-    cam = UsdGeom.Camera.Define(stage, "/World/cam")
-    UsdGeom.Xformable(cam).AddTranslateOp().Set(Gf.Vec3d(0, 0, 0.6))
-    dome = UsdLux.DomeLight.Define(stage, "/World/dome")
-    dome.CreateTextureFileAttr(Sdf.AssetPath(str(folder / "env.exr")))
-    dome.CreateTextureFormatAttr("latlong")
-    stage.GetRootLayer().Save()
-    return path
-
-
 # each command: its arguments, and what it must leave as it was when refused
 def _relight(asset, env, tmp_path):
     return (["relight", asset / ROOT, "--env", env, "--out", tmp_path / "out.exr"],
@@ -94,7 +77,8 @@ def _validate(asset, env, tmp_path):
 
 def _render(asset, env, tmp_path):
     shutil.copy(env, tmp_path / "env.exr")
-    return (["render", _scene(tmp_path, asset / ROOT), "--camera", "/World/cam",
+    stage = shot_stage(tmp_path, asset / ROOT, tmp_path / "env.exr")
+    return (["render", stage, "--camera", "/World/cam",
              "--res", "32x24", "--out", tmp_path / "render.exr"], tmp_path / "render.exr")
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import assert_refused, run_cli, shared_asset, tree_hash
+from conftest import assert_refused, run_cli, shared_asset, shot_stage, tree_hash
 
 from lightstage.core import imageio
 from lightstage_tools.cli import main
@@ -139,27 +139,10 @@ def data(tmp_path_factory):
         (previous / name).mkdir()
         assert main(["relight", str(source), "--env", str(env), "--out",
                      str(previous / name / "out.exr"), "-q"]) == 0
-    stage = _stage(root, asset, env)
+    stage = shot_stage(root, asset, env)
     assert main(["render", str(stage), "--res", "16x12", "--out", str(previous / "render.exr"),
                  "-q"]) == 0
     return field, asset, env, previous
-
-
-def _stage(folder: Path, asset: Path, texture: Path) -> Path:
-    """A shot: the asset at /World/face, a camera, a dome light with ``texture``."""
-    from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
-    path = folder / "shot.usda"
-    stage = Usd.Stage.CreateNew(str(path))
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    stage.DefinePrim("/World/face").GetReferences().AddReference(str(asset))
-    cam = UsdGeom.Camera.Define(stage, "/World/cam")
-    UsdGeom.Xformable(cam).AddTranslateOp().Set(Gf.Vec3d(0, 0, 0.6))
-    dome = UsdLux.DomeLight.Define(stage, "/World/dome")
-    dome.CreateTextureFileAttr(Sdf.AssetPath(str(texture)))
-    dome.CreateTextureFormatAttr("latlong")
-    stage.GetRootLayer().Save()
-    return path
 
 
 def _previous(data, tmp_path: Path, name: str) -> Path:
@@ -195,7 +178,7 @@ RENDER_MAPS = [missing, truncated_exr, truncated_png, text_as_exr, nan_pixel, ne
 @pytest.mark.parametrize("make", RENDER_MAPS, ids=[m.__name__ for m in RENDER_MAPS])
 def test_render_refuses_dome_texture(data, tmp_path, capfd, make):
     env, culprits = make(tmp_path)
-    stage = _stage(tmp_path, data[1], env)
+    stage = shot_stage(tmp_path, data[1], env)
     out = _previous(data, tmp_path, "render.exr")
     _refused(["render", stage, "--res", "16x12", "--out", out], out, capfd,
              [c for c in culprits if c != "not found"])

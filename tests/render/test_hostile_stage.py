@@ -7,11 +7,9 @@ in-process through the CLI's ``main``."""
 from __future__ import annotations
 
 import shutil
-from pathlib import Path
-
 import numpy as np
 import pytest
-from conftest import assert_refused, run_cli, shared_asset, tree_hash
+from conftest import assert_refused, run_cli, shared_asset, shot_stage, tree_hash
 
 from lightstage.asset import plugin_path
 from lightstage.core import imageio
@@ -33,26 +31,10 @@ def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("hostile_stage")
     env = root / "env.exr"
     imageio.write_image(env, np.ones((16, 32, 3), np.float32))
-    stage = shot(root, asset, env)
-    assert main(["render", str(stage.GetRootLayer().realPath)] + RES +
+    stage = shot_stage(root, asset, env)
+    assert main(["render", str(stage)] + RES +
                 ["--out", str(root / "render.exr"), "-q"]) == 0
     return asset, env, root / "render.exr"
-
-
-def shot(folder: Path, asset: Path, env: Path, name: str = "shot.usda"):
-    """A good shot: the asset at /World/face, a camera at /World/cam, a dome light."""
-    stage = Usd.Stage.CreateNew(str(folder / name))
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    stage.SetDefaultPrim(stage.DefinePrim("/World", "Xform"))
-    stage.DefinePrim("/World/face").GetReferences().AddReference(str(asset))
-    cam = UsdGeom.Camera.Define(stage, "/World/cam")
-    UsdGeom.Xformable(cam).AddTranslateOp().Set(Gf.Vec3d(0, 0, 0.6))
-    dome = UsdLux.DomeLight.Define(stage, "/World/dome")
-    dome.CreateTextureFileAttr(Sdf.AssetPath(str(env)))
-    dome.CreateTextureFormatAttr("latlong")
-    stage.GetRootLayer().Save()
-    return stage
 
 
 # --- the edits: each takes (stage, folder, asset) and returns extra flags (or None) --------------
@@ -244,7 +226,7 @@ CASES = [
 @pytest.mark.parametrize("name,edit,culprits", CASES, ids=[c[0] for c in CASES])
 def test_render_refuses_stage(data, tmp_path, capfd, name, edit, culprits):
     asset, env, previous = data
-    stage = shot(tmp_path, asset, env)
+    stage = Usd.Stage.Open(str(shot_stage(tmp_path, asset, env)))
     extra = edit(stage, tmp_path, asset) or []
     stage.GetRootLayer().Save()
     out = tmp_path / "render.exr"
