@@ -1,7 +1,12 @@
 """New viewpoints: seconds per 720 x 480 frame of `lightstage render`'s renderer, the first
 frame (asset loaded, lighting projected, every visible texel resynthesised) and after a camera
 move (the renderer's caches kept: only view-dependent work redone), and after turning the
-dome. The asset is the compression benchmark's (64 x 32 grid, two cameras at 160 x 120)."""
+dome. The asset is the compression benchmark's (64 x 32 grid, two cameras at 160 x 120).
+
+And the render at the capture cameras against relighting the field (:func:`capture_camera`),
+of the asset published at the defaults from the benchmark capture at 160 x 120 and at the
+paper's 720 x 480: ``python -m lightstage_tools.benchmarks.bench_render [--size 720x480]``
+prints only that."""
 
 from __future__ import annotations
 
@@ -60,3 +65,107 @@ def run(work: Path, report):
         rot.Set(15.0 * k)
         turns.append(frame()[0])
     report.add("after turning the dome (15 degrees), median of 3", statistics.median(turns), "s")
+    from .bench_compress import PAPER_SIZE
+    capture_camera(work.parent / "compress", report)
+    capture_camera(work.parent / "compress", report, size=PAPER_SIZE)
+
+
+def capture_camera(work: Path, report=None, size=(160, 120)) -> dict:
+    """Publish the compression benchmark's capture at ``size`` with the defaults (texel
+    density, compression) and render it at each capture camera against relighting the field
+    (:func:`capture_camera_psnr`); prints and reports the figure per environment (the lower
+    of the two cameras). ``work``: the compression benchmark's folder (its cached field)."""
+    import shutil
+    from lightstage.asset.publish import make_baker, publish_layers
+    from lightstage.field.store import ReflectanceField
+    from lightstage.texture.compress import DEFAULT_K, DEFAULT_METHOD, compress_layer
+    from .bench_compress import prepared_field
+    field_path = prepared_field(work, size)
+    field = ReflectanceField.open(field_path)
+    out = work / "assets" / f"capture{size[0]}" / "head.usd"
+    shutil.rmtree(out.parent, ignore_errors=True)
+    # what `lightstage publish FIELD` does at its defaults, in this process (no previews)
+    baker = make_baker(field)
+    layers = [compress_layer(baker, c, DEFAULT_METHOD, DEFAULT_K) for c in field.cameras]
+    publish_layers(field, baker, layers, out, compression=DEFAULT_METHOD, k=DEFAULT_K,
+                   version="1", executor="bench")
+    values = capture_camera_psnr(field_path, out, out.parent / "work")
+    W, H = baker.geometry.width, baker.geometry.height
+    label = f"{size[0]}x{size[1]} capture, defaults: {W}x{H} texels"
+    for name, v in values.items():
+        text = ", ".join(f"{x:.1f}" for x in v)
+        print(f"render at the capture cameras vs relight FIELD, {name} ({label}): {text} dB",
+              flush=True)
+        if report is not None:
+            report.add(f"capture-camera render vs relight FIELD, {name} ({size[0]}x{size[1]})",
+                       min(v), "dB", f"{label}; per camera {text}; aim >= 42")
+    shutil.rmtree(out.parent, ignore_errors=True)
+    return values
+
+
+def capture_camera_psnr(field_path, asset_path, work: Path, cameras=None) -> dict:
+    """The render of ``asset_path`` at each capture camera of ``field_path`` against relighting
+    the field itself (``lightstage relight FIELD``) under the same dome, in dB over the face
+    (the field's subject mask without its 1-pixel rim), under the compression benchmark's
+    three environments (:func:`.bench_compress.environment_weights`: the shipped maps and a
+    generated sharp sun): ``{environment: [dB per camera]}``. Both sides take the light map
+    from the same dome (:class:`lightstage.render.usdlights.LightRig`), so the figure is the
+    bake, compression and the renderer's texel lookup alone."""
+    import cv2
+    import numpy as np
+    from lightstage.asset import plugin_path
+    plugin_path.register()
+    from pxr import Sdf, Usd, UsdGeom, UsdLux
+    from lightstage.core import imageio
+    from lightstage.core.metrics import psnr
+    from lightstage.field.store import ReflectanceField
+    from lightstage.relight.weighted_sum import eq4_weights, relight_field
+    from lightstage.render.renderer import Renderer
+    from lightstage.render.scene import SceneReader
+    from lightstage.render.usdcamera import define_camera
+    from .bench_compress import sun_environment
+    field = ReflectanceField.open(field_path)
+    work.mkdir(parents=True, exist_ok=True)
+    sun = work / "sun.exr"
+    imageio.write_image(sun, sun_environment().pixels.astype(np.float32))
+    maps = sorted(Path(str(resources.files("lightstage") / "data" / "envmaps")).glob("*.hdr"))
+    envs = [(p.stem, str(p)) for p in maps] + [("sun", str(sun))]
+    renderer = Renderer()
+    out: dict = {}
+    for name, env in envs:
+        out[name] = []
+        for cam_name in cameras or field.cameras:
+            cam = field.camera(cam_name)
+            stage = Usd.Stage.CreateInMemory()
+            UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+            UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+            stage.DefinePrim("/face").GetReferences().AddReference(str(asset_path))
+            define_camera(stage, "/cam", cam)
+            dome = UsdLux.DomeLight.Define(stage, "/dome")
+            dome.CreateTextureFileAttr(Sdf.AssetPath(env))
+            dome.CreateTextureFormatAttr("latlong")
+            reader = SceneReader(stage)
+            items = reader.items()
+            res = renderer.render(items, reader.camera("/cam", resolution=(cam.width,
+                                                                           cam.height)))
+            weights = eq4_weights(field.basis, items.lights.light_map(field.basis))
+            want = relight_field(field, cam_name, weights, desc="")[0]
+            mask = cv2.erode(np.asarray(field.mask(cam_name), np.uint8),
+                             np.ones((3, 3), np.uint8)) > 0
+            out[name].append(psnr(res.rgb, want, mask))
+    return out
+
+
+if __name__ == "__main__":
+    import argparse
+    import sys
+    from lightstage.core import log
+    parser = argparse.ArgumentParser(description="the render at the capture cameras")
+    parser.add_argument("--out", type=Path, default=Path("out/bench/compress"))
+    parser.add_argument("--size", default="160x120", help="the capture's size (WxH); "
+                        "720x480 is the paper's")
+    args = parser.parse_args()
+    log.configure(-1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    capture_camera(args.out, size=tuple(int(x) for x in args.size.split("x")))
+    sys.exit(0)
