@@ -271,14 +271,7 @@ def _write_specular_weight(folder: Path, asset, written: dict[str, str]) -> str:
 
 def _relit_preview_material(stage, path, asset, file: str):
     """UsdPreviewSurface showing ``file`` as emission only (black diffuse and specular)."""
-    from pxr import Sdf, UsdShade
-    material = UsdShade.Material.Define(stage, path)
-    st_name = material.CreateInput("frame:stPrimvarName", Sdf.ValueTypeNames.String)
-    st_name.Set(asset.uv_primvar)
-    surface = usd_shader(stage, path.AppendChild("preview_surface"), "UsdPreviewSurface")
-    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
-    reader = usd_shader(stage, path.AppendChild("preview_uvReader"), "UsdPrimvarReader_float2")
-    usd_input(reader, "varname").ConnectToSource(st_name)
+    material, surface, reader = preview_material(stage, path, asset.uv_primvar, "preview_")
     tex = usd_shader(stage, path.AppendChild("preview_relitTexture"), "UsdUVTexture")
     tag_texture(usd_input(tex, "file"), file, asset.color_space, colour=True)
     usd_input(tex, "sourceColorSpace").Set("auto")
@@ -289,6 +282,21 @@ def _relit_preview_material(stage, path, asset, file: str):
     usd_input(surface, "useSpecularWorkflow").Set(1)
     usd_input(surface, "specularColor").Set((0.0, 0.0, 0.0))
     return material
+
+
+def preview_material(stage, path, uv_primvar: str, prefix: str = ""):
+    """``(material, surface, uv_reader)``: a Material at ``path`` with a UsdPreviewSurface
+    (``<prefix>surface``) as its surface and a reader of the UV primvar (``<prefix>uvReader``)
+    for its textures."""
+    from pxr import Sdf, UsdShade
+    material = UsdShade.Material.Define(stage, path)
+    st_name = material.CreateInput("frame:stPrimvarName", Sdf.ValueTypeNames.String)
+    st_name.Set(uv_primvar)
+    surface = usd_shader(stage, path.AppendChild(prefix + "surface"), "UsdPreviewSurface")
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    reader = usd_shader(stage, path.AppendChild(prefix + "uvReader"), "UsdPrimvarReader_float2")
+    usd_input(reader, "varname").ConnectToSource(st_name)
+    return material, surface, reader
 
 
 def usd_shader(stage, path, shader_id: str):

@@ -667,15 +667,9 @@ def _write_field(stage, path, asset: AssetData, written: dict[str, str],
 def _write_preview_material(stage, path, asset: AssetData, written: dict[str, str]):
     """A UsdPreviewSurface: albedo -> diffuseColor, tangent-space normals -> normal,
     roughness -> roughness, the skin's eta -> ior, through one primvar reader of the UVs."""
-    from pxr import Sdf, UsdGeom, UsdShade
+    from pxr import UsdGeom
     UsdGeom.Scope.Define(stage, path.GetParentPath())
-    material = UsdShade.Material.Define(stage, path)
-    st_name = material.CreateInput("frame:stPrimvarName", Sdf.ValueTypeNames.String)
-    st_name.Set(asset.uv_primvar)
-    surface = _shader(stage, path.AppendChild("surface"), "UsdPreviewSurface")
-    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
-    reader = _shader(stage, path.AppendChild("uvReader"), "UsdPrimvarReader_float2")
-    _input(reader, "varname").ConnectToSource(st_name)
+    material, surface, reader = look.preview_material(stage, path, asset.uv_primvar)
 
     def texture(name: str, file: str, output: str, colour: bool = False, **inputs):
         tex = _shader(stage, path.AppendChild(name), "UsdUVTexture")
