@@ -25,8 +25,9 @@ cameras at 160 x 120) and its published asset, made once under that benchmark's 
 Each command is also run with the shipped 1k map (the baseline: what the command costs with a
 small map).
 
-The light map equals the whole-image projection to float rounding: that is tested, on small
-maps, by ``tests/relight/test_environment.py``. Run alone: ``python -m lightstage_tools.bench --only
+The light map equals the whole-image projection to float rounding: tested on small maps by
+``tests/relight/test_environment.py``, and measured here on each 16k map (the streamed light
+map against the projection of the whole image read at once). Run alone: ``python -m lightstage_tools.bench --only
 envmap``.
 """
 
@@ -156,6 +157,21 @@ def _viewer(asset: Path, env: Path) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def streamed_vs_whole(path: Path) -> float:
+    """The light map of ``path`` as every command makes it (streamed by bands) against the
+    projection of the whole image read at once (``environment.from_array``, this process holds
+    the 1.6 GB of float pixels for it): the largest difference over the largest light."""
+    from lightstage.core import imageio
+    from lightstage.core.basis import LightBasis
+    from lightstage.relight import environment
+    basis = LightBasis.from_grid(64, 32)
+    streamed = environment.project(environment.load(path), basis)
+    pixels = imageio.read_image(path, channels=3)[0]
+    whole = environment.project(environment.from_array(pixels), basis)
+    del pixels
+    return float(np.abs(streamed - whole).max() / np.abs(whole).max())
+
+
 def run(work: Path, report) -> None:
     from .bench_compress import prepared_field
     from .bench_view import prepared_asset
@@ -187,5 +203,9 @@ def run(work: Path, report) -> None:
         report.add(f"viewer: choose {name}, first frame", v["seconds"], "s",
                    f"peak {v['peak']:.0f} MiB, kept {v['kept']:.0f} MiB resident "
                    f"({v['cached']:.0f} MiB of textures and their caches)")
+    for name, env in maps.items():
+        if env != shipped:
+            report.add(f"light map of {name}: streamed vs whole-image projection",
+                       streamed_vs_whole(env), "", "max |difference| / max light, 64 x 32 grid")
     report.add("load average (1 min) before / after", f"{load:.1f} / {os.getloadavg()[0]:.1f}",
                "", f"{os.cpu_count()} cores shared with other work: it slows every figure")
