@@ -119,33 +119,32 @@ def light_color_nan(stage, d, asset):
     light.CreateColorAttr(Gf.Vec3f(1, float("nan"), 1))
 
 
+FLOOR = [(0, -1, 0), (1, -1, 0), (0, -1, 1)]
+
+
+def triangle_mesh(stage, path: str, points=FLOOR, counts=(3,), indices=(0, 1, 2)):
+    """A mesh of one triangle (or whatever broken topology the case hands in)."""
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    mesh.CreatePointsAttr(list(points))
+    mesh.CreateFaceVertexCountsAttr(list(counts))
+    mesh.CreateFaceVertexIndicesAttr(list(indices))
+    return mesh
+
+
 def mesh_nan_points(stage, d, asset):
-    mesh = UsdGeom.Mesh.Define(stage, "/World/floor")
-    mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (float("nan"), 0, 1)])
-    mesh.CreateFaceVertexCountsAttr([3])
-    mesh.CreateFaceVertexIndicesAttr([0, 1, 2])
+    triangle_mesh(stage, "/World/floor", points=[(0, 0, 0), (1, 0, 0), (float("nan"), 0, 1)])
 
 
 def mesh_index_out_of_range(stage, d, asset):
-    mesh = UsdGeom.Mesh.Define(stage, "/World/floor")
-    mesh.CreatePointsAttr([(0, -1, 0), (1, -1, 0), (0, -1, 1)])
-    mesh.CreateFaceVertexCountsAttr([3])
-    mesh.CreateFaceVertexIndicesAttr([0, 1, 7])
+    triangle_mesh(stage, "/World/floor", indices=(0, 1, 7))
 
 
 def mesh_counts_mismatch(stage, d, asset):
-    mesh = UsdGeom.Mesh.Define(stage, "/World/floor")
-    mesh.CreatePointsAttr([(0, -1, 0), (1, -1, 0), (0, -1, 1)])
-    mesh.CreateFaceVertexCountsAttr([4])
-    mesh.CreateFaceVertexIndicesAttr([0, 1, 2])
+    triangle_mesh(stage, "/World/floor", counts=(4,))
 
 
 def binding_to_nothing(stage, d, asset):
-    mesh = UsdGeom.Mesh.Define(stage, "/World/other")
-    mesh.CreatePointsAttr([(0, -1, 0), (1, -1, 0), (0, -1, 1)])
-    mesh.CreateFaceVertexCountsAttr([3])
-    mesh.CreateFaceVertexIndicesAttr([0, 1, 2])
-    prim = mesh.GetPrim()
+    prim = triangle_mesh(stage, "/World/other").GetPrim()
     prim.ApplyAPI("LightStageFieldBindingAPI")
     prim.CreateRelationship("lightStage:field").SetTargets(["/World/no_field"])
 
