@@ -3,8 +3,9 @@
 :class:`FrameDecoder` is the radiometric calibration every frame of a camera goes through,
 whatever it is decoded for (the reflectance field in :mod:`lightstage.field.ingest`, the
 polarised passes in :mod:`lightstage.field.polarized`, a matte): read every exposure pass,
-linearise (the camera's ``encoding``), subtract the dark frame, divide by the flat field as it
-is, merge the passes to HDR (clipped pixels of a pass ignored; each pass divided by 2^stop),
+linearise (the camera's ``encoding``), subtract the dark frame (integer frames: the black
+level and the clipped-noise floor, :mod:`lightstage.field.noise_floor`), divide by the flat
+field as it is, merge the passes to HDR (clipped pixels of a pass ignored; each pass divided by 2^stop),
 undistort with OpenCV, divide by the light's intensity and by the light colour.
 """
 
@@ -16,6 +17,10 @@ import numpy as np
 from lightstage.capture import manifest as capmod
 from lightstage.capture.manifest import Capture, CameraSpec
 from lightstage.core.errors import CaptureError
+from lightstage.field import noise_floor as floors
+
+#: per process, each camera's noise floor (estimated once, not once per decoder)
+_FLOORS: dict = {}
 
 
 class FrameDecoder:
@@ -40,6 +45,7 @@ class FrameDecoder:
             self.mask = self.undistort(self.mask.astype(np.float32)[..., None],
                                        cv2.INTER_NEAREST)[..., 0] > 0.5
         self.clipped_pixels = 0
+        self._floor: floors.NoiseFloor | None | bool = False      # False: not estimated yet
 
     def _calibration(self, path, what, linearise):
         if path is None:
@@ -65,6 +71,45 @@ class FrameDecoder:
             x = x / self.flat
         return x
 
+    @property
+    def noise_floor(self) -> floors.NoiseFloor | None:
+        """The camera's clipped-noise floor (:mod:`lightstage.field.noise_floor`), estimated
+        from :data:`~lightstage.field.noise_floor.SAMPLE_LIGHTS` frames of the base pass spread
+        over the lights, the dark frame and the pixels outside the subject mask; None for float
+        frames (they hold negative values: nothing is clipped)."""
+        if self._floor is False:
+            ex = min(self.cap.exposures, key=lambda e: abs(e.stop))
+            key = (str(self.cap.manifest_path), self.spec.name, ex.frames)
+            if key not in _FLOORS:
+                _FLOORS[key] = self._estimate_floor(ex)
+            self._floor = _FLOORS[key]
+        return self._floor
+
+    def _estimate_floor(self, ex) -> floors.NoiseFloor | None:
+        n = self.cap.n_lights
+        lights = np.unique(np.linspace(0, n - 1, min(n, floors.SAMPLE_LIGHTS)).astype(int))
+        frames = []
+        for light in lights:
+            codes, is_int = self.cap.read_frame(self.spec.name, int(light), ex.frames)
+            if not is_int:
+                return None
+            frames.append(self.spec.encoding.to_linear(codes))
+        outside = None if self.capture_mask is None else ~self.capture_mask
+        floor = floors.estimate(np.stack(frames), self.dark, outside)
+        return floor
+
+    def signal(self, codes: np.ndarray, is_int: bool) -> np.ndarray:
+        """:meth:`linear`, with an integer frame's black level and clipped-noise floor removed
+        in the linear domain (:meth:`.noise_floor.NoiseFloor.remove`) instead of the dark
+        frame alone."""
+        floor = self.noise_floor if is_int else None
+        if floor is None:
+            return self.linear(codes)
+        x = floor.remove(self.spec.encoding.to_linear(codes))
+        if self.flat is not None:
+            x = x / self.flat
+        return x
+
     def frame(self, light: int) -> np.ndarray:
         """Light ``light``'s frame in the field's units (HDR-merged, undistorted, white)."""
         total = np.zeros(self.shape + (3,), np.float64)
@@ -76,7 +121,7 @@ class FrameDecoder:
             if ex.stop == shortest_stop:  # clipped here, the value is lost in every pass
                 self.cap.check_saturation(self.cap.frame_path(self.spec.name, light, ex.frames),
                                           codes, is_int, self.capture_mask)
-            estimate = self.linear(codes) / (2.0 ** ex.stop)
+            estimate = self.signal(codes, is_int) / (2.0 ** ex.stop)
             if len(self.cap.exposures) == 1:
                 total, weight = estimate.astype(np.float64), None
                 break

@@ -1,0 +1,209 @@
+"""The clipped-noise floor of integer frames, estimated and removed in the linear domain.
+
+An integer frame cannot hold a negative value: a pixel's code is
+``clip(round(encode(mu + n)), 0, max)`` with ``mu = signal + black`` (the sensor's black level)
+and ``n ~ N(0, sigma^2)`` the read noise. Where ``mu`` is within a few ``sigma`` of zero (the
+background, shadowed lights, the darkest skin) the clip at zero lifts the expected value above
+``mu``; summed over thousands of lights (eq. 4) that lift is a visible bias. For
+``x = max(0, mu + n)`` the expectation has a closed form::
+
+    g(mu) = E[max(0, mu + n)] = mu Phi(mu / sigma) + sigma phi(mu / sigma)
+
+increasing and convex in ``mu``, so it inverts uniquely. Per value the bias ``g(mu) - mu`` is
+``sigma B(g(mu) / sigma)`` with ``B(t) = t - g^-1(t)`` in units of ``sigma``, one tabulated
+function of ``t``. :meth:`NoiseFloor.remove` estimates ``g(mu)`` at each pixel by the mean of
+the values in a small window around it (:data:`WINDOW`; ``mu`` varies slowly across pixels where
+it is near zero), and returns
+
+    signal = x - black - sigma B(mean / sigma)
+
+whose expectation is the signal (to first order in the window's noise), and which leaves every
+value more than ~5 ``sigma`` above zero unchanged: real signal is not biased.
+
+``sigma`` and the black level are estimated (:func:`estimate`) from pixels and lights known to
+be dark: the pixels outside the subject (or the darkest pixels of a sample of frames), in the
+sampled lights whose dark pixels are darkest (a flare or glare light is not dark). On those,
+``x_q = black + sigma z_q`` for the quantiles ``q`` of the values above the clipped share
+(a least-squares line in the normal scores ``z_q``: the clip does not touch them). With a dark
+frame (the mean of dark exposures, itself lifted by the clip: ``D = g(black)``) the black level
+is per pixel, ``g^-1(D)``, and the line's offset is the residual after it; without, one level
+per channel. Shot noise is not modelled: near zero the read noise dominates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.special import ndtr, ndtri
+
+#: Side (pixels) of the window whose mean estimates ``g(mu)`` at a pixel.
+WINDOW = 7
+#: ``u = mu / sigma`` over which ``g`` is tabulated; beyond the top the bias is < 1e-8 sigma.
+U_RANGE = (-6.0, 6.0)
+#: Normal-score quantiles the noise line is fitted over (those above the clipped share).
+QUANTILES = np.linspace(0.5, 0.97, 12)
+#: Lights sampled to estimate the floor (spread over the light set).
+SAMPLE_LIGHTS = 16
+
+
+def clipped_mean(mu, sigma):
+    """``g(mu) = E[max(0, mu + n)]``, ``n ~ N(0, sigma^2)``: ``mu Phi(mu/sigma) +
+    sigma phi(mu/sigma)`` (``max(mu, 0)`` where ``sigma = 0``)."""
+    mu = np.asarray(mu, dtype=np.float64)
+    sigma = np.asarray(sigma, dtype=np.float64)
+    safe = np.where(sigma > 0, sigma, 1.0)
+    u = mu / safe
+    g = mu * ndtr(u) + safe * np.exp(-0.5 * u * u) / np.sqrt(2.0 * np.pi)
+    return np.where(sigma > 0, g, np.maximum(mu, 0.0))
+
+
+_U = np.linspace(*U_RANGE, 4801)
+_T = clipped_mean(_U, 1.0)                   # g in units of sigma: increasing in u
+
+
+def clipped_mean_inverse(m, sigma):
+    """``mu`` with ``g(mu) = m`` (:func:`clipped_mean` inverted; ``m`` where ``sigma = 0``;
+    held to ``U_RANGE`` in units of sigma)."""
+    m = np.asarray(m, dtype=np.float64)
+    sigma = np.asarray(sigma, dtype=np.float64)
+    safe = np.where(sigma > 0, sigma, 1.0)
+    t = m / safe
+    u = np.where(t > _T[-1], t, np.interp(t, _T, _U))
+    return np.where(sigma > 0, u * safe, m)
+
+
+def _window_bias_table() -> np.ndarray:
+    """``B`` at the table's ``t``, less its second-order bias when ``t`` is a window's mean of
+    ``K = WINDOW^2`` values: ``E[B(mean)] ~ B(t) + B''(t) var(x) / (2 K)`` (``B`` is convex), so
+    ``B - B'' var / (2 K)`` is what to subtract from a value for an unbiased signal. The
+    expansion holds where the mean's noise is small beside ``t``: it is tapered off below
+    ``u = -1`` (a black level below zero, where the clip takes most values)."""
+    B = _T - _U
+    d2 = np.gradient(np.gradient(B, _T), _T)
+    phi = np.exp(-0.5 * _U * _U) / np.sqrt(2.0 * np.pi)
+    var = (_U * _U + 1.0) * ndtr(_U) + _U * phi - _T ** 2      # var(max(0, u + n)), sigma = 1
+    taper = np.clip(_U + 2.0, 0.0, 1.0)
+    return B - taper * 0.5 * d2 * np.maximum(var, 0.0) / WINDOW ** 2
+
+
+_B = _window_bias_table()
+
+
+def bias_units(t):
+    """What to take off a value whose window's mean is ``t`` sigma (units of sigma): ``B(t) =
+    t - g^-1(t)``, the clip's lift, with the window's second-order bias removed; 0 above the
+    table."""
+    t = np.asarray(t, dtype=np.float64)
+    return np.where(t > _T[-1], 0.0, np.interp(t, _T, _B))
+
+
+@dataclass(frozen=True)
+class NoiseFloor:
+    """The read noise ``sigma (3,)`` and black level ``black`` (``(3,)`` or ``(H, W, 3)``) of a
+    camera, in linear sensor units (before the flat field), and where they came from."""
+
+    sigma: np.ndarray
+    black: np.ndarray
+    source: str                       # "dark frame" or "dark pixels"
+    #: (H, W) pixels dark in every light (the background), or None: the window's mean is taken
+    #: over pixels of the same side only, so a silhouette's bright edge does not lift it
+    dark_region: np.ndarray | None = None
+
+    def remove(self, x: np.ndarray) -> np.ndarray:
+        """The signal ``(H, W, 3)`` of linear sensor values ``x`` of one frame (or a tile with
+        its border): the black level and the clip's bias removed (module docstring)."""
+        x = np.asarray(x, dtype=np.float32)
+        sigma = self.sigma.astype(np.float32)
+        out = x - self.black.astype(np.float32)
+        if not np.any(sigma > 0):
+            return out
+        mean = local_mean(x, self.dark_region)
+        safe = np.where(sigma > 0, sigma, 1.0)
+        near = mean < float(_T[-1]) * safe         # only values near zero are touched
+        if near.any():
+            t = (mean / safe)[near]
+            b = bias_units(t) * np.broadcast_to(safe, x.shape)[near]
+            b[~np.broadcast_to(sigma > 0, x.shape)[near]] = 0.0
+            out[near] -= b.astype(np.float32)
+        return out
+
+    def summary(self) -> dict:
+        """What a report shows: sigma and the black level per channel (median over pixels)."""
+        black = self.black.reshape(-1, 3)
+        return {"source": self.source, "sigma": [float(v) for v in self.sigma],
+                "black": [float(v) for v in np.median(black, axis=0)],
+                "black_over_sigma": [float(b / s) if s > 0 else None
+                                     for b, s in zip(np.median(black, axis=0), self.sigma)]}
+
+
+def local_mean(x: np.ndarray, region: np.ndarray | None = None) -> np.ndarray:
+    """The mean of ``x (H, W, 3)`` over the :data:`WINDOW` around each pixel; with ``region
+    (H, W)``, over the window's pixels on the same side of it (normalised convolution)."""
+    def blur(a):
+        return cv2.blur(a, (WINDOW, WINDOW), borderType=cv2.BORDER_REFLECT).reshape(a.shape)
+
+    if region is None or region.shape != x.shape[:2]:
+        return blur(x)
+    out = np.empty_like(x)
+    for side in (region, ~region):
+        w = side.astype(np.float32)
+        num = blur(x * w[..., None])
+        den = blur(w)[..., None]
+        out[side] = (num / np.maximum(den, 1e-6))[side]
+    return out
+
+
+def noise_line(values: np.ndarray, clipped: float | None = None) -> tuple[float, float]:
+    """``(offset, sigma)`` of values ``max(0, offset + n)``: the line ``x_q = offset + sigma z_q``
+    fitted over the :data:`QUANTILES` above the share ``clipped`` of clipped values (default:
+    the share of values at zero)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if len(v) < 32:
+        return (float(np.median(v)) if len(v) else 0.0), 0.0
+    if clipped is None:
+        clipped = float(np.mean(v <= 0.0))
+    q = QUANTILES[QUANTILES > clipped + 0.03]
+    if len(q) < 3:                              # nearly all clipped: the top of the range
+        q = np.linspace(min(clipped + 0.01, 0.98), 0.995, 5)
+    x = np.quantile(v, q)
+    z = ndtri(q)
+    A = np.stack([np.ones_like(z), z], axis=1)
+    (offset, sigma), *_ = np.linalg.lstsq(A, x, rcond=None)
+    return float(offset), float(max(sigma, 0.0))
+
+
+def dark_pixels(frames: np.ndarray, outside: np.ndarray | None) -> np.ndarray:
+    """Pixels ``(H, W)`` known to be dark in ``frames (k, H, W, 3)``: ``outside`` the subject
+    where given, else those whose 75th percentile over the frames' luminance is among the
+    lowest 10%."""
+    if outside is not None and outside.sum() >= 64:
+        return outside
+    level = np.percentile(frames.mean(axis=-1), 75, axis=0)
+    return level <= np.percentile(level, 10)
+
+
+def estimate(frames: np.ndarray, dark: np.ndarray | None = None,
+             outside: np.ndarray | None = None) -> NoiseFloor:
+    """The noise floor of a camera from linear sensor values ``frames (k, H, W, 3)`` of a
+    sample of its lights, its dark frame (linear, or None) and the pixels ``outside`` its
+    subject (or None): see the module docstring."""
+    frames = np.asarray(frames, dtype=np.float32)
+    pix = dark_pixels(frames, outside)
+    # lights known to be dark at those pixels: the darker half (flare and glare lift the rest)
+    level = np.array([np.median(f[pix]) for f in frames])
+    lights = level <= np.median(level)
+    values = frames[lights][:, pix]                                       # (k', p, 3)
+    sigma = np.zeros(3)
+    if dark is None:
+        black = np.zeros(3)
+        for c in range(3):
+            black[c], sigma[c] = noise_line(values[..., c])
+        return NoiseFloor(sigma, black, "dark pixels", pix)
+    dark = np.asarray(dark, dtype=np.float64)
+    for c in range(3):
+        _, sigma[c] = noise_line(values[..., c] - dark[pix][:, c],
+                                 float(np.mean(values[..., c] <= 0.0)))
+    black = clipped_mean_inverse(dark, sigma)
+    return NoiseFloor(sigma, black.astype(np.float32), "dark frame", pix)
