@@ -19,10 +19,17 @@ STAGES = ("ingest",)
 def add_arguments(p):
     p.add_argument("capture", type=Path, help="capture directory (or its capture.json)")
     p.add_argument("--out", type=Path, required=True, help="reflectance field to write (FIELD)")
+    p.add_argument("--report", type=Path, help="also write the capture QA report folder "
+                                               "(as 'lightstage qa')")
     add_plan_arguments(p, STAGES)
 
 
 def run(args):
+    from lightstage.field import qa
     from lightstage.plan import ingest
-    ingest(args.capture, args.out, plan_options(args, STAGES))
+    if args.report:
+        qa.check_report_output(args.report, inputs=[args.capture, args.out])
+    field = ingest(args.capture, args.out, plan_options(args, STAGES))
+    if args.report:
+        qa.write_report(qa.from_field(field), args.report, inputs=[args.capture, field])
     return 0

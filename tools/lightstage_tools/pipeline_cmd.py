@@ -25,6 +25,8 @@ def add_arguments(p):
                                        "cluster of --workers processes (0: this process)")
     p.add_argument("--memory-limit", help="embedded cluster's memory per worker, e.g. 2GiB")
     p.add_argument("--keep-work", action="store_true", help="keep the scratch frames")
+    p.add_argument("--report", type=Path, help="also write the capture QA report folder "
+                                               "(as 'lightstage qa')")
     add_plan_arguments(p, STAGES)
 
 
@@ -33,6 +35,12 @@ def run(args):
     opts = PipelineOptions(plan=plan_options(args, STAGES), work=args.work,
                            scheduler=args.scheduler, memory_limit=args.memory_limit,
                            keep_work=args.keep_work)
+    from lightstage.field import qa
+    if args.report:
+        qa.check_report_output(args.report, inputs=[args.capture, args.out])
     report = run_pipeline(args.capture, args.out, opts)
+    if args.report:
+        qa.write_report(qa.from_field(report.work / "field", args.capture), args.report,
+                        inputs=[args.capture, report.work])
     print(f"published {report.asset} in {report.seconds:.1f} s; work in {report.work}")
     return 0

@@ -46,6 +46,9 @@ class FrameDecoder:
                                        cv2.INTER_NEAREST)[..., 0] > 0.5
         self.clipped_pixels = 0
         self._floor: floors.NoiseFloor | None | bool = False      # False: not estimated yet
+        #: per exposure stop, ``(light, saturated share of the subject, share at code 0)`` of
+        #: every integer frame decoded (what a QA report shows per camera and pass)
+        self.pass_stats: dict[float, list[tuple[int, float, float]]] = {}
 
     def _calibration(self, path, what, linearise):
         if path is None:
@@ -118,6 +121,8 @@ class FrameDecoder:
         shortest_stop = min(e.stop for e in self.cap.exposures)
         for ex in self.cap.exposures:
             codes, is_int = self.cap.read_frame(self.spec.name, light, ex.frames)
+            if is_int:
+                self._record_pass(ex.stop, light, codes)
             if ex.stop == shortest_stop:  # clipped here, the value is lost in every pass
                 self.cap.check_saturation(self.cap.frame_path(self.spec.name, light, ex.frames),
                                           codes, is_int, self.capture_mask)
@@ -143,6 +148,14 @@ class FrameDecoder:
             frame /= (self.cap.intensity[light] * self.cap.color).astype(np.float32)
         self._check_range(frame, light)
         return frame
+
+    def _record_pass(self, stop: float, light: int, codes: np.ndarray) -> None:
+        saturated = np.any(codes >= capmod.SATURATION_LEVEL, axis=-1)
+        region = self.capture_mask
+        share = float(saturated[region].mean()) if region is not None and region.any() \
+            else float(saturated.mean())
+        self.pass_stats.setdefault(stop, []).append(
+            (int(light), share, float(np.mean(codes <= 0.0))))
 
     def _check_range(self, frame: np.ndarray, light: int) -> None:
         """Refuse a frame whose calibrated values overflow float32 (a finite code divided by
