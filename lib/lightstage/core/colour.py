@@ -7,7 +7,8 @@ Everything colour in lightstage goes through an OCIO config, so that a studio's 
   ``ocio://default`` (the ASWF CG config). Loaded configs are cached per path.
 - :func:`convert` moves scene-linear (or encoded) pixels between colour spaces.
 - :func:`display` renders pixels for a screen with a DisplayViewTransform (display, view,
-  optional looks), giving values in [0, 1].
+  optional looks), giving values in [0, 1]; :func:`display_8bit` the same as 8-bit codes,
+  fast (a guarded table, :mod:`lightstage.core.display_fast`), for every 8-bit image.
 - :func:`file_colorspace` says which colour space an image file declares: a colour-space
   attribute (``oiio:ColorSpace``, ``colorInteropID``, ...) or OpenEXR ``chromaticities``.
   Untagged files give ``None``; the capture spec then reads them as :data:`LINEAR_REC709`.
@@ -28,6 +29,7 @@ import numba
 import numpy as np
 import PyOpenColorIO as ocio
 
+from lightstage.core import display_fast
 from lightstage.core.errors import LightstageError
 from lightstage.core.log import get_logger
 
@@ -151,8 +153,8 @@ def is_scene_linear(name: str, config=None) -> bool:
 
 def _cpu(cfg: ocio.Config, key: tuple, build, exact: bool) -> ocio.CPUProcessor:
     """A cached CPU processor. ``exact`` keeps OCIO from its fast approximations of pow,
-    log and exp (errors up to ~3e-5 relative), which radiometric conversions should not have;
-    display transforms, for eyes, use OCIO's default optimisation."""
+    log and exp (errors up to ~3e-5 relative), which radiometric conversions should not have,
+    and which would move the display transforms' codes off OCIO's exact ones."""
     full = (cfg.getCacheID(), exact) + key
     with _lock:
         proc = _processors.get(full)
@@ -255,23 +257,10 @@ def _check_display(cfg, display):
                                     f"{_few(cfg.getDisplays(), 20)}")
 
 
-def display(pixels, src: str, display: str | None = None, view: str | None = None,
-            looks: str | None = None, config=None) -> np.ndarray:
-    """``pixels (..., 3)`` in colour space ``src`` rendered for a screen: float32 in [0, 1].
-
-    An OCIO DisplayViewTransform (processors are cached):
-
-    src:      the pixels' colour space (e.g. the working space of a relit image).
-    display:  an OCIO display; default ``"sRGB - Display"`` if the config has it, else the
-              config's default display.
-    view:     a view of that display; default the config's default view for it (in the
-              built-in config an ACES 2.0 tone map).
-    looks:    optional OCIO looks to apply first, comma-separated (``"+look1, -look2"``).
-
-    Values are clipped to [0, 1] (views such as "Un-tone-mapped" pass highlights above 1).
-    Unknown displays, views and looks raise :class:`LightstageError` naming the valid ones.
-    """
-    cfg = as_config(config)
+def _display_processor(cfg, src: str, display: str | None, view: str | None,
+                       looks: str | None) -> ocio.CPUProcessor:
+    """OCIO's exact CPU processor of the DisplayViewTransform (cached; names checked, see
+    :func:`display`)."""
     src_name = colorspace(src, cfg)
     display = display or default_display(cfg)
     _check_display(cfg, display)
@@ -299,8 +288,51 @@ def display(pixels, src: str, display: str | None = None, view: str | None = Non
         pipeline.setLooksOverride(looks)
         return pipeline.getProcessor(cfg)
 
-    proc = _cpu(cfg, ("display", src_name, display, view, looks), build, exact=False)
+    return _cpu(cfg, ("display", src_name, display, view, looks), build, exact=True)
+
+
+def display(pixels, src: str, display: str | None = None, view: str | None = None,
+            looks: str | None = None, config=None) -> np.ndarray:
+    """``pixels (..., 3)`` in colour space ``src`` rendered for a screen: float32 in [0, 1].
+
+    OCIO's exact DisplayViewTransform (processors are cached; OCIO's fast approximate
+    pow/log/exp off):
+
+    src:      the pixels' colour space (e.g. the working space of a relit image).
+    display:  an OCIO display; default ``"sRGB - Display"`` if the config has it, else the
+              config's default display.
+    view:     a view of that display; default the config's default view for it (in the
+              built-in config an ACES 2.0 tone map).
+    looks:    optional OCIO looks to apply first, comma-separated (``"+look1, -look2"``).
+
+    Values are clipped to [0, 1] (views such as "Un-tone-mapped" pass highlights above 1).
+    Unknown displays, views and looks raise :class:`LightstageError` naming the valid ones.
+    For 8-bit images use :func:`display_8bit`: the same transform, many times faster.
+    """
+    proc = _display_processor(as_config(config), src, display, view, looks)
     return np.clip(_apply(proc, pixels), 0.0, 1.0)
+
+
+def display_8bit(pixels, src: str, display: str | None = None, view: str | None = None,
+                 looks: str | None = None, config=None, counts: dict | None = None
+                 ) -> np.ndarray:
+    """:func:`display` as 8-bit codes ``(..., 3)`` uint8, within one code of
+    ``floor(255 display(...) + 1/2)``, through a guarded table of the transform
+    (:mod:`lightstage.core.display_fast`: built once per transform, a few seconds, and kept
+    on disk); pixels the table does not cover, and transforms with dynamic properties, go
+    through the exact processor. Every 8-bit image lightstage shows or writes (``lightstage
+    render --display``, ``relight``, the viewer's page) comes from here, so they agree to the
+    code. ``counts``, if given, gets ``"exact"``: how many pixels the exact processor did."""
+    cfg = as_config(config)
+    proc = _display_processor(cfg, src, display, view, looks)
+    exact = lambda px: _apply(proc, px)  # noqa: E731
+    if proc.isDynamic():                               # its values may change: no table
+        values = exact(pixels)
+        if counts is not None:
+            counts["exact"] = int(np.prod(values.shape[:-1]))
+        return display_fast.exact_codes(values)
+    key = display_fast.table_key(proc.getCacheID(), ocio.__version__)
+    return display_fast.codes(display_fast.table(key, exact), pixels, exact, counts)
 
 
 # --- What a file declares --------------------------------------------------------------------

@@ -87,8 +87,8 @@ class RenderJob:
                      result.stats.get("texels", 0), "" if t is None else f", time {t}")
             if display is not None:
                 png = frame_path(display, t)
-                shown = colour.display(result.rgb, space, display_name, view, looks,
-                                       config=self.config)
-                imageio.write_png(png, shown, inputs=self.inputs)
+                shown = colour.display_8bit(result.rgb, space, display_name, view, looks,
+                                            config=self.config)
+                imageio.write_png(png, shown / np.float32(255), inputs=self.inputs)
                 written.append(png)
         return written

@@ -94,9 +94,9 @@ class RelightJob:
                          lighting.label, lighting.rotation, lighting.exposure)
                 if display is not None:
                     png = _with_stem(display, stem)
-                    shown = colour.display(images[k], self.color_space, display_name, view, looks,
-                                           config=self.config)
-                    imageio.write_png(png, shown, inputs=inputs)
+                    shown = colour.display_8bit(images[k], self.color_space, display_name, view,
+                                                looks, config=self.config)
+                    imageio.write_png(png, shown / np.float32(255), inputs=inputs)
                     written.append(png)
                     log.info("wrote %s (display %s)", png, display_name or "default")
         return written
@@ -110,8 +110,8 @@ class RelightJob:
             scale = max(1, 256 // img.shape[1])
             big = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale),
                              interpolation=cv2.INTER_NEAREST)
-            shown = colour.display(big, self.color_space, config=self.config)
-            imageio.write_png(base.with_suffix(".png"), shown, inputs=inputs)
+            shown = colour.display_8bit(big, self.color_space, config=self.config)
+            imageio.write_png(base.with_suffix(".png"), shown / np.float32(255), inputs=inputs)
 
 
 def _with_stem(path: Path, template: str) -> Path:

@@ -15,8 +15,8 @@ through the same :class:`~lightstage.render.scene.SceneReader` and
 is that command's: the change tracking re-reads only the lights or the camera, the renderer
 keeps the asset, the view's texel look-ups and the lighting caches, and the dome's texture is
 read once (``usdlights.load_texture``). Colour goes through
-:func:`lightstage.core.colour.display` with the config ``$OCIO`` or ``ocio://default``, quantised
-to 8 bits as OpenImageIO writes a PNG (round to nearest).
+:func:`lightstage.core.colour.display_8bit` with the config ``$OCIO`` or ``ocio://default``: the
+8-bit codes ``lightstage render --display`` writes, to the code.
 
 The A/B wipe's B is the captured frame of one light as published: the asset relit at the
 current camera under an impulse light map, ``Lbar = 1 / dOmega_i`` at light ``i`` and 0
@@ -534,29 +534,27 @@ class ViewSession:
     def _display(self, rgb: np.ndarray, alpha: np.ndarray, state: ViewState
                  ) -> tuple[np.ndarray, np.ndarray]:
         """The display image (float in [0, 1]) and its 8-bit RGBA: OCIO's display transform of
-        the chosen display, view and looks (``colour.display``, exactly what ``lightstage
-        render --display`` writes); normals as data (``0.5 + 0.5 n``, black where no surface).
-        The transform works per pixel, so it runs on the surface's pixels, and once for the
-        empty background."""
+        the chosen display, view and looks as 8-bit codes (``colour.display_8bit``, the very
+        codes ``lightstage render --display`` writes; ``shown`` is them over 255); normals as
+        data (``0.5 + 0.5 n``, black where no surface). The transform works per pixel, so it
+        runs on the surface's pixels, and once for the empty background."""
         H, W = alpha.shape
         hit = np.flatnonzero(alpha.ravel() > 0)
         flat = rgb.reshape(-1, 3)
         if state.output == "normal":
-            background = np.zeros(3, np.float32)
-            values = np.clip(0.5 + 0.5 * flat[hit], 0, 1).astype(np.float32)
+            background = np.zeros(3, np.uint8)
+            values = to_8bit(0.5 + 0.5 * flat[hit])
         else:
-            transform = lambda px: colour.display(  # noqa: E731
+            transform = lambda px: colour.display_8bit(  # noqa: E731
                 px, self.color_space, state.display, state.view, state.looks or None,
                 self.config)
             background = transform(np.zeros((1, 3), np.float32))[0]
             values = transform(flat[hit])
-        shown = np.empty((H * W, 3), np.float32)
-        shown[:] = background
-        shown[hit] = values
         rgba = np.empty((H * W, 4), np.uint8)
-        rgba[:, :3] = to_8bit(background)
-        rgba[hit, :3] = to_8bit(values)
+        rgba[:, :3] = background
+        rgba[hit, :3] = values
         rgba[:, 3] = 255
+        shown = rgba[:, :3] / np.float32(255)
         return shown.reshape(H, W, 3), rgba.reshape(H, W, 4)
 
     def _lightmap(self, lights, state: ViewState) -> np.ndarray:
@@ -564,10 +562,10 @@ class ViewSession:
         columns theta) through the display transform, 8-bit RGBA."""
         lm = lights.light_map(self.basis)
         img = environment.light_map_image(self.basis, lm, 256)
-        shown = colour.display(img, self.color_space, state.display, state.view,
-                               state.looks or None, self.config)
+        shown = colour.display_8bit(img, self.color_space, state.display, state.view,
+                                    state.looks or None, self.config)
         out = np.empty(img.shape[:2] + (4,), np.uint8)
-        out[..., :3] = to_8bit(shown)
+        out[..., :3] = shown
         out[..., 3] = 255
         return out
 
