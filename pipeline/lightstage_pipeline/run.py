@@ -15,7 +15,11 @@ asset)::
     WORK/pipeline.json      what the work is for (the capture's manifest checksum, options)
     WORK/field/             the reflectance field, written in place, tile by tile
     WORK/scratch/           light-major frames between decode and assemble
+    WORK/pieces/<camera>/<ty>_<tx>.npz      the bake's compressed texel tiles, which the
+                            publish assembles into the asset's files tile by tile
     WORK/done/<step>/<camera>/<piece>.pkl   each finished piece's result
+    WORK/memory/<step>/<camera>/<piece>.json  each task's resident size before it and its
+                            peak (``tasks.memory_records``)
 
 A rerun after a crash does only what is missing; a worker that dies has its tasks rerun by
 Dask; tasks write the same bytes wherever and however often they run, so the published asset
@@ -45,7 +49,9 @@ from lightstage.core.provenance import source_date
 from lightstage.field import ingest as ingesting
 from lightstage.field.store import ReflectanceField
 from lightstage.plan.options import INGEST, STAGES, PlanOptions
-from lightstage.plan.steps import ONCE, PLAN, Context, cameras, piece_size, stage_steps
+from lightstage.plan.steps import (
+    ONCE, PLAN, Context, cameras, piece_size, pieces_folder, stage_steps,
+)
 
 from . import tasks
 
@@ -162,6 +168,8 @@ def run_pipeline(capture_path, out, opts: PipelineOptions | None = None,
             cluster.close()
     if not opts.keep_work:
         shutil.rmtree(work / "scratch", ignore_errors=True)
+        shutil.rmtree(pieces_folder(context), ignore_errors=True)
+        shutil.rmtree(work / "done" / "bake", ignore_errors=True)     # their records with them
     seconds = time.perf_counter() - t0
     log.info("pipeline done in %.1f s: %s", seconds,
              ", ".join(f"{k} {v['done']} done, {v['skipped']} skipped" for k, v in counts.items()))

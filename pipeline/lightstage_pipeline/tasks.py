@@ -6,10 +6,21 @@ executor does: single-threaded (BLAS and numba on one thread, so its bytes are t
 worker and with any number of workers), idempotent (it writes the same bytes however often it
 runs, so a task rerun after a worker died is harmless), and resumable (its result is kept in
 the work store, so a rerun after a crash skips it).
+
+Each task also records its worker's memory (:func:`measured`): the resident size before it
+ran and the peak while it ran (Linux's ``VmHWM``, reset at the task's start through
+``/proc/self/clear_refs``), in ``WORK/memory/<step>/<camera>/<piece>.json``; the memory test
+and the benchmark read them (:func:`memory_records`).
 """
 
 from __future__ import annotations
 
+import json
+import os
+import time
+from pathlib import Path
+
+from lightstage.core.writer import replace_piece
 from lightstage.plan.steps import run_piece
 
 
@@ -25,5 +36,39 @@ def results(done):
 
 def task(step, context, camera, index, piece, inputs, *after):
     """One piece of ``step`` (see the module docstring); ``after``: tasks to wait for."""
-    return run_piece(step, context, camera, index, piece, results(inputs))
+    rest = _reset_peak()
+    t0 = time.perf_counter()
+    out = run_piece(step, context, camera, index, piece, results(inputs))
+    record = {"step": step.name, "camera": camera, "index": index, "pid": os.getpid(),
+              "ran": bool(out[1]), "seconds": time.perf_counter() - t0,
+              "rest_kib": rest, "peak_kib": _status_kib("VmHWM")}
+    path = Path(context.work) / "memory" / step.name / (camera or "_") / f"{index}.json"
+    with replace_piece(path) as tmp:
+        Path(tmp).write_text(json.dumps(record))
+    return out
 
+
+def _status_kib(key: str) -> int | None:
+    """A ``/proc/self/status`` figure in KiB (None where there is none: not Linux)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak() -> int | None:
+    """Reset this process's peak resident size to its current size (``clear_refs`` 5);
+    returns that size in KiB."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return None
+    return _status_kib("VmRSS")
+
+
+def memory_records(work) -> list[dict]:
+    """Every task's memory record of the pipeline run in ``work`` (see the module doc)."""
+    return [json.loads(p.read_text()) for p in sorted(Path(work, "memory").glob("*/*/*.json"))]

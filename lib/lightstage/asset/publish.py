@@ -8,16 +8,21 @@ compressed and published as a USD asset (the publish stage of :mod:`lightstage.p
 2. **Compress** (:func:`lightstage.texture.compress.compress_layer`): per layer, tile by tile, the
    diffuse and specular parts as coefficient images and bases (``pca`` per 64-texel tile, or
    the paper's ``dct``); the shadow maps packed in bits.
-3. **Publish** (:func:`publish_layers`, :func:`lightstage.asset.write.write_asset`): a layered
-   LightStageReflectanceField (one LightStageFieldLayer per camera) bound to the mesh, written
-   aside, validated and swapped into place atomically, so a failure or a kill leaves the
-   previous version intact.
+3. **Publish** (:func:`publish_pieces` or :func:`publish_layers`,
+   :func:`lightstage.asset.write.write_asset`): a layered LightStageReflectanceField (one
+   LightStageFieldLayer per camera) bound to the mesh, written aside, validated and swapped
+   into place atomically, so a failure or a kill leaves the previous version intact.
+
+The plan's executors (``lightstage publish``, ``lightstage pipeline``) bake and compress in
+texel-tile tasks that each write a :class:`lightstage.texture.compress.TileLayer` per tile
+(:func:`save_pieces`); the publish assembles every layer file from them tile by tile
+(:class:`LayerPieces`), so no process holds a camera's field, bake or coefficients whole.
 
 What the earlier steps decided comes from the field, never a default here
 (:func:`asset_data`): ``lightStage:eta`` is the analysis' eta, each layer's
 ``lightStage:layer:analysis`` holds its camera's flagged lights, separation and analysis
 settings, and the colour space is the cameras'. Memory is bounded by one texel tile's
-functions plus the coefficient images.
+functions (plus, for :func:`publish_layers`, the whole layers it is given).
 """
 
 from __future__ import annotations
@@ -67,8 +72,119 @@ def publish_layers(field: ReflectanceField, baker: Baker, layers: list[compress.
     ``out`` (``X.usd``, its data in ``X.data/``: :mod:`lightstage.asset.layout`); the field is
     the input it may not replace. ``previews``: environment maps to bake relit preview looks
     under (:mod:`lightstage.asset.look`)."""
-    data = asset_data(field, baker, layers, baker.maps(), out, compression=compression, k=k,
-                      version=version, mesh=mesh, executor=executor)
+    layer_data = [_layer_data(field, layer) for layer in layers]
+    data = asset_data(field, baker, layer_data, baker.maps(), out, compression=compression,
+                      k=k, version=version, mesh=mesh, executor=executor)
+    data.previews = list(previews)
+    return write.write_asset(out, data, inputs=[field.path, *previews])
+
+
+# -- the layers as texel-tile pieces ------------------------------------------------------------
+def piece_path(folder, camera: str, ty: int, tx: int) -> Path:
+    """Where the piece of ``camera``'s layer over texel tile ``(ty, tx)`` is kept."""
+    return Path(folder) / camera / f"{ty}_{tx}.npz"
+
+
+def save_pieces(baker: Baker, camera: str, folder, tiles, *, compression: str,
+                k: int) -> list[tuple[int, int]]:
+    """Bake and compress ``camera``'s layer over the texel ``tiles`` (a share of the work),
+    one tile at a time, each tile's :class:`lightstage.texture.compress.TileLayer` written to
+    :func:`piece_path` under ``folder``; returns the tiles the camera sees (``(ty, tx)``).
+    The same tile gives the same bytes whichever share it is in."""
+    done = []
+    for piece in compress.compress_tiles(baker, camera, compression, k, tiles=tiles):
+        piece.save(piece_path(folder, camera, piece.ty, piece.tx))
+        done.append((piece.ty, piece.tx))
+    return done
+
+
+class LayerPieces:
+    """One camera's compressed layer as :func:`save_pieces` left it, read back one tile at a
+    time (a tile no piece holds is empty: zeros), as the asset's layer files
+    (:meth:`layer_data`)."""
+
+    def __init__(self, baker: Baker, camera: str, folder, tiles, *, compression: str, k: int):
+        self.baker, self.camera, self.folder = baker, camera, Path(folder)
+        self.tiles = {tuple(t) for t in tiles}
+        self.codecs = compress.layer_codecs(compression, baker.basis, k)
+        self.T = baker.tile
+        W, H = baker.texel_resolution
+        self.shape = (H, W)
+        self.grid = (-(-H // self.T), -(-W // self.T))
+        self.n = len(baker.basis)
+
+    def _load(self, ty: int, tx: int, parts) -> compress.TileLayer:
+        path = piece_path(self.folder, self.camera, ty, tx)
+        if not path.is_file():
+            raise LightstageError(path, "missing: a bake piece of the layer")
+        return compress.TileLayer.load(path, parts=parts)
+
+    def _read(self, ty: int, tx: int, part: str):
+        return self._load(ty, tx, (part,)) if (ty, tx) in self.tiles else None
+
+    def _block(self, ty: int, tx: int, part: str, channels: int, dtype) -> np.ndarray:
+        piece = self._read(ty, tx, part)
+        if piece is not None:
+            value = {"views": piece.view_directions, "bits": piece.shadow_bits}.get(part)
+            if value is None:
+                component, what = part.split("_")
+                index = ("coefficients", "bases", "mean").index(what)
+                value = getattr(piece, component)[index]
+            return value
+        H, W = self.shape
+        return np.zeros((min(self.T, H - ty * self.T), min(self.T, W - tx * self.T), channels),
+                        dtype)
+
+    def _image(self, part: str, channels: int, dtype) -> write.TextureData:
+        H, W = self.shape
+        tiles = write.Tiles((H, W, channels), self.T,
+                            lambda ty, tx: self._block(ty, tx, part, channels, dtype))
+        return write.TextureData(tiles=tiles, dtype="uint32" if part == "bits" else None)
+
+    def _bases(self, component: str, codec, channels: int) -> write.BasesData:
+        K = codec.coefficient_count(channels)
+        if not codec.tile:                          # one basis (dct): the codec's, small
+            return write.BasesData(bases=codec.bases(channels).astype(np.float16))
+        rows, cols = self.grid
+        zero = (np.zeros((K, self.n, channels), np.float16),
+                np.zeros((self.n, channels), np.float16))
+
+        def read(t):
+            ty, tx = divmod(t, cols)
+            if (ty, tx) not in self.tiles:
+                return zero
+            piece = self._load(ty, tx, (f"{component}_bases", f"{component}_mean"))
+            return getattr(piece, component)[1:]
+        return write.BasesData(tiles=write.BaseTiles(rows * cols, (K, self.n, channels), True,
+                                                     read))
+
+    def layer_data(self, field: ReflectanceField) -> write.LayerData:
+        codec, specular_codec = self.codecs
+        words = compress.shadow_channels(self.n)
+        return write.LayerData(
+            camera=field.camera(self.camera),
+            coverage=self.baker.weight(self.camera),
+            diffuse_coefficients=self._image("diffuse_coefficients",
+                                             codec.coefficient_count(3), np.float16),
+            diffuse_bases=self._bases("diffuse", codec, 3),
+            specular_coefficients=self._image("specular_coefficients",
+                                              specular_codec.coefficient_count(1), np.float16),
+            specular_bases=self._bases("specular", specular_codec, 1),
+            specular_view_directions=self._image("views", 3, np.float32),
+            shadow_maps=self._image("bits", words, np.uint32),
+            analysis=camera_decisions(field, self.camera))
+
+
+def publish_pieces(field: ReflectanceField, baker: Baker, folder, tiles: dict, out, *,
+                   compression: str, k: int, version: str, mesh=None, executor: str,
+                   previews=()) -> Path:
+    """Publish the layers :func:`save_pieces` wrote under ``folder`` (``tiles``: per camera
+    the tiles it sees) as the asset ``out``, as :func:`publish_layers` does, every layer file
+    written tile by tile from the pieces."""
+    layer_data = [LayerPieces(baker, c, folder, tiles.get(c, ()), compression=compression,
+                              k=k).layer_data(field) for c in field.cameras]
+    data = asset_data(field, baker, layer_data, baker.maps(), out, compression=compression,
+                      k=k, version=version, mesh=mesh, executor=executor)
     data.previews = list(previews)
     return write.write_asset(out, data, inputs=[field.path, *previews])
 
@@ -93,25 +209,26 @@ def camera_decisions(field: ReflectanceField, camera: str) -> dict:
             "analysis": attrs.get("analysis", {})}
 
 
-def asset_data(field: ReflectanceField, baker: Baker, layers: list[compress.CompressedLayer],
+def _layer_data(field: ReflectanceField, layer: compress.CompressedLayer) -> write.LayerData:
+    return write.LayerData(
+        camera=field.camera(layer.camera),
+        coverage=layer.weight,
+        diffuse_coefficients=_half(layer.diffuse.coefficients),
+        diffuse_bases=_bases(layer.diffuse),
+        specular_coefficients=_half(layer.specular.coefficients),
+        specular_bases=_bases(layer.specular),
+        specular_view_directions=layer.view_directions,
+        shadow_maps=layer.shadow_bits,
+        analysis=camera_decisions(field, layer.camera))
+
+
+def asset_data(field: ReflectanceField, baker: Baker, layer_data: list[write.LayerData],
                maps: dict[str, np.ndarray], out, *, compression: str, k: int, version: str,
                mesh=None, executor: str) -> write.AssetData:
-    """The :class:`lightstage.asset.write.AssetData` of a baked and compressed field, to be
-    published at ``out``. Its provenance records paths relative to ``out``'s folder (or
-    none), so that two runs of the same work in different places compare equal but for
-    ``executor``."""
-    layer_data = []
-    for layer in layers:
-        layer_data.append(write.LayerData(
-            camera=field.camera(layer.camera),
-            coverage=layer.weight,
-            diffuse_coefficients=_half(layer.diffuse.coefficients),
-            diffuse_bases=_bases(layer.diffuse),
-            specular_coefficients=_half(layer.specular.coefficients),
-            specular_bases=_bases(layer.specular),
-            specular_view_directions=layer.view_directions,
-            shadow_maps=layer.shadow_bits,
-            analysis=camera_decisions(field, layer.camera)))
+    """The :class:`lightstage.asset.write.AssetData` of a baked and compressed field (its
+    layers' :class:`lightstage.asset.write.LayerData`), to be published at ``out``. Its
+    provenance records paths relative to ``out``'s folder (or none), so that two runs of the
+    same work in different places compare equal but for ``executor``."""
     attrs = field.attrs
     prov = attrs.get("provenance", {}) or {}
     here = Path(out).resolve().parent

@@ -38,9 +38,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Union
+from typing import Callable, Iterable, Union
 
 import numpy as np
 
@@ -68,11 +70,42 @@ log = get_logger(__name__)
 
 
 @dataclass
-class TextureData:
-    """One image of the asset: ``pixels (H, W[, C])`` to write, or a ``file`` already written
-    (any OpenImageIO-readable image; moved in when ``move``, else copied).
+class Tiles:
+    """An image given tile by tile, so that neither its maker nor its writer holds it whole:
+    ``shape (H, W, C)``, square tiles of ``tile`` texels in row-major order, ``read(ty, tx)``
+    the block of tile ``(ty, tx)`` (rows ``ty tile ..``, columns ``tx tile ..``, cut at the
+    image's edge)."""
 
-    dtype: pixel type written for ``pixels``: ``half``, ``float`` or ``uint32``
+    shape: tuple[int, int, int]
+    tile: int
+    read: Callable[[int, int], np.ndarray]
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """Tiles per column and per row."""
+        H, W, _ = self.shape
+        return -(-H // self.tile), -(-W // self.tile)
+
+
+@dataclass
+class BaseTiles:
+    """Per-tile bases given tile by tile: ``count`` tiles of ``shape (k, n, C)`` bases (and a
+    ``(n, C)`` mean when ``mean``); ``read(t)`` gives tile ``t``'s ``(bases, mean)`` (mean
+    None without one), as written (half floats)."""
+
+    count: int
+    shape: tuple[int, int, int]
+    mean: bool
+    read: Callable[[int], tuple]
+
+
+@dataclass
+class TextureData:
+    """One image of the asset: ``pixels (H, W[, C])`` to write, ``tiles`` (:class:`Tiles`) to
+    write tile by tile, or a ``file`` already written (any OpenImageIO-readable image; moved
+    in when ``move``, else copied).
+
+    dtype: pixel type written for ``pixels`` or ``tiles``: ``half``, ``float`` or ``uint32``
            (None: the role's default, see :data:`FILES`).
     """
 
@@ -80,10 +113,11 @@ class TextureData:
     file: Path | None = None
     dtype: str | None = None
     move: bool = False
+    tiles: Tiles | None = None
 
     def __post_init__(self):
-        if (self.pixels is None) == (self.file is None):
-            raise ValueError("TextureData needs exactly one of pixels and file")
+        if sum(x is not None for x in (self.pixels, self.file, self.tiles)) != 1:
+            raise ValueError("TextureData needs exactly one of pixels, tiles and file")
         if self.pixels is not None:
             p = np.asarray(self.pixels)
             self.pixels = p[..., None] if p.ndim == 2 else p
@@ -96,17 +130,26 @@ class TextureData:
 @dataclass
 class BasesData:
     """A component's bases: ``bases (k, n, C)`` or ``(T, k, n, C)`` and an optional PCA
-    ``mean (n, C)`` or ``(T, n, C)`` (written as ``.npy``, or ``.npz`` with a mean); or a
-    ``file`` (``.npy`` / ``.npz``) already written, moved in when ``move``."""
+    ``mean (n, C)`` or ``(T, n, C)`` (written as ``.npy``, or ``.npz`` with a mean); ``tiles``
+    (:class:`BaseTiles`: half floats written tile by tile into the ``.npz``); or a ``file``
+    (``.npy`` / ``.npz``) already written, moved in when ``move``."""
 
     bases: np.ndarray | None = None
     mean: np.ndarray | None = None
     file: Path | None = None
     move: bool = False
+    tiles: BaseTiles | None = None
+
+    @property
+    def shape(self) -> tuple | None:
+        """The bases' shape (None for a file)."""
+        if self.tiles is not None:
+            return (self.tiles.count,) + tuple(self.tiles.shape)
+        return None if self.bases is None else np.shape(self.bases)
 
     def __post_init__(self):
-        if (self.bases is None) == (self.file is None):
-            raise ValueError("BasesData needs exactly one of bases and file")
+        if sum(x is not None for x in (self.bases, self.file, self.tiles)) != 1:
+            raise ValueError("BasesData needs exactly one of bases, tiles and file")
         if self.file is not None:
             self.file = Path(self.file)
 
@@ -379,8 +422,8 @@ def _check_file_data(bad, files: dict, asset: AssetData, width: int, height: int
                 bad(f"{where}compression {method!r} needs the {component} bases")
     bases_count = {}
     for key, data in files.items():
-        if isinstance(data, BasesData) and data.bases is not None:
-            shape = np.shape(data.bases)
+        if isinstance(data, BasesData) and data.shape is not None:
+            shape = data.shape
             allowed = bases_counts(method, int(asset.k), shape[-1] if shape else 0)
             if len(shape) not in (3, 4) or shape[-3] not in allowed or shape[-2] != n:
                 bad(f"{where}{key} has shape {shape}, expected (k={asset.k}, n={n}, C) or "
@@ -388,8 +431,8 @@ def _check_file_data(bad, files: dict, asset: AssetData, width: int, height: int
                     + (" (or C k bases for dct)" if method == "dct" else ""))
             bases_count[key.replace("_bases", "_coefficients")] = shape[-3]
     for key, data in files.items():
-        if isinstance(data, TextureData) and data.pixels is not None:
-            h, w, c = data.pixels.shape
+        if isinstance(data, TextureData) and data.file is None:
+            h, w, c = data.pixels.shape if data.tiles is None else data.tiles.shape
             if (w, h) != (width, height):
                 bad(f"{where}{key} is {w} x {h}, the texel resolution is {width} x {height}")
             want = expected_channels(key, n, int(asset.k), bases_count.get(key))
@@ -408,13 +451,10 @@ def _write_files(tmp: Path, asset: AssetData, files: dict) -> dict[str, str]:
         role = FILES[key]
         if role.kind == "bases":
             rel = _write_bases(tmp, role, data)
-        elif data.pixels is not None:
+        elif data.file is None:
             rel = role.stem + ".exr"
-            tile = None
-            if role.tiled:
-                tile = int(asset.tile_size) or DEFAULT_EXR_TILE
-            imageio.write_image(tmp / rel, data.pixels, dtype=data.dtype or role.dtype,
-                                tile=tile, channel_names=_channel_names(key, data.pixels.shape[2]))
+            tile = (int(asset.tile_size) or DEFAULT_EXR_TILE) if role.tiled else None
+            _write_texture(tmp / rel, key, data, data.dtype or role.dtype, tile)
         else:
             rel = role.stem + data.file.suffix.lower()
             _take_in(data.file, tmp / rel, data.move)
@@ -436,12 +476,10 @@ def _write_layer_files(tmp: Path, asset: AssetData) -> dict[str, dict[str, str]]
                             base.tiled)
             if role.kind == "bases":
                 rel = _write_bases(tmp, role, data)
-            elif data.pixels is not None:
+            elif data.file is None:
                 rel = role.stem + ".exr"
                 tile = (int(asset.tile_size) or DEFAULT_EXR_TILE) if role.tiled else None
-                imageio.write_image(tmp / rel, data.pixels, dtype=data.dtype or role.dtype,
-                                    tile=tile,
-                                    channel_names=_channel_names(key, data.pixels.shape[2]))
+                _write_texture(tmp / rel, key, data, data.dtype or role.dtype, tile)
             else:
                 rel = role.stem + data.file.suffix.lower()
                 _take_in(data.file, tmp / rel, data.move)
@@ -463,12 +501,109 @@ def _channel_names(key: str, channels: int) -> list[str] | None:
     return [f"{prefix}{i:0{digits}d}" for i in range(channels)]
 
 
+def _write_texture(path: Path, key: str, data: TextureData, dtype: str,
+                   tile: int | None) -> None:
+    """An image of the asset, from its pixels or tile by tile (:func:`_write_tiles`)."""
+    shape = data.pixels.shape if data.tiles is None else data.tiles.shape
+    names = _channel_names(key, shape[2])
+    if data.tiles is None:
+        imageio.write_image(path, data.pixels, dtype=dtype, tile=tile, channel_names=names)
+    else:
+        _write_tiles(path, data.tiles, dtype, tile, names)
+
+
+def _write_tiles(path: Path, source: Tiles, dtype: str, tile: int | None,
+                 channel_names: list[str] | None) -> None:
+    """An EXR written from :class:`Tiles` without holding it whole: tile by tile when the
+    file is tiled with the source's tiles, else by bands of ``source.tile`` rows (scanlines);
+    the header is :func:`lightstage.core.imageio.image_spec`'s, as for a whole image."""
+    import OpenImageIO as oiio
+    H, W, C = source.shape
+    T = source.tile
+    if tile and tile != T:
+        raise ValueError(f"an image of {T}-texel tiles written in {tile}-texel tiles")
+    spec = imageio.image_spec(path, (H, W, C), dtype=dtype, tile=tile,
+                              channel_names=channel_names)
+    kind = np.uint32 if dtype == "uint32" else np.float32
+    rows, cols = source.grid
+
+    def block(ty, tx):
+        b = np.asarray(source.read(ty, tx))
+        b = b.reshape(b.shape[:2] + (-1,))
+        want = (min(T, H - ty * T), min(T, W - tx * T), C)
+        if b.shape != want:
+            raise AssetError(path, f"tile ({ty}, {tx}) is {b.shape}, expected {want}")
+        return b.astype(kind)
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with writer.file_output(path) as tmp:
+        tmp = os.fspath(tmp)
+        out = oiio.ImageOutput.create(tmp)
+        if out is None or not out.open(tmp, spec):
+            raise AssetError(path, f"cannot write image: {oiio.geterror()}")
+        try:
+            for ty in range(rows):
+                if tile:
+                    for tx in range(cols):
+                        full = np.zeros((T, T, C), kind)      # edge tiles padded to a tile
+                        b = block(ty, tx)
+                        full[:b.shape[0], :b.shape[1]] = b
+                        ok = out.write_tile(tx * T, ty * T, 0, full)
+                        if not ok:
+                            break
+                else:
+                    band = np.concatenate([block(ty, tx) for tx in range(cols)], axis=1)
+                    ok = out.write_scanlines(ty * T, ty * T + len(band), 0,
+                                             np.ascontiguousarray(band))
+                if not ok:
+                    raise AssetError(path, f"cannot write pixels: {out.geterror()}")
+        finally:
+            out.close()
+
+
+def _zip_time() -> tuple:
+    """The date of a written ``.npz``'s members: ``$SOURCE_DATE_EPOCH`` (reproducible
+    files), else now."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    t = time.gmtime(max(int(epoch), 315532800)) if epoch else time.localtime()
+    return tuple(t[:6])
+
+
+def _write_bases_tiles(path: Path, source: BaseTiles) -> None:
+    """The deflated ``.npz`` of per-tile bases (``bases (T, k, n, C)``, ``mean (T, n, C)``)
+    written tile by tile: each member's ``.npy`` header, then its tiles in order (what
+    ``np.load`` reads as one array); one tile's bases in memory at a time."""
+    T = source.count
+    members = [("bases", (T,) + tuple(source.shape), 0)]
+    if source.mean:
+        members.append(("mean", (T,) + tuple(source.shape[1:]), 1))
+    date = _zip_time()
+    with writer.file_output(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, shape, part in members:
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=date)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with z.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array_header_1_0(
+                    f, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float16)),
+                        "fortran_order": False, "shape": shape})
+                for t in range(T):
+                    value = np.asarray(source.read(t)[part], np.float16)
+                    if value.shape != shape[1:]:
+                        raise AssetError(path, f"{name} of tile {t} is {value.shape}, "
+                                               f"expected {shape[1:]}")
+                    f.write(np.ascontiguousarray(value).tobytes())
+
+
 def _write_bases(tmp: Path, role: FileRole, data: BasesData) -> str:
     if data.file is not None:
         rel = role.stem + data.file.suffix.lower()
         _take_in(data.file, tmp / rel, data.move)
         return rel
     (tmp / role.stem).parent.mkdir(parents=True, exist_ok=True)
+    if data.tiles is not None:
+        rel = role.stem + ".npz"
+        _write_bases_tiles(tmp / rel, data.tiles)
+        return rel
     # half floats stay half (compressed bases are stored so); anything else as float32
     half = np.asarray(data.bases).dtype == np.float16
     dtype = np.float16 if half else np.float32

@@ -142,6 +142,27 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
     if pixels.ndim == 2:
         pixels = pixels[..., None]
     h, w, c = pixels.shape
+    spec = image_spec(path, (h, w, c), dtype=dtype, attributes=attributes,
+                      compression=compression, tile=tile, channel_names=channel_names)
+    src = pixels.astype(np.uint32) if dtype == "uint32" else pixels.astype(np.float32)
+    with writer.file_output(path, inputs=inputs) as tmp:
+        tmp = os.fspath(tmp)
+        out = oiio.ImageOutput.create(tmp)
+        if out is None or not out.open(tmp, spec):
+            raise LightstageError(path, f"cannot write image: {oiio.geterror()}")
+        try:
+            if not out.write_image(np.ascontiguousarray(src)):
+                raise LightstageError(path, f"cannot write pixels: {out.geterror()}")
+        finally:
+            out.close()
+
+
+def image_spec(path, shape: tuple[int, int, int], *, dtype: str = "float",
+               attributes: dict | None = None, compression: str | None = None,
+               tile: int | None = None, channel_names: list[str] | None = None):
+    """The OpenImageIO spec :func:`write_image` writes an ``(H, W, C)`` image to ``path``
+    with (the same arguments; also for writers that write a file tile by tile)."""
+    h, w, c = shape
     type_desc = {"float": oiio.FLOAT, "half": oiio.HALF, "uint16": oiio.UINT16,
                  "uint8": oiio.UINT8, "uint32": oiio.UINT32}[dtype]
     spec = oiio.ImageSpec(w, h, c, type_desc)
@@ -161,17 +182,7 @@ def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
         attributes["DateTime"] = time.strftime("%Y:%m:%d %H:%M:%S", stamp)
     for key, value in attributes.items():
         spec.attribute(key, value)
-    src = pixels.astype(np.uint32) if dtype == "uint32" else pixels.astype(np.float32)
-    with writer.file_output(path, inputs=inputs) as tmp:
-        tmp = os.fspath(tmp)
-        out = oiio.ImageOutput.create(tmp)
-        if out is None or not out.open(tmp, spec):
-            raise LightstageError(path, f"cannot write image: {oiio.geterror()}")
-        try:
-            if not out.write_image(np.ascontiguousarray(src)):
-                raise LightstageError(path, f"cannot write pixels: {out.geterror()}")
-        finally:
-            out.close()
+    return spec
 
 
 def write_png(path, pixels: np.ndarray, bits: int = 8, inputs=()) -> None:

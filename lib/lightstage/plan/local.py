@@ -21,6 +21,7 @@ from pathlib import Path
 from lightstage.asset import publish as publishing
 from lightstage.asset.layout import check_asset_output
 from lightstage.capture import manifest as capmod
+from lightstage.core import writer
 from lightstage.core.log import get_logger, progress
 from lightstage.core.provenance import source_date
 from lightstage.field import ingest as ingesting
@@ -145,10 +146,18 @@ def publish_field(field_path, out, options: PlanOptions | None = None, plan=PLAN
     log.info("read field %s: %d camera(s), %d lights", field.path, len(field.cameras),
              len(field.basis))
     publishing.check_field(field, options.compression, options.k)
-    context = Context(capture=None, field=str(field.path), work=str(field.path / ".work"),
-                      options=options, executor=EXECUTOR,
-                      epoch=os.environ.get("SOURCE_DATE_EPOCH"), out=str(out))
-    _, results = run_local(stage_steps(plan, PUBLISH), context)
+    # the bake's pieces: a temporary folder beside the output (locked while we run; a later
+    # writer there removes it if we die), always removed
+    pieces = writer.folder_output(Path(out).with_name(f"{Path(out).stem}.pieces"),
+                                  inputs=[field.path], kind="lightstage-pieces",
+                                  format_version=1)
+    try:
+        context = Context(capture=None, field=str(field.path), work=str(pieces.path),
+                          options=options, executor=EXECUTOR,
+                          epoch=os.environ.get("SOURCE_DATE_EPOCH"), out=str(out))
+        _, results = run_local(stage_steps(plan, PUBLISH), context)
+    finally:
+        pieces.discard()
     (root,) = results["publish"][None]
     log.info("wrote %s in %.1f s", root, time.perf_counter() - t0)
     return Path(root)

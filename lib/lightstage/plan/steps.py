@@ -227,8 +227,10 @@ def _unusable(context, camera, piece, decoded):
     cap, layout = context.cap(), context.layout(camera)
     thumbs = np.concatenate([d["thumbs"] for d in decoded])
     mask = ingest.subject_mask(layout, cap)
-    flagged, valid = ingest.unusable_lights(layout, cap, thumbs, mask,
-                                            context.options.detect_artifacts)
+    o = context.options
+    operator = ingest.read_lights_file(o.lights_file) if o.lights_file else None
+    flagged, valid = ingest.unusable_lights(layout, cap, thumbs, mask, o.detect_artifacts,
+                                            operator)
     threshold = None if mask is not None else ingest.mask_threshold(thumbs, valid)
     field = context.open_field()
     field.set_valid(camera, valid)
@@ -305,22 +307,28 @@ def _texel_tiles(context: Context, camera: str) -> list[list[tuple[int, int]]]:
     return _groups(keys, context.options.texel_tiles_per_task)
 
 
+def pieces_folder(context: Context) -> Path:
+    """Where the bake's tasks write the layers' texel-tile pieces (in the work store)."""
+    return Path(context.work) / "pieces"
+
+
 def _bake(context, camera, keys, inputs):
     baker = context.baker()
     wanted = {tuple(k) for k in keys}
     share = [t for t in baker.tiles() if (t.ty, t.tx) in wanted]
-    return compress.compress_layer(baker, camera, context.options.compression,
-                                   context.options.k, tiles=share)
+    return publishing.save_pieces(baker, camera, pieces_folder(context), share,
+                                  compression=context.options.compression,
+                                  k=context.options.k)
 
 
 def _publish(context, camera, piece, baked):
     baker = context.baker()
     field = baker.field
-    layers = [compress.CompressedLayer.merge(baked[c]) for c in field.cameras]
+    tiles = {c: [tuple(t) for part in baked.get(c, []) for t in part] for c in field.cameras}
     o = context.options
-    return str(publishing.publish_layers(
-        field, baker, layers, context.out, compression=o.compression, k=o.k,
-        version=o.version, mesh=o.mesh, executor=context.executor,
+    return str(publishing.publish_pieces(
+        field, baker, pieces_folder(context), tiles, context.out, compression=o.compression,
+        k=o.k, version=o.version, mesh=o.mesh, executor=context.executor,
         previews=o.preview_envs()))
 
 

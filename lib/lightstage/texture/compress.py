@@ -537,6 +537,16 @@ class ComponentEncoder:
             self.mean[t] = enc.mean
         self.coefficients[rows, cols] = quantise(enc.coefficients)
 
+    def place(self, piece: "TileLayer", window, coefficients, bases, mean) -> None:
+        """Put one tile's compressed part (a :class:`TileLayer`'s) in place."""
+        self.coefficients[window] = coefficients
+        if self.tile > 0 and bases is not None:
+            W = self.coefficients.shape[1]
+            t = piece.ty * (-(-W // self.tile)) + piece.tx
+            self.bases[t] = bases
+            if mean is not None:
+                self.mean[t] = mean
+
     def finish(self) -> Component:
         return Component(self.coefficients, self.bases, self.mean, self.tile, self.colour)
 
@@ -643,35 +653,137 @@ def unpack_shadow_bits(bits: np.ndarray, n_lights: int) -> np.ndarray:
     return unpacked[..., :n_lights].astype(bool)
 
 
+def layer_codecs(method: str, basis: LightBasis, k: int, specular_rank: int | None = None,
+                 **options):
+    """The codecs of a layer's diffuse and specular components (PCA: the specular has its
+    own, lower rank, :data:`SPECULAR_RANK`; dct: one codec for both)."""
+    if method != "pca" and (options or specular_rank is not None):
+        raise ValueError("a specular rank and quantisation options are the PCA's")
+    codec = make_codec(method, basis, k, **options)
+    specular_codec = (make_codec(method, basis, specular_rank or specular_k(k), **options)
+                      if method == "pca" else codec)
+    return codec, specular_codec
+
+
+@dataclass
+class TileLayer:
+    """One camera's layer over one texel tile, compressed: a piece of a
+    :class:`CompressedLayer` (what a pipeline task writes, and the asset's files are assembled
+    from tile by tile). Values are those the asset stores: coefficients, bases and means as
+    half floats (exact: the codecs round them so).
+
+    camera:                  the source camera's name
+    ty, tx, y0, y1, x0, x1:  the texel tile (``Tile``'s index and bounds)
+    diffuse, specular:       ``(coefficients (h, w, K), bases (K, n, C), mean (n, C) or
+                             None)``; bases and mean None for a codec with one basis (dct:
+                             the same for every tile, :meth:`Component` of the layer)
+    view_directions:         ``float32 (h, w, 3)``
+    shadow_bits:             ``uint32 (h, w, words)``
+    """
+
+    camera: str
+    ty: int
+    tx: int
+    y0: int
+    y1: int
+    x0: int
+    x1: int
+    diffuse: tuple
+    specular: tuple
+    view_directions: np.ndarray
+    shadow_bits: np.ndarray
+
+    def save(self, path) -> None:
+        """Write the piece to an ``.npz`` (uncompressed: a scratch piece), atomically
+        (:func:`lightstage.core.writer.replace_piece`)."""
+        arrays = {"camera": np.array(self.camera),
+                  "tile": np.array([self.ty, self.tx, self.y0, self.y1, self.x0, self.x1]),
+                  "views": self.view_directions, "bits": self.shadow_bits}
+        for name, (coefficients, bases, mean) in (("diffuse", self.diffuse),
+                                                  ("specular", self.specular)):
+            arrays[f"{name}_coefficients"] = coefficients
+            if bases is not None:
+                arrays[f"{name}_bases"] = bases
+            if mean is not None:
+                arrays[f"{name}_mean"] = mean
+        with writer.replace_piece(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+
+    @classmethod
+    def load(cls, path, parts=None) -> "TileLayer":
+        """The piece at ``path``; ``parts``: only these arrays (``diffuse_coefficients``,
+        ``diffuse_bases``, ``views``, ...), the others None (a reader of one file reads only
+        its part)."""
+        with np.load(path) as z:
+            def get(key):
+                if key not in z.files or (parts is not None and key not in parts):
+                    return None
+                return z[key]
+            ty, tx, y0, y1, x0, x1 = (int(v) for v in z["tile"])
+            return cls(str(z["camera"]), ty, tx, y0, y1, x0, x1,
+                       tuple(get(f"diffuse_{p}") for p in ("coefficients", "bases", "mean")),
+                       tuple(get(f"specular_{p}") for p in ("coefficients", "bases", "mean")),
+                       get("views"), get("bits"))
+
+
+def compress_tiles(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DEFAULT_K,
+                   tiles=None, specular_rank: int | None = None, **options):
+    """Bake and compress one camera's layer tile by tile: yields a :class:`TileLayer` per
+    texel tile the camera sees (of ``tiles``, default all), holding one tile's functions at a
+    time. ``specular_rank``: the PCA rank of the specular component (default
+    :func:`specular_k`); ``options``: the PCA's quantisation (:func:`make_codec`)."""
+    codec, specular_codec = layer_codecs(method, baker.basis, k, specular_rank, **options)
+    if codec.tile and codec.tile != baker.tile:
+        raise ValueError(f"the bake's tile ({baker.tile}) must be the PCA tile ({codec.tile})")
+    words = shadow_channels(len(baker.basis))
+    for lt in baker.layer_tiles(camera, desc=f"bake+{method} {camera}", tiles=tiles):
+        t = lt.tile
+        h, w = t.shape
+        lr, lc = lt.local
+
+        def encode(c, functions):
+            enc = c.encode(functions)
+            K = enc.coefficients.shape[1]
+            coefficients = np.zeros((h, w, K), np.float16)
+            coefficients[lr, lc] = enc.coefficients            # exact halves (the codecs')
+            if not c.tile:                                     # one basis: the layer's
+                return coefficients, None, None
+            return (coefficients, enc.bases.astype(np.float16),
+                    None if enc.mean is None else enc.mean.astype(np.float16))
+
+        views = np.zeros((h, w, 3), np.float32)
+        views[lr, lc] = lt.view_directions
+        bits = np.zeros((h, w, words), np.uint32)
+        bits[lr, lc] = pack_shadow_bits(lt.shadow)
+        yield TileLayer(camera, t.ty, t.tx, t.y0, t.y1, t.x0, t.x1,
+                        encode(codec, lt.diffuse), encode(specular_codec, lt.specular[..., None]),
+                        views, bits)
+
+
 def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DEFAULT_K,
                    tiles=None, specular_rank: int | None = None, **options) -> CompressedLayer:
-    """Bake and compress one camera's layer tile by tile (memory: one tile's functions).
+    """Bake and compress one camera's layer tile by tile (memory: one tile's functions, plus
+    the whole layer this returns), from the pieces of :func:`compress_tiles`.
     ``specular_rank``: the PCA rank of the specular component (default :func:`specular_k`);
     ``options``: the PCA's quantisation (:func:`make_codec`).
 
     tiles: only these texel tiles (the others stay empty): a share of the work, the pieces
     added up by :meth:`CompressedLayer.merge` (their texels and tiles are disjoint, so the sum
     is exactly the whole layer's)."""
-    if method != "pca" and (options or specular_rank is not None):
-        raise ValueError("a specular rank and quantisation options are the PCA's")
-    codec = make_codec(method, baker.basis, k, **options)
-    if codec.tile and codec.tile != baker.tile:
-        raise ValueError(f"the bake's tile ({baker.tile}) must be the PCA tile ({codec.tile})")
-    # PCA: the specular component has its own, lower rank (SPECULAR_RANK)
-    specular_codec = (make_codec(method, baker.basis, specular_rank or specular_k(k), **options)
-                      if method == "pca" else codec)
+    codec, specular_codec = layer_codecs(method, baker.basis, k, specular_rank, **options)
     resolution = baker.texel_resolution
     W, H = resolution
     diffuse = ComponentEncoder(codec, resolution, 3)
     specular = ComponentEncoder(specular_codec, resolution, 1, colour=WHITE)
     views = np.zeros((H, W, 3), np.float32)
-    n = len(baker.basis)
-    bits = np.zeros((H, W, shadow_channels(n)), np.uint32)
-    for lt in baker.layer_tiles(camera, desc=f"bake+{method} {camera}", tiles=tiles):
-        diffuse.add(lt.rows, lt.cols, lt.diffuse)
-        specular.add(lt.rows, lt.cols, lt.specular[..., None])
-        views[lt.rows, lt.cols] = lt.view_directions
-        bits[lt.rows, lt.cols] = pack_shadow_bits(lt.shadow)
+    bits = np.zeros((H, W, shadow_channels(len(baker.basis))), np.uint32)
+    for piece in compress_tiles(baker, camera, method, k, tiles, specular_rank, **options):
+        window = (slice(piece.y0, piece.y1), slice(piece.x0, piece.x1))
+        for encoder, part in ((diffuse, piece.diffuse), (specular, piece.specular)):
+            encoder.place(piece, window, *part)
+        views[window] = piece.view_directions
+        bits[window] = piece.shadow_bits
     return CompressedLayer(camera, baker.weight(camera).copy(), diffuse.finish(),
                            specular.finish(), views, bits)
 
