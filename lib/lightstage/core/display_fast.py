@@ -301,6 +301,10 @@ def _block_max(error: np.ndarray, axis: int, cells: int) -> np.ndarray:
     return np.maximum(np.maximum(take(0), take(1)), take(2))
 
 
+#: Check points inside each cell besides the half grid's, as fractions of the cell: the
+#: centres of its eight octants (each inside one of the six tetrahedra, near a corner).
+INTERIOR_POINTS = tuple((a, b, c) for a in (0.25, 0.75) for b in (0.25, 0.75)
+                        for c in (0.25, 0.75))
 #: Pixels of the fine grid the guard sends to the exact transform at once (about).
 _GUARD_BATCH = 1 << 19
 
@@ -334,6 +338,19 @@ def build(key: str, exact: Callable, layout: Layout = DEFAULT_LAYOUT) -> Table:
         error = np.abs(got - want).max(axis=-1).reshape(shape)
         plane_error[a] = _block_max(_block_max(error, 1, cells), 2, cells)
     error = _block_max(plane_error, 0, cells)           # each cell's 27 check points
+    # and its interior points (away from the half grid, inside the six tetrahedra)
+    cell_axis = np.arange(cells, dtype=np.float32)
+    rows = max(1, _GUARD_BATCH // (cells * cells))
+    for offset in INTERIOR_POINTS:
+        for i0 in range(0, cells, rows):
+            i = cell_axis[i0:i0 + rows]
+            u3 = np.stack(np.meshgrid(i + np.float32(offset[0]), cell_axis + np.float32(offset[1]),
+                                      cell_axis + np.float32(offset[2]), indexing="ij"), -1)
+            u3 = u3.reshape(-1, 3)
+            want = _exact_codes(exact, shaper_inverse(u3, layout).astype(np.float32))
+            got = interpolate(codes, u3)
+            e = np.abs(got - want).max(axis=-1).reshape(len(i), cells, cells)
+            np.maximum(error[i0:i0 + rows], e, out=error[i0:i0 + rows])
     flagged = error > GUARD_CODES
     kept = float(error[~flagged].max()) if np.any(~flagged) else 0.0
     return Table(key, layout, codes, flagged, kept)
