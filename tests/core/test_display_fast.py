@@ -150,7 +150,8 @@ VIEWS = [
 
 
 @pytest.mark.parametrize("config, src, display, view, looks", VIEWS,
-                         ids=["aces2-srgb", "aces2-p3", "untonemapped", "studio-pq-hdr", "aces2-look"])
+                         ids=["aces2-srgb", "aces2-p3", "untonemapped", "studio-pq-hdr",
+                              "aces2-look"])
 def test_any_view_through_a_coarse_table_is_within_one_code(config, src, display, view, looks):
     """The guard, not the table's resolution, keeps the promise: a coarse table of any config's
     view, checked on inputs hard for a table."""

@@ -3,7 +3,8 @@
 Modules, the maths first: ``sphere`` (directions, solid angles, lat-long images), ``frame`` (the
 orthonormal frame about a normal), ``basis`` (the light basis), ``camera``, ``mesh``,
 ``raytrace`` (Embree), ``brdf_jit`` and ``brdf`` (the Torrance-Sparrow terms, numba and numpy),
-``skin`` (the diffuse model, eqs. 6-7), ``colour`` (OpenColorIO), ``imageio`` (OpenImageIO),
+``skin`` (the diffuse model, eqs. 6-7), ``colour`` (OpenColorIO; ``display_fast``, its display
+transform as a guarded table), ``imageio`` (OpenImageIO),
 ``writer`` (every output written aside and swapped in), ``provenance``, ``errors``, ``log``,
 ``metrics``, ``pictures``.
 

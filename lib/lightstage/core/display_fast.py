@@ -214,8 +214,14 @@ def _code(v):
 def _codes_kernel(pixels, bits, table, flagged, ints, floats, out, exact):
     """8-bit codes of ``pixels (n, 3)`` float32 into ``out (n, 3)``; ``exact[p] = 1`` where
     pixel ``p`` needs the exact transform (outside the domain or in a flagged cell).
-    ``table``: the flat table; ``flagged``: the flat cell flags (uint8)."""
+    ``table``: the flat table; ``flagged``: the flat cell flags (uint8). Black (all bits 0,
+    a render's background) is the first node's value, exact, without interpolating."""
+    black0, black1, black2 = _code(table[0]), _code(table[1]), _code(table[2])
     for p in numba.prange(pixels.shape[0]):
+        if bits[p, 0] == 0 and bits[p, 1] == 0 and bits[p, 2] == 0:
+            exact[p] = 0
+            out[p, 0], out[p, 1], out[p, 2] = black0, black1, black2
+            continue
         ur = _coordinate(pixels[p, 0], bits[p, 0], ints, floats)
         ug = _coordinate(pixels[p, 1], bits[p, 1], ints, floats)
         ub = _coordinate(pixels[p, 2], bits[p, 2], ints, floats)
