@@ -57,6 +57,8 @@ METHOD_COLOUR = 0   #: colour-space separation with the fitted chromaticity ramp
 METHOD_GREY = 1     #: grey fallback: robust brightness-based fit (diffuse colour ~ light colour)
 METHOD_UNLIT = 2    #: fewer than ``min_lit`` lit lights: normal and albedo are guesses
 METHOD_POLARIZED = 3  #: separated by polarised passes (cross / parallel), not by colour
+#: The normal standard error (degrees) at which the confidence is 1/e.
+CONFIDENCE_SCALE_DEG = 1.0
 METHOD_NAMES = {METHOD_COLOUR: "colour", METHOD_GREY: "grey", METHOD_UNLIT: "unlit",
                 METHOD_POLARIZED: "polarized"}
 
@@ -142,9 +144,9 @@ class AnalysisResult:
     specular : (P, n) float32 >= 0, ``S``: the specular part's coefficient along the unit light
         chromaticity ``s``, so the specular RGB is ``specular[..., None] * s`` and the diffuse
         part is ``D = R - specular[..., None] * s`` (0 at shadowed and invalid lights).
-    confidence : (P,) in [0, 1]: ``min(1, lit lights / 12) * exp(-(rel / 0.15)^2)`` with ``rel``
-        the relative RMS residual of the Lambertian lobe on ``|D|`` (times 0.8 for the grey
-        fallback; 0 for METHOD_UNLIT).
+    confidence : (P,) in [0, 1]: ``exp(-sigma / 1 degree)`` with ``sigma`` the normal's
+        standard error from the residual and the geometry of its lobe fit
+        (:func:`.lobe.normal_uncertainty`, :func:`confidence`); 0 for METHOD_UNLIT.
     method : (P,) uint8, :data:`METHOD_COLOUR`, :data:`METHOD_GREY` or :data:`METHOD_UNLIT`.
     light_chromaticity : (3,) the unit ``s`` used.
     """
@@ -269,20 +271,19 @@ def analyze_functions(R, basis: LightBasis, views, valid=None, eta: float = brdf
     rho_s = np.zeros(P)
     if len(colour):
         c = _analyze_colour(Rv[colour], lit[colour], w[colour], d0[colour], L, dOmega,
-                            views[colour], s, opts, steps, sub)
+                            views[colour], s, opts, steps, sub, lum[colour])
         (normal[colour], k[colour], alpha0[colour], alpha1[colour], d0[colour], S[colour],
-         m_rough[colour], rho_s[colour], E[colour], T[colour]) = c
+         m_rough[colour], rho_s[colour], E[colour], T[colour], lit[colour]) = c
+        w[colour] = lit[colour] * w_light
     if len(other):
         c = _analyze_grey(Rv[other], w[other], d0[other], L, dOmega, views[other], s, eta,
                           opts, steps)
         normal[other], k[other], S[other], m_rough[other], rho_s[other], E[other], T[other] = c
 
+    n_lit = np.count_nonzero(lit, axis=1)               # attached shadows now taken out
     # too few lit lights to fit a lobe: the best guess is a surface facing the camera
     normal[unlit] = views[unlit]
     k[unlit] = 0.0
-
-    # goodness of the final lobe on |D|: relative RMS residual
-    rel = np.sqrt(np.clip(E, 0.0, None) / np.maximum(T, 1e-300))
 
     # 5. specular quantities; energies as the luminance of the specular RGB (S s)
     s_lum = float(LUMINANCE @ s)
@@ -307,11 +308,17 @@ def analyze_functions(R, basis: LightBasis, views, valid=None, eta: float = brdf
         out.shadow[:, vi] = lit
         out.specular[:, vi] = S
     out.method = method
-    count_factor = np.clip(n_lit / 12.0, 0.0, 1.0)
-    fit_factor = np.exp(-(rel / 0.15) ** 2)
-    out.confidence = np.where(method == METHOD_UNLIT, 0.0,
-                              count_factor * fit_factor * np.where(grey, 0.8, 1.0))
+    out.confidence = confidence(lobe.normal_uncertainty(E, k, w, L, normal), method)
     return out
+
+
+def confidence(sigma: np.ndarray, method: np.ndarray) -> np.ndarray:
+    """Per-function confidence in [0, 1] of the normal: ``exp(-sigma / CONFIDENCE_SCALE)``
+    with ``sigma`` the normal's standard error from its lobe fit
+    (:func:`.lobe.normal_uncertainty`, radians); 0 for :data:`METHOD_UNLIT`. So a confidence
+    ``c`` means a standard error of ``-ln(c)`` times :data:`CONFIDENCE_SCALE_DEG` degrees."""
+    c = np.exp(-np.degrees(sigma) / CONFIDENCE_SCALE_DEG)
+    return np.where(method == METHOD_UNLIT, 0.0, c)
 
 
 def opposite_neighbours(L: np.ndarray) -> np.ndarray:
@@ -493,17 +500,25 @@ class _Steps:
         return u, soft, strict
 
 
-def _analyze_colour(Rv, lit, w, d0, L, dOmega, views, s, opts, steps: _Steps, sub):
+def attached_shadow(lit: np.ndarray, w: np.ndarray, normal: np.ndarray, L: np.ndarray):
+    """The shadow map with the attached shadows of ``normal`` added (section 4.4): a light
+    behind the surface (``n . l <= 0``) cannot light it directly, so what a function shows
+    there (veiling glare from a light pointing into the lens, translucency, interreflection)
+    is no diffuse value of the Lambertian lobe and must not colour the diffuse estimates
+    (``d0``, the ramp) or be taken for specular reflection. Returns ``(lit, w, changed)``."""
+    front = (normal @ L.T) > 0.0
+    behind = lit & ~front
+    if not behind.any():
+        return lit, w, False
+    return lit & front, np.where(front, w, 0).astype(w.dtype), True
+
+
+def _analyze_colour(Rv, lit, w, d0, L, dOmega, views, s, opts, steps: _Steps, sub, lum):
     """Steps 2-4 for the functions whose diffuse colour differs from the light's; ``sub`` the
     light subset of the ramp fit (None: all lights).
 
-    Returns ``(normal, k, alpha0, alpha1, d0, S, m, rho_s, E, total)``."""
+    Returns ``(normal, k, alpha0, alpha1, d0, S, m, rho_s, E, total, lit)``."""
     P, m = lit.shape
-    if sub is None:
-        Rs, lit_s, w_s, Ls, dO_s = Rv, lit, w, L, dOmega
-    else:
-        Rs, lit_s, w_s = (np.ascontiguousarray(a[:, sub]) for a in (Rv, lit, w))
-        Ls, dO_s = L[sub], dOmega[sub]
     kern = kernels if steps.fast else None
     # the first separation with the uniform d0, the first normal: coarse direct search over
     # candidate normals, refined (8 neighbours at halving steps), closed-form steps
@@ -512,6 +527,19 @@ def _analyze_colour(Rv, lit, w, d0, L, dOmega, views, s, opts, steps: _Steps, su
                                    search_lights=opts.search_lights, steps_deg=(),
                                    rng_seed=opts.seed)
     normal, k, E, T = steps.lobe(y, w, L, normal, opts.steps_deg, opts.polish_iterations)
+    # the attached shadows of that normal out of the shadow map; d0 again without them
+    lit, w, changed = attached_shadow(lit, w, normal, L)
+    if changed:
+        pick = (lambda a: a) if sub is None else (lambda a: np.ascontiguousarray(a[:, sub]))
+        d0 = steps.initial_chromaticity(pick(Rv), pick(lum), pick(lit))
+        S, y = steps.separate_uniform(Rv, d0, lit)
+        normal, k, E, T = steps.lobe(y, w, L, normal, opts.steps_deg[-1:],
+                                     opts.polish_iterations)
+    if sub is None:
+        Rs, lit_s, w_s, Ls, dO_s = Rv, lit, w, L, dOmega
+    else:
+        Rs, lit_s, w_s = (np.ascontiguousarray(a[:, sub]) for a in (Rv, lit, w))
+        Ls, dO_s = L[sub], dOmega[sub]
     m_rough, rho_s = steps.weighting_lobe(S if sub is None else S[:, sub], Ls, dO_s, normal,
                                           views, fraction=0.2)
     # stage 1 of the ramp (alpha0 held at 0, values near the mirror direction down-weighted by
@@ -547,7 +575,7 @@ def _analyze_colour(Rv, lit, w, d0, L, dOmega, views, s, opts, steps: _Steps, su
     S, y = steps.separate_ramp(Rv, lit, L, normal, views, base, alpha0, alpha1)
     normal, k, E, T = steps.lobe(y, w, L, normal, (), opts.polish_iterations)
     m_rough, rho_s, _ = steps.fit_lobe(S, L, dOmega, normal, views)
-    return normal, k, alpha0, alpha1, base, S, m_rough, rho_s, E, T
+    return normal, k, alpha0, alpha1, base, S, m_rough, rho_s, E, T, lit
 
 
 def _analyze_grey(Rv, w, d0, L, dOmega, views, s, eta, opts, steps: _Steps):

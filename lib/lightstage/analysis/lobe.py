@@ -225,3 +225,32 @@ def refine(y: np.ndarray, w: np.ndarray, lights: np.ndarray, normal: np.ndarray,
         normal = normalize(normal)
     _, k = lobe_objective(y, w, lights, normal)
     return normal, k
+
+
+def normal_uncertainty(E: np.ndarray, k: np.ndarray, w: np.ndarray, lights: np.ndarray,
+                       normal: np.ndarray) -> np.ndarray:
+    """The standard error ``(P,)`` in radians of each lobe's normal, from its fit.
+
+    On the lights the lobe faces the model is linear, ``y ~ b . l`` with ``b = k n``, so the
+    weighted least-squares covariance of ``b`` is ``s^2 M^-1`` with ``M = sum w l l^T`` and
+    ``s^2 = E / (m_active - 3)`` the residual per light (noise, and whatever the lobe does not
+    explain: a glare, an occluder, specular reflection left in ``D``). The normal's angular
+    error is the part of ``b``'s error across ``n``: ``sqrt(tr(P M^-1 P) s^2) / k`` with
+    ``P = I - n n^T``. Functions with fewer than 4 active lights or no lobe get ``pi``."""
+    c = normal @ lights.T
+    wa = np.where((w > 0) & (c > 0), w, 0.0).astype(np.float64)
+    count = np.count_nonzero(wa, axis=1)
+    prods = np.stack([lights[:, a] * lights[:, b] for a, b in _PAIRS], axis=1)   # (m, 6)
+    s6 = wa @ prods                                                              # (P, 6)
+    M = np.empty((len(w), 3, 3))
+    for q, (a, b) in enumerate(_PAIRS):
+        M[:, a, b] = M[:, b, a] = s6[:, q]
+    ridge = 1e-12 * np.maximum(np.trace(M, axis1=1, axis2=2), 1e-300)
+    M += ridge[:, None, None] * np.eye(3)
+    Minv = np.linalg.inv(M)
+    across = np.trace(Minv, axis1=1, axis2=2) - np.einsum("pi,pij,pj->p", normal, Minv, normal)
+    s2 = np.clip(E, 0.0, None) / np.maximum(count - 3, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sigma = np.sqrt(np.clip(across, 0.0, None) * s2) / k
+    ok = (count >= 4) & (k > 0) & np.isfinite(sigma)
+    return np.where(ok, np.minimum(sigma, np.pi), np.pi)
