@@ -1,0 +1,295 @@
+"""Relighting a compressed component straight from its 8-bit codes (numba, every core).
+
+The stored form (:mod:`lightstage.texture.compress`, PCA): per tile ``t`` of the texture a
+coefficient is an integer code times a power of two per tile and coefficient,
+``a_j = c_j 2^p_t,j`` (``|c_j| <= 127``), and a basis vector is an integer code times a power of
+two per vector, ``B_t,j = b_t,j 2^e_t,j``. Eq. 4 on ``f = mu_t + sum_j a_j B_t,j`` under weights
+``w_c = Lbar_c dOmega`` (a one-channel component's weights times its colour ``s_c``) is
+
+    L_c = mu_t . w_c + sum_j c_j P_t,j,c,     P_t,j,c = 2^(p_t,j + e_t,j) (b_t,j . w_c)
+
+so a lighting costs, per tile, ``K`` dot products of the 8-bit basis codes with the weights
+(:func:`light_bases`: the lit bases ``P``, the powers of two folded in, exactly), and then per
+texel ``K`` multiply-adds a channel of its 8-bit codes with ``P`` (:func:`relight_codes`):
+what is read per texel is its ``K`` code bytes, a quarter of the float32 coefficients.
+
+:class:`CodedComponent` holds a component in this form: the codes are recovered from the
+stored values exactly (a value ``c 2^p`` divided by ``2^q``, ``q`` the smallest power that
+brings the slice's largest magnitude within 127, is the integer ``c 2^(p - q)``), and checked
+(:func:`coefficient_codes`, :func:`basis_codes`);
+a component whose values are not such codes (an asset written before the quantisation, or the
+DCT's half-float coefficients and cosine bases) keeps its float32 values, with unit powers,
+and the same kernels relight it. :func:`relight_reference` is the numpy reference the kernels
+are held equal to (tests/relight/test_relight_kernels.py).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from lightstage.texture.compress import COEFFICIENT_BITS, Component
+
+#: the largest magnitude of an 8-bit signed code (``compress.COEFFICIENT_BITS``)
+CODE_MAX = 2 ** (COEFFICIENT_BITS - 1) - 1
+
+
+class CodedComponent:
+    """A :class:`lightstage.texture.compress.Component` in the form the kernels read.
+
+    codes:       ``(H, W, K)`` int8 coefficient codes (float32 values where not codes)
+    code_power:  ``(R, K)`` the coefficients' power of two per used tile (1 where float)
+    basis:       ``(R, C, K, n)`` the used tiles' basis codes, channel-major (int8, or float32)
+    basis_power: ``(R, K)`` their power of two per vector
+    mean:        ``(R, C, n)`` float32 the used tiles' means (0 where none)
+    tile_row:    ``(T,)`` int32 the row ``r`` of each tile among the used ones (-1: unused)
+    tile, tiles_x: the tile edge in texels (0: one basis) and tiles per texture row
+    colour:      ``(3,)`` a one-channel component's colour (ones for ``C = 3``)
+    exact_codes: whether codes and bases are 8-bit codes (else float32 values)
+    """
+
+    def __init__(self, component: Component):
+        comp = component
+        H, W, K = comp.coefficients.shape
+        T, _, n, C = comp.bases.shape
+        used = comp.used_tiles().astype(np.int64)
+        self.tile = int(comp.tile)
+        self.tiles_x = -(-W // self.tile) if self.tile > 0 else 1
+        power_of_two = self.tile > 0 and self.tile & (self.tile - 1) == 0
+        self.shift = self.tile.bit_length() - 1 if power_of_two else -1
+        self.tile_row = np.full(T, -1, np.int32)
+        self.tile_row[used] = np.arange(len(used), dtype=np.int32)
+        self.channels, self.k, self.n = C, K, n
+        self.colour = (np.ones(3, np.float32) if C == 3 or comp.colour is None
+                       else np.asarray(comp.colour, np.float32))
+        bases = np.asarray(comp.bases, np.float32)
+        coefficients = np.ascontiguousarray(comp.coefficients, np.float32)
+        self.basis = np.empty((len(used), C, K, n), np.int8)
+        self.basis_power = np.ones((len(used), K), np.float32)
+        self.codes = np.empty((H, W, K), np.int8)
+        power = np.ones((T, K), np.float32)
+        bad = np.zeros(max(T, len(used) * K), np.bool_)
+        basis_codes(bases, used, self.basis, self.basis_power, bad)
+        if not bad.any():
+            edge = self.tile if self.tile > 0 else max(H, W)
+            coefficient_codes(coefficients, edge, self.tiles_x, self.tile_row >= 0, self.codes,
+                              power, bad)
+        self.exact_codes = not bad.any()
+        if self.exact_codes:
+            self.code_power = np.ascontiguousarray(power[used])
+        else:                     # not 8-bit codes: the stored values themselves
+            self.codes = coefficients
+            self.code_power = np.ones((len(used), K), np.float32)
+            self.basis = np.ascontiguousarray(np.moveaxis(bases[used], 3, 1))
+            self.basis_power = np.ones((len(used), K), np.float32)
+        self.mean = (np.zeros((len(used), C, n), np.float32) if comp.mean is None else
+                     np.ascontiguousarray(np.moveaxis(comp.mean[used], 2, 1), np.float32))
+
+    def weight_rows(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Eq. 4 weights ``(L, n, 3)`` as the kernels take them: ``(3 L, n)`` float32 rows,
+        output channel ``q = 3 l + c`` weighted by the colour, and the basis channel each
+        row applies to ``(3 L,)``."""
+        w = np.asarray(weights, np.float64)
+        if w.ndim == 2:
+            w = w[None]
+        L, n, _ = w.shape
+        rows = (w * self.colour[None, None, :]).transpose(0, 2, 1).reshape(3 * L, n)
+        source = np.tile(np.arange(3) if self.channels == 3 else np.zeros(3, int), L)
+        return np.ascontiguousarray(rows, np.float32), source.astype(np.int64)
+
+    def lit(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The lit bases of every used tile ``P (R, 3 L, K)`` (powers folded in) and lit
+        means ``(R, 3 L)`` for weights ``(L, n, 3)``: :func:`light_bases`."""
+        rows, source = self.weight_rows(weights)
+        R = len(self.basis)
+        P = np.empty((R, len(rows), self.k), np.float32)
+        M = np.empty((R, len(rows)), np.float32)
+        if R:
+            light_bases(self.basis, self.basis_power, self.code_power, self.mean, rows, source,
+                        P, M)
+        return P, M
+
+    def relight(self, lit: tuple[np.ndarray, np.ndarray], rows: np.ndarray, cols: np.ndarray,
+                out: np.ndarray | None = None, index: np.ndarray | None = None) -> np.ndarray:
+        """Texels ``(rows, cols)`` relit from their codes with lit bases from :meth:`lit`:
+        ``float32 (L, m, 3)``, or added into ``out (L, N, 3)`` at ``index (m,)``."""
+        P, M = lit
+        rows = np.ascontiguousarray(rows, np.int64)
+        cols = np.ascontiguousarray(cols, np.int64)
+        L = P.shape[1] // 3
+        if out is None:
+            out = np.zeros((L, len(rows), 3), np.float32)
+            index = np.arange(len(rows), dtype=np.int64)
+        index = np.ascontiguousarray(index, np.int64)
+        if len(rows):
+            relight_codes(self.codes, rows, cols, self.tile, self.shift, self.tiles_x,
+                          self.tile_row, P, M, index, out)
+        return out
+
+
+@numba.njit(inline="always")
+def _power(peak):
+    """The smallest power of two that brings ``peak`` within :data:`CODE_MAX` (1 for 0)."""
+    if peak <= 0.0:
+        return 1.0
+    return 2.0 ** np.ceil(np.log2(peak / CODE_MAX))
+
+
+@numba.njit(parallel=True, cache=True)
+def basis_codes(bases, used, codes, power, bad):
+    """The used tiles' bases ``(T, K, n, C)`` as int8 ``codes (R, C, K, n)`` times ``power
+    (R, K)``, one power per basis vector; ``bad[r K + j]`` set where vector ``j`` of row ``r``
+    is not such codes."""
+    _, K, n, C = bases.shape
+    R = len(used)
+    for rj in numba.prange(R * K):
+        r, j = rj // K, rj % K
+        t = used[r]
+        peak = 0.0
+        for i in range(n):
+            for c in range(C):
+                peak = max(peak, abs(bases[t, j, i, c]))
+        p = _power(peak)
+        power[r, j] = p
+        for i in range(n):
+            for c in range(C):
+                v = bases[t, j, i, c] / p            # a power of two: exact
+                code = np.round(v)
+                if code != v or abs(code) > CODE_MAX:
+                    bad[rj] = True
+                    code = 0.0
+                codes[r, c, j, i] = np.int8(code)
+
+
+@numba.njit(parallel=True, cache=True)
+def coefficient_codes(coefficients, tile, tiles_x, has_bases, codes, power, bad):
+    """The coefficient image ``(H, W, K)`` as int8 ``codes`` times ``power (T, K)``, one power
+    per tile (edge ``tile``) and coefficient; ``bad[t]`` set where tile ``t``'s values are not
+    such codes (or it has coefficients but no bases)."""
+    H, W, K = coefficients.shape
+    T = len(has_bases)
+    for t in numba.prange(T):
+        y0, x0 = (t // tiles_x) * tile, (t % tiles_x) * tile
+        y1, x1 = min(y0 + tile, H), min(x0 + tile, W)
+        peak = np.zeros(K)
+        for y in range(y0, y1):
+            for x in range(x0, x1):
+                for j in range(K):
+                    peak[j] = max(peak[j], abs(coefficients[y, x, j]))
+        for j in range(K):
+            power[t, j] = _power(peak[j])
+            if peak[j] > 0.0 and not has_bases[t]:
+                bad[t] = True
+        for y in range(y0, y1):
+            for x in range(x0, x1):
+                for j in range(K):
+                    v = coefficients[y, x, j] / power[t, j]
+                    code = np.round(v)
+                    if code != v or abs(code) > CODE_MAX:
+                        bad[t] = True
+                        code = 0.0
+                    codes[y, x, j] = np.int8(code)
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def light_bases(basis, basis_power, code_power, mean, weights, source, P, M):
+    """``P[r, q, j] = 2^(p + e) (b_r,j(source q) . weights q)`` and ``M[r, q] = mu_r(source q)
+    . weights q`` (the module doc), the tiles' basis vectors split over the threads."""
+    R, C, K, n = basis.shape
+    Q = weights.shape[0]
+    for rj in numba.prange(R * K + R):
+        if rj < R * K:
+            r, j = rj // K, rj % K
+            scale = basis_power[r, j] * code_power[r, j]
+            for q in range(Q):
+                s = source[q]
+                acc = np.float32(0.0)
+                for i in range(n):
+                    acc += np.float32(basis[r, s, j, i]) * weights[q, i]
+                P[r, q, j] = acc * scale
+        else:
+            r = rj - R * K
+            for q in range(Q):
+                s = source[q]
+                acc = np.float32(0.0)
+                for i in range(n):
+                    acc += mean[r, s, i] * weights[q, i]
+                M[r, q] = acc
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def relight_codes(codes, rows, cols, tile, shift, tiles_x, tile_row, P, M, index, out):
+    """``out[l, index[i], c] += sum_j codes[row i, col i, j] P[r, 3 l + c, j] + M[r, 3 l + c]``
+    for texel ``i`` of tile row ``r`` (eq. 4 from the codes: the module doc), the texels split
+    over the threads; texels of tiles without bases are left as they are. ``shift``: log2 of
+    the tile edge when it is a power of two (else -1: divided by ``tile``)."""
+    m = len(rows)
+    L = P.shape[1] // 3
+    K = codes.shape[2]
+    for i in numba.prange(m):
+        y, x = rows[i], cols[i]
+        if tile <= 0:
+            t = 0
+        elif shift >= 0:
+            t = (y >> shift) * tiles_x + (x >> shift)
+        else:
+            t = (y // tile) * tiles_x + x // tile
+        r = tile_row[t]
+        if r < 0:
+            continue
+        o = index[i]
+        for l in range(L):                 # the three channels in one pass over the codes
+            q = 3 * l
+            acc0 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            acc2 = np.float32(0.0)
+            for j in range(K):
+                a = np.float32(codes[y, x, j])
+                acc0 += a * P[r, q, j]
+                acc1 += a * P[r, q + 1, j]
+                acc2 += a * P[r, q + 2, j]
+            out[l, o, 0] += acc0 + M[r, q]
+            out[l, o, 1] += acc1 + M[r, q + 1]
+            out[l, o, 2] += acc2 + M[r, q + 2]
+
+
+def relight_reference(component: Component, weights: np.ndarray, rows: np.ndarray,
+                      cols: np.ndarray) -> np.ndarray:
+    """The numpy reference of the kernels, in float64 from the stored values: ``(L, m, 3)``,
+    ``L_c = mu_t . w_c + sum_j a_j (B_t,j . w_c)`` per texel (0 in a tile without bases)."""
+    w = np.asarray(weights, np.float64)
+    if w.ndim == 2:
+        w = w[None]
+    C = component.channels
+    colour = (np.ones(3) if C == 3 or component.colour is None
+              else np.asarray(component.colour, np.float64))
+    t = component.tile_index(np.asarray(rows), np.asarray(cols))
+    a = component.coefficients[rows, cols].astype(np.float64)               # (m, K)
+    out = np.zeros((len(w), len(a), 3))
+    used = set(component.used_tiles().tolist())
+    for tile in np.unique(t):
+        if int(tile) not in used:
+            continue
+        sel = t == tile
+        B = component.bases[tile].astype(np.float64)                          # (K, n, C)
+        mu = (np.zeros(B.shape[1:]) if component.mean is None
+              else component.mean[tile].astype(np.float64))
+        for c in range(3):
+            s = c if C == 3 else 0
+            wc = w[:, :, c] * colour[c]                                       # (L, n)
+            out[:, sel, c] = (a[sel] @ (B[:, :, s] @ wc.T)).T + (mu[:, s] @ wc.T)[:, None]
+    return out
+
+
+@numba.njit(parallel=True, cache=True)
+def code_sum(codes):
+    """The sum of a ``(m, K)`` code array, rows split over the threads: one read of every
+    byte (the floor a relight from the codes is measured against)."""
+    m, K = codes.shape
+    total = 0
+    for i in numba.prange(m):
+        s = 0
+        for j in range(K):
+            s += codes[i, j]
+        total += s
+    return total
