@@ -123,3 +123,50 @@ def test_noise_line_recovers_offset_and_sigma_under_heavy_clipping():
         v = np.maximum(0.0, offset + rng.standard_normal(100_000))
         o, s = nf.noise_line(v)
         assert abs(o - offset) < 0.03 and abs(s - 1.0) < 0.03, (offset, o, s)
+
+
+@pytest.mark.slow
+def test_ingest_removes_the_floor_end_to_end(tmp_path):
+    """Through the ingest: a clean 16-bit sRGB capture, and its twin whose frames carry a
+    black level and read noise clipped at zero (no dark frame): relit under a uniform
+    environment, the twin's background is within 1e-4 of zero and the face's darkest decile
+    within 1% of the clean capture's."""
+    import json
+    import shutil
+    from lightstage.capture import manifest as capmod
+    from lightstage.core import imageio
+    from lightstage.field.store import ReflectanceField
+    from lightstage.plan import ingest
+    from lightstage.relight.weighted_sum import eq4_weights, relight_field
+    from lightstage.simulate.stage import SimulationOptions, simulate
+    clean = simulate(SimulationOptions(out=tmp_path / "clean", grid=(16, 8), size=(64, 48),
+                                       encoding="srgb", format="png", seed=5))
+    noisy = tmp_path / "noisy"
+    shutil.copytree(clean, noisy)
+    (noisy / ".lightstage-output.json").unlink(missing_ok=True)
+    cap = capmod.load(noisy)
+    rng = np.random.default_rng(1717)
+    sigma, black = 4e-4, 0.6e-4
+    for spec in cap.cameras:
+        for light in range(cap.n_lights):
+            path = cap.frame_path(spec.name, light)
+            codes, _ = cap.read_frame(spec.name, light)
+            linear = Encoding("srgb").to_linear(codes) + black + sigma * rng.standard_normal(
+                codes.shape)
+            imageio.write_image(path, srgb_encode(linear), dtype="uint16", inputs=())
+    fields = [ReflectanceField.open(ingest(c, tmp_path / f"{c.name}.field")) for c in (clean, noisy)]
+    weights = eq4_weights(fields[0].basis, np.ones((cap.n_lights, 3)))
+    for spec in cap.cameras:
+        truth, got = (relight_field(f, spec.name, weights)[0] for f in fields)
+        subject, _ = imageio.read_image(clean / "truth" / spec.name / "mask.exr")
+        subject = subject[..., 0] > 0
+        import cv2
+        bg = cv2.dilate(subject.astype(np.uint8), np.ones((5, 5), np.uint8)) == 0
+        face = cv2.erode(subject.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        lum = truth.mean(-1)
+        darkest = face & (lum <= np.percentile(lum[face], 10))
+        background = float(np.mean(got[bg]))
+        dark_err = float(np.mean(got[darkest]) / np.mean(truth[darkest]) - 1)
+        print(spec.name, "background", background, "darkest decile", dark_err)
+        assert abs(background) < 1e-4
+        assert abs(dark_err) < 0.01

@@ -39,13 +39,13 @@ import numpy as np
 from scipy.special import ndtr, ndtri
 
 #: Side (pixels) of the window whose mean estimates ``g(mu)`` at a pixel.
-WINDOW = 7
+WINDOW = 5
 #: ``u = mu / sigma`` over which ``g`` is tabulated; beyond the top the bias is < 1e-8 sigma.
 U_RANGE = (-6.0, 6.0)
 #: Normal-score quantiles the noise line is fitted over (those above the clipped share).
 QUANTILES = np.linspace(0.5, 0.97, 12)
 #: Lights sampled to estimate the floor (spread over the light set).
-SAMPLE_LIGHTS = 16
+SAMPLE_LIGHTS = 64
 
 
 def clipped_mean(mu, sigma):
@@ -191,9 +191,10 @@ def estimate(frames: np.ndarray, dark: np.ndarray | None = None,
     subject (or None): see the module docstring."""
     frames = np.asarray(frames, dtype=np.float32)
     pix = dark_pixels(frames, outside)
-    # lights known to be dark at those pixels: the darker half (flare and glare lift the rest)
+    # lights known to be dark at those pixels: the darker three quarters (a flare or glare
+    # lifts the others)
     level = np.array([np.median(f[pix]) for f in frames])
-    lights = level <= np.median(level)
+    lights = level <= np.percentile(level, 75)
     values = frames[lights][:, pix]                                       # (k', p, 3)
     sigma = np.zeros(3)
     if dark is None:
