@@ -67,7 +67,10 @@ TABLE_FORMAT = 1
 #: ``~/.cache/lightstage`` otherwise); the tables lie in its ``display`` subfolder.
 CACHE_ENV = "LIGHTSTAGE_CACHE"
 
-_JIT = dict(cache=True, nogil=True, error_model="numpy", fastmath=False)
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+#: The interpolation may fuse multiply-adds (the guard measures the same arithmetic); nothing
+#: else of fastmath, so NaN stays NaN in the domain test.
+_INTERPOLATE_JIT = dict(_JIT, fastmath={"contract"})
 
 
 @dataclass(frozen=True)
@@ -168,36 +171,32 @@ def _coordinate(x, bits, ints, floats):
 
 # --- tetrahedral interpolation ---------------------------------------------------------------
 
-@numba.njit(**_JIT)
+@numba.njit(**_INTERPOLATE_JIT)
 def _interpolate(table, ur, ug, ub, ints):
     """The flat table at float32 coordinates ``(ur, ug, ub)`` (each in ``[0, cells]``):
     ``(flat index of the cell, r, g, b)``. The tetrahedron of the fractions' order: from the
-    cell's first corner through corners ``a`` and ``b`` (offsets) to its last, weighted by
-    the fractions in falling order ``f1 >= f2 >= f3`` (``1 - f1, f1 - f2, f2 - f3, f3``)."""
+    cell's first corner ``o`` one step along the axis of the largest fraction (corner ``a``),
+    then along the middle one (corner ``b``, one step short of the last corner along the
+    axis of the smallest), to the last corner, weighted ``1 - f1, f1 - f2, f2 - f3, f3`` by
+    the fractions in falling order. Selects, not branches: the order changes from pixel to
+    pixel and a mispredicted branch costs more than the arithmetic."""
     cells, sr, sg = ints[2], ints[3], ints[4]
     i = min(np.int32(ur), cells - 1)
     j = min(np.int32(ug), cells - 1)
     k = min(np.int32(ub), cells - 1)
     fr, fg, fb = ur - np.float32(i), ug - np.float32(j), ub - np.float32(k)
-    if fr > fg:
-        if fg > fb:        # r > g > b
-            a, b, f1, f2, f3 = sr, sr + sg, fr, fg, fb
-        elif fr > fb:      # r > b >= g
-            a, b, f1, f2, f3 = sr, sr + 3, fr, fb, fg
-        else:              # b >= r > g
-            a, b, f1, f2, f3 = 3, sr + 3, fb, fr, fg
-    else:
-        if fb > fg:        # b > g >= r
-            a, b, f1, f2, f3 = 3, sg + 3, fb, fg, fr
-        elif fb > fr:      # g >= b > r
-            a, b, f1, f2, f3 = sg, sg + 3, fg, fb, fr
-        else:              # g >= r >= b
-            a, b, f1, f2, f3 = sg, sr + sg, fg, fr, fb
+    r_over_g = fr > fg
+    high, low = (fr, fg) if r_over_g else (fg, fr)
+    step_high, step_low = (sr, sg) if r_over_g else (sg, sr)
+    b_highest, b_lowest = fb > high, fb <= low
+    f1, step_a = (fb, 3) if b_highest else (high, step_high)
+    f3, step_last = (fb, 3) if b_lowest else (low, step_low)
+    f2 = fr + fg + fb - f1 - f3
     w0, w1, w2 = np.float32(1.0) - f1, f1 - f2, f2 - f3
     o = i * sr + j * sg + k * 3
     last = o + sr + sg + 3
-    a += o
-    b += o
+    a = o + step_a
+    b = last - step_last
     v0 = w0 * table[o] + w1 * table[a] + w2 * table[b] + f3 * table[last]
     v1 = w0 * table[o + 1] + w1 * table[a + 1] + w2 * table[b + 1] + f3 * table[last + 1]
     v2 = w0 * table[o + 2] + w1 * table[a + 2] + w2 * table[b + 2] + f3 * table[last + 2]
