@@ -180,30 +180,32 @@ def test_stage_in_centimetres_with_z_up(chain):
     assert psnr(rb.rgb, ra.rgb, ra.face) > 50
 
 
-def test_turning_the_dome_at_a_kept_view(chain, monkeypatch):
-    """A dome rotation at an unchanged new view relights through the view's kept operator
-    (lightstage.render.shading) and gives what a fresh renderer that builds nothing to keep
-    (chunked, OPERATOR_BYTES = 0) renders of the rotated stage."""
-    from lightstage.render import renderer as rmod
+def test_turning_the_dome_at_a_kept_view(chain):
+    """A dome rotation at an unchanged new view relights through the view's kept reduced
+    operators (lightstage.render.shading.reduce_operator) and gives the pixels a fresh
+    renderer, which builds and reduces its own, renders of the rotated stage."""
     root, cap = chain
     cam = make_camera(CameraPlacement("new", 15.0, 5.0), SimulationOptions(out=None, size=SIZE))
     stage = Usd.Stage.Open(str(shot(root, cam, "turn.usda")))
     reader, kept = SceneReader(stage), Renderer()
     before = kept.render(reader.items(), reader.camera("/World/cam", resolution=SIZE)).rgb
-    entries = [e for v in kept._views.values() for c in v["items"].values()
-               for e in c.get("texels", ([],))[0] if "specular_op" in e and "slope_op" in e]
-    assert entries, "no operator was kept for the view"
+
+    def reduced(renderer):
+        return [op for v in renderer._views.values() for c in v["items"].values()
+                for e in c.get("texels", ([],))[0] for name in ("specular_op", "slope_op")
+                if name in e for _, op in e[name]]
+
+    ops = reduced(kept)
+    assert ops, "no operator was kept for the view"
     UsdGeom.Xformable(stage.GetPrimAtPath("/World/dome")).AddRotateYOp().Set(40.0)
     after = kept.render(reader.items(), reader.camera("/World/cam", resolution=SIZE)).rgb
-    monkeypatch.setattr(rmod, "OPERATOR_BYTES", 0)
+    assert all(any(op is o for o in reduced(kept)) for op in ops)    # relit, not rebuilt
     fresh = SceneReader(str(shot(root, cam, "turn_fresh.usda", rotate=40.0)))
-    renderer = Renderer()
-    want = renderer.render(fresh.items(), fresh.camera("/World/cam", resolution=SIZE)).rgb
-    assert not any("specular_op" in e or "slope_op" in e for v in renderer._views.values()
-                   for c in v["items"].values() for e in c.get("texels", ([],))[0])
+    want = Renderer().render(fresh.items(), fresh.camera("/World/cam", resolution=SIZE)).rgb
     change = np.abs(after - before).max()
     err = np.abs(after - want).max()
     print(f"dome turned 40 degrees at a kept view: image changed by {change:.4f}, "
-          f"differs from a fresh chunked render by {err:.2e}")
+          f"differs from a fresh render by {err:.2e}; kept operators "
+          f"{sum(op.nbytes for op in ops) / 2**20:.1f} MiB")
     assert change > 1e-2 * before.max()
     np.testing.assert_allclose(after, want, rtol=1e-5, atol=1e-6 * want.max())

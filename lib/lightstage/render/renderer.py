@@ -17,11 +17,13 @@ and the chroma-shift slopes of the texels computed so far (they do not depend on
 per camera view (the last :data:`VIEW_CACHE` views), the rays' hits, each hit's texel
 footprint, the layers' blend shares and the operators on the lighting of the texels a layer
 fills in from another camera's view (:mod:`lightstage.render.shading`: the specular one, and
-the slope one once the lighting changes at that view; each built in chunks and kept, sparse,
-when its dense form is at most :data:`OPERATOR_BYTES`). A camera move then costs the rays,
-the specular operator of the visible texels and the slopes of newly seen ones; a dome turn or
-an exposure change at an unchanged view costs the relighting alone: ``k`` multiply-adds per
-texel from the coefficients and a pass over the operators.
+the slope one once the lighting changes at that view), each built in chunks and kept reduced
+(:func:`.shading.reduce_operator`: per group of texels of one compression tile a few light
+directions, per texel a few coefficients; its memory does not grow as texels x lights). A
+camera move then costs the rays, the specular operator of the visible texels and the slopes
+of newly seen ones; a dome turn or an exposure change at an unchanged view costs the
+relighting alone: ``k`` multiply-adds per texel from the coefficients, each group's light
+directions lit once and a few multiply-adds per texel.
 """
 
 from __future__ import annotations
@@ -45,8 +47,8 @@ from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
-    CHUNK_BYTES, build_slope, build_specular, light_lookup, relight_slope, relight_specular,
-    shift_factor, sparse_operator,
+    CHUNK_BYTES, build_slope, build_specular, light_lookup, reduce_operator, relight_reduced,
+    shift_factor,
 )
 from lightstage.render.usdlights import LightRig
 
@@ -66,10 +68,13 @@ FALLBACK_GRID = (32, 16)
 #: Camera views whose lighting-independent work the renderer keeps (see the module doc).
 VIEW_CACHE = 2
 #: A layer's operators on the lighting for a view (:mod:`.shading`: ``texels x lights`` and
-#: ``3 x texels x lights`` float32) are kept for the next lighting when each would be at most
-#: this size dense; they are kept sparse (:func:`.shading.sparse_operator`: about a third and
-#: five eighths of that), and always built in chunks (memory bounded), larger ones each time.
-OPERATOR_BYTES = 512 << 20
+#: ``3 x texels x lights`` float32 when built) are built in chunks of whole groups (memory
+#: bounded by a chunk), each reduced as it is made (:func:`.shading.reduce_operator`: per
+#: group of texels of one compression tile a few light directions, per texel a few
+#: coefficients) and kept in that form for the next lighting: a dome turn costs the groups'
+#: directions lit once and a few multiply-adds a texel, whatever the asset's size.
+#: Texels per edge of a group where the asset has no compression tiles (one basis, or raw).
+GROUP_TILE = 64
 
 
 @dataclass
@@ -128,28 +133,22 @@ class FaceAsset:
 
     def relit_source(self, c: int, which: str, rows, cols) -> np.ndarray:
         """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
-        coefficients: the weights are projected onto each tile's bases once per lighting, then
-        ``k`` multiply-adds a texel and channel): ``(m, 3)``."""
-        comp = self.asset.layers[c].component(which)
+        coefficients: the weights lit onto each tile's bases once per lighting, then ``k``
+        multiply-adds a texel and channel from its 8-bit codes, both cores:
+        :mod:`lightstage.asset.relight_kernel`): ``(m, 3)``."""
+        layer = self.asset.layers[c]
+        comp = layer.component(which)
         if comp is None:
             return np.zeros((len(rows), 3))
         key = (c, which)
+        coded = layer.coded(which)
         if key not in self._projected:
-            if hasattr(comp, "project"):
-                self._projected[key] = comp.project(self.weights[None].astype(np.float32))
-            else:                                   # stored uncompressed
-                self._projected[key] = None
-        proj = self._projected[key]
-        if proj is None:
+            self._projected[key] = (None if coded is None
+                                    else coded.lit(self.weights[None].astype(np.float32)))
+        lit = self._projected[key]
+        if lit is None:                             # stored uncompressed
             return comp.relight(self.weights[None])[0][rows, cols].astype(np.float64)
-        P, M = proj
-        t = comp.tile_index(rows, cols)
-        a = comp.coefficients[rows, cols].astype(np.float64)               # (m, K)
-        out = np.empty((len(a), 3))
-        for tile in np.unique(t):                  # one (s, K) x (K, 3) product per tile
-            sel = t == tile
-            out[sel] = a[sel] @ P[tile, :, 0, :].astype(np.float64) + M[tile, 0, :]
-        return out
+        return coded.relight(lit, rows, cols)[0].astype(np.float64)
 
 
 @contextmanager
@@ -283,11 +282,11 @@ class Renderer:
             flat = taps_r * Wt + taps_c
             need, inverse = np.unique(flat.ravel(), return_inverse=True)
             rows, cols = np.divmod(need, Wt)
-            if fa.tile:                  # grouped by compression tile, for the decoding
-                order = np.argsort((rows // fa.tile) * (-(-Wt // fa.tile)) + cols // fa.tile,
-                                   kind="stable")
-                rows, cols = rows[order], cols[order]
-                inverse = np.argsort(order)[inverse]
+            # grouped by compression tile, for the decoding and the operators' groups
+            tile = fa.tile or GROUP_TILE
+            order = np.argsort((rows // tile) * (-(-Wt // tile)) + cols // tile, kind="stable")
+            rows, cols = rows[order], cols[order]
+            inverse = np.argsort(order)[inverse]
             cache["footprint"] = (taps_w, inverse.reshape(flat.shape), rows, cols)
         taps_w, inverse, rows, cols = cache["footprint"]
         relit, weight = self._texels(fa, M, camera, rows, cols, components, cache)
@@ -395,8 +394,8 @@ class Renderer:
 
     def _specular(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The specular part by the view's operator (:func:`.shading.specular_operator`),
-        built in chunks and kept in ``entry`` (sparse) for the next lighting when its dense
-        form fits :data:`OPERATOR_BYTES` (a dome turn then costs one pass over it)."""
+        built in chunks, reduced (:func:`.shading.reduce_operator`) and kept in ``entry``
+        for the next lighting (a dome turn then costs one pass over the reduced form)."""
         ro, qo, v0o, vno, no = entry["other"]
         layer, n = fa.asset.layers[entry["c"]], len(fa.basis)
 
@@ -404,16 +403,15 @@ class Renderer:
             S, lit = layer.decode_specular(ro[sl], qo[sl])
             return build_specular(S, lit, no[sl], v0o[sl], vno[sl], fa.basis, fa.eta, fa.lut)
 
-        return _through_operator(entry, "specular_op", len(ro), 4 * n, 8 * n, build,
-                                 lambda op: relight_specular(op, fa.light_map[None], WHITE)[0])
+        return _through_operator(entry, "specular_op", _tile_of(fa, ro, qo), 8 * n, build,
+                                 lambda op: relight_reduced(op, fa.light_map))
 
     def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The chroma-shift slopes of the entry's texels under the asset's lighting, from the
         layer's per-lighting cache (a camera move computes only newly seen texels); when
         none is known (the lighting changed) the view's slope operator
-        (:func:`.shading.chroma_slope_operator`) is built in chunks and kept in ``entry``
-        (sparse) if its dense form fits :data:`OPERATOR_BYTES`, so the next lighting costs
-        one pass over it."""
+        (:func:`.shading.chroma_slope_operator`) is built in chunks, reduced and kept in
+        ``entry``, so the next lighting costs one pass over its reduced form."""
         ro, qo, v0o, vno, no = entry["other"]
         layer, n = fa.asset.layers[entry["c"]], len(fa.basis)
         cache, done = fa.slopes(entry["c"])
@@ -429,42 +427,65 @@ class Renderer:
                                fa.alpha0[r, q], fa.alpha1[r, q], fa.basis, WHITE)
 
         cache[ro[idx], qo[idx]] = _through_operator(
-            entry, "slope_op", len(idx), 12 * n, 24 * n, build,
-            lambda op: relight_slope(op, fa.light_map[None])[0], keep)
+            entry, "slope_op", _tile_of(fa, ro[idx], qo[idx]), 24 * n, build,
+            lambda op: relight_reduced(op, fa.light_map), keep)
         done[ro[idx], qo[idx]] = True
         return cache[ro, qo]
 
 
-def _through_operator(entry: dict, name: str, m: int, op_bytes: int, chunk_bytes: int,
+def _tile_of(fa: FaceAsset, rows, cols) -> np.ndarray:
+    """The group (compression tile, or :data:`GROUP_TILE` block) of each texel."""
+    tile = fa.tile or GROUP_TILE
+    return (rows // tile) * (-(-fa.shape[1] // tile)) + cols // tile
+
+
+def _through_operator(entry: dict, name: str, tiles: np.ndarray, chunk_bytes: int,
                       build, relight, keep: bool = True) -> np.ndarray:
-    """``(m, 3)``: ``relight`` applied to the operator on the lighting of ``m`` texels.
-    A kept one (``entry[name]``: its chunks' slices and sparse operators) is used as it is;
-    else ``build(slice)`` makes it for chunks of texels whose operator and inputs
-    (``chunk_bytes`` a texel) fit :data:`.shading.CHUNK_BYTES`, each relit and, when ``keep``
-    and the whole dense operator (``op_bytes`` a texel) fits :data:`OPERATOR_BYTES`, kept in
-    ``entry`` in the sparse form of :func:`.shading.sparse_operator` (its memory bounded by
-    a chunk while it is built, never by the whole dense operator)."""
+    """``(m, 3)``: ``relight`` applied to the reduced operator on the lighting of ``m``
+    texels whose groups are ``tiles (m,)`` (runs of equal values). A kept one
+    (``entry[name]``: its chunks' slices and :class:`.shading.ReducedOperator`) is used as it
+    is; else ``build(slice)`` makes the dense operator for chunks of whole groups (a group
+    split where it alone is over the chunk) whose operator and inputs (``chunk_bytes`` a
+    texel) fit :data:`.shading.CHUNK_BYTES`, each reduced, relit and, when ``keep``, kept in
+    ``entry`` (memory: one dense chunk while it is built; the reduced forms after). Every
+    frame goes through the reduced form, so a view's pixels do not depend on what the
+    renderer kept."""
+    m = len(tiles)
     out = np.empty((m, 3))
     if name in entry:
         for sl, op in entry[name]:
             out[sl] = relight(op)
         return out
-    kept = [] if keep and op_bytes * m <= OPERATOR_BYTES else None
-    for sl in _chunks(m, CHUNK_BYTES // chunk_bytes):
-        op = build(sl)
+    kept = []
+    for sl, groups in _grouped_chunks(tiles, max(1, CHUNK_BYTES // chunk_bytes)):
+        op = reduce_operator(build(sl), groups)
         out[sl] = relight(op)
-        if kept is not None:
-            kept.append((sl, sparse_operator(op)))
-        del op
-    if kept is not None:
+        kept.append((sl, op))
+    if keep:
         entry[name] = kept
     return out
 
 
-def _chunks(m: int, step: int):
-    """Slices of ``range(m)`` of ``step`` (at least 1) items."""
-    step = max(1, int(step))
-    return [slice(a, a + step) for a in range(0, m, step)]
+def _grouped_chunks(tiles: np.ndarray, step: int):
+    """Chunks ``(slice, groups)`` of ``range(len(tiles))``: consecutive runs of one tile (a
+    run longer than ``step`` split into pieces of at most ``step``), gathered while a chunk
+    holds at most ``step`` items; ``groups``: the runs as ``(start, stop)`` in the chunk."""
+    m = len(tiles)
+    starts = np.flatnonzero(np.r_[True, tiles[1:] != tiles[:-1]]) if m else np.zeros(0, int)
+    bounds = np.append(starts, m)
+    runs = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        runs.extend((x, min(x + step, b)) for x in range(int(a), int(b), step))
+    chunks, current = [], []
+    for a, b in runs:
+        if current and b - current[0][0] > step:
+            chunks.append(current)
+            current = []
+        current.append((a, b))
+    if current:
+        chunks.append(current)
+    return [(slice(c[0][0], c[-1][1]), [(a - c[0][0], b - c[0][0]) for a, b in c])
+            for c in chunks]
 
 
 def _key(light_map: np.ndarray) -> str:

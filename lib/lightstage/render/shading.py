@@ -27,17 +27,32 @@ Both are matrices on the light map, so the renderer builds them once (the specul
 view, the slope one per texel) and a dome turn or an exposure change costs a pass over them
 (:func:`relight_specular`, :func:`relight_slope`). At ``vn = v0`` everything reduces to
 ``sum_l W[l] R(l)``: a source view is reproduced exactly.
+
+Kept for later lightings, an operator is held reduced (:class:`ReducedOperator`, made by
+:func:`reduce_operator`), so that its memory does not grow as texels x lights: its texels
+in groups (runs of one compression tile, at most a chunk), each group's rows ``X (m, n)``
+replaced by their leading right singular vectors ``V_g (r_g, n)`` (the group's lobes as a
+function of the light: neighbouring texels' lobes move together, so a few directions hold
+them) and per texel the coefficients ``U = X V_g^T (m, r_g)``. A lighting is then "lit" on
+each group's directions once (``V_g Lbar``: ``r_g x n`` multiply-adds a group) and a texel
+costs ``r_g`` multiply-adds per channel. The rank is the least that keeps the group's
+discarded energy (squared Frobenius norm) within :data:`REDUCED_ERROR` squared of its whole,
+at most :data:`REDUCED_RANK`; the reduction is the lighting-independent truncated SVD, so
+under any light map ``L`` the relit error of a group is at most ``||X - U V_g|| ||L||``
+(:attr:`ReducedOperator.error` holds the largest relative ``||X - U V_g|| / ||X||``).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numba
 import numpy as np
-import scipy.sparse
 
 from lightstage.core.basis import LightBasis
 from lightstage.core.brdf_jit import fresnel, vgroove_g
 from lightstage.core.skin import WHITE
+from lightstage.texture.compress import principal_axes
 
 #: Cells per side of the octahedral direction -> light table (about 1.2e-5 sr a cell).
 LUT_WIDTH = 1024
@@ -214,36 +229,13 @@ def build_specular(S, lit, normal, v0, vn, basis: LightBasis, eta: float,
     return Bs
 
 
-def sparse_operator(op: np.ndarray):
-    """An operator of :func:`build_specular` ``(T, n)`` or :func:`build_slope` ``(3, T, n)``
-    in the form kept for later lightings: a CSR matrix ``(T, n)`` float32, or for the slope a
-    tuple of one per channel sharing one nonzero pattern (where any channel is nonzero; int32
-    indices). :func:`relight_specular` and :func:`relight_slope` take either form, with the
-    same values to float rounding. A slope operator is zero for about half its entries (the
-    lights below a texel's horizon, or where its sample is 0), a specular one for five in six
-    (outside the lobe, or shadowed): 16 bytes a nonzero shared by the three channels against
-    12 an entry, 8 bytes against 4."""
-    planes = op if op.ndim == 3 else op[None]
-    mask = planes[0] != 0
-    for p in planes[1:]:
-        mask |= p != 0
-    T, n = mask.shape
-    indptr = np.zeros(T + 1, np.int32)
-    np.cumsum(mask.sum(1), out=indptr[1:])
-    indices = np.broadcast_to(np.arange(n, dtype=np.int32), (T, n))[mask]
-    mats = tuple(scipy.sparse.csr_matrix((p[mask], indices, indptr), shape=(T, n), copy=False)
-                 for p in planes)
-    return mats if op.ndim == 3 else mats[0]
-
-
 def _maps(light_maps, n) -> np.ndarray:
     return np.asarray(light_maps, dtype=np.float32).reshape(-1, n, 3)
 
 
 def relight_slope(G, light_maps: np.ndarray) -> np.ndarray:
     """``slope (K, T, 3)`` float64 = ``sum_l G[c, t, l] Lbar[k, l, c]`` under light maps
-    ``(K, n, 3)``: one float32 matrix product per channel (a pass over ``G``, dense or as
-    :func:`sparse_operator` keeps it)."""
+    ``(K, n, 3)``: one float32 matrix product per channel (a pass over ``G``)."""
     T, n = G[0].shape
     lm = _maps(light_maps, n)
     out = np.empty((len(lm), T, 3))
@@ -254,8 +246,7 @@ def relight_slope(G, light_maps: np.ndarray) -> np.ndarray:
 
 def relight_specular(Bs: np.ndarray, light_maps: np.ndarray, s_rgb=None) -> np.ndarray:
     """``(K, T, 3)`` float64: the specular part ``s_c sum_p Bs[t, p] Lbar[k, p, c]`` under
-    light maps ``(K, n, 3)`` (one matrix product; ``Bs`` dense or as :func:`sparse_operator`
-    keeps it)."""
+    light maps ``(K, n, 3)`` (one matrix product)."""
     lm = _maps(light_maps, Bs.shape[1])
     s_rgb = np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
     K, n = lm.shape[:2]
@@ -290,4 +281,96 @@ def relight_resynthesized(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: Ligh
         if "specular" in components:
             Bs = build_specular(S[sl], lit[sl], normal[sl], v0[sl], vn[sl], basis, eta, lut)
             out[:, sl] += relight_specular(Bs, light_maps, s_rgb)
+    return out
+
+
+# -- reduced operators (lighting-independent, memory texels x rank + groups x rank x lights) ------
+#: The most singular directions a group of a reduced operator keeps (:func:`reduce_operator`).
+REDUCED_RANK = 48
+#: A group keeps the fewest directions whose discarded part of its operator is at most this
+#: fraction of the whole (Frobenius norm).
+REDUCED_ERROR = 0.02
+#: The randomised SVD's extra directions and power iterations (:func:`.compress.principal_axes`).
+REDUCED_OVERSAMPLE = 8
+REDUCED_ITERATIONS = 1
+
+
+@dataclass
+class ReducedOperator:
+    """An operator on the lighting (``planes x T x n``: 1 for :func:`build_specular`'s, 3 for
+    :func:`build_slope`'s channels) in reduced form (the module doc).
+
+    groups:  ``(start, stop, V)`` per group of texels ``start:stop``: its orthonormal light
+             directions ``V (r, n)`` float32, shared by the planes
+    U:       ``(planes, T, R)`` float32 coefficients (a group's first ``r`` columns are used)
+    error:   the largest relative discarded norm ``||X - U V|| / ||X||`` of a group
+    """
+
+    groups: list
+    U: np.ndarray
+    error: float
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.U.nbytes + sum(V.nbytes for _, _, V in self.groups))
+
+    def dense(self) -> np.ndarray:
+        """The operator it stands for, ``(planes, T, n)`` float32 (for checks)."""
+        P, T, _ = self.U.shape
+        n = self.groups[0][2].shape[1] if self.groups else 0
+        out = np.zeros((P, T, n), np.float32)
+        for a, b, V in self.groups:
+            out[:, a:b] = self.U[:, a:b, :len(V)] @ V
+        return out
+
+
+def reduce_operator(op: np.ndarray, groups, rank: int = REDUCED_RANK,
+                    tolerance: float = REDUCED_ERROR) -> ReducedOperator:
+    """The :class:`ReducedOperator` of a dense operator ``op`` (``(T, n)`` or
+    ``(planes, T, n)``) with its texels in ``groups`` (``(start, stop)`` runs covering
+    ``range(T)``): per group the leading right singular vectors of its rows (all planes
+    together) by a randomised SVD, truncated to the fewest holding all but ``tolerance``
+    of the group's norm (at most ``rank``)."""
+    planes = np.asarray(op, np.float32)
+    planes = planes if planes.ndim == 3 else planes[None]
+    P, T, n = planes.shape
+    U = np.zeros((P, T, rank), np.float32)
+    out, worst = [], 0.0
+    for a, b in groups:
+        X = planes[:, a:b].reshape(-1, n)
+        total = float(np.einsum("ij,ij->", X, X, dtype=np.float64))
+        if total <= 0.0:
+            out.append((a, b, np.zeros((0, n), np.float32)))
+            continue
+        V = principal_axes(X, min(rank, n), REDUCED_OVERSAMPLE, REDUCED_ITERATIONS)
+        C = X @ V.T                                              # (P m, rank)
+        energy = np.einsum("ij,ij->j", C, C, dtype=np.float64)  # sigma_j^2, decreasing
+        kept = np.cumsum(energy)
+        r = int(np.searchsorted(kept, (1.0 - tolerance ** 2) * total)) + 1
+        r = min(r, len(V))
+        worst = max(worst, float(np.sqrt(max(total - kept[r - 1], 0.0) / total)))
+        out.append((a, b, np.ascontiguousarray(V[:r])))
+        U[:, a:b, :r] = C[:, :r].reshape(P, b - a, r)
+    return ReducedOperator(out, U, worst)
+
+
+def relight_reduced(op: ReducedOperator, light_map: np.ndarray, s_rgb=None) -> np.ndarray:
+    """``(T, 3)`` float64 under one light map ``Lbar (n, 3)``: for a one-plane (specular)
+    operator ``s_c sum_p op[t, p] Lbar[p, c]`` (:func:`relight_specular`), for a three-plane
+    (slope) one ``sum_p op[c, t, p] Lbar[p, c]`` (:func:`relight_slope`). Each group's
+    directions are lit once (``V Lbar``), then ``r`` multiply-adds a texel and channel."""
+    lm = np.asarray(light_map, np.float32).reshape(-1, 3)
+    P, T, _ = op.U.shape
+    out = np.zeros((T, 3))
+    for a, b, V in op.groups:
+        if not len(V):
+            continue
+        lit = V @ lm                                           # (r, 3): the group lit once
+        if P == 1:
+            out[a:b] = op.U[0, a:b, :len(V)] @ lit
+        else:
+            for c in range(3):
+                out[a:b, c] = op.U[c, a:b, :len(V)] @ lit[:, c]
+    if P == 1:
+        out *= np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
     return out

@@ -1,0 +1,163 @@
+"""The reduced per-view operator (lightstage.render.shading.reduce_operator): what it keeps of
+an operator on the lighting, against the dense operator it stands for and the simulator's own
+shading at the new view."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lightstage.core import skin
+from lightstage.core.basis import LightBasis
+from lightstage.render import shading
+from lightstage.render.renderer import _grouped_chunks
+from lightstage.render.shading import (
+    build_slope, build_specular, reduce_operator, relight_reduced, relight_slope,
+    relight_specular,
+)
+from lightstage.simulate.render import sample_camera, shade, visibility
+from lightstage.simulate.scene import HEAD, Scene, SceneDescription
+from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
+
+SIZE = (64, 48)
+BLOCK = 16          # pixels per edge of a group (as texels of one tile would be)
+
+
+@pytest.fixture(scope="module")
+def texels():
+    """The head seen by a camera at azimuth -30 (its pixels as texels, grouped by 16 x 16
+    blocks), its specular samples and shadow maps on the 64 x 32 grid, the new view from
+    azimuth 15, and the simulator's own specular part seen from there."""
+    scene = Scene(SceneDescription())
+    opts = SimulationOptions(out=None, size=SIZE)
+    left = make_camera(CameraPlacement("left", -30), opts)
+    new = make_camera(CameraPlacement("new", 15, 5), opts)
+    s = sample_camera(scene, left)
+    s = s.subset(np.flatnonzero((s.part == HEAD) & (s.normals[:, 2] > 0.3)))
+    y, x = np.divmod(s.pixel, SIZE[0])
+    block = (y // BLOCK) * (-(-SIZE[0] // BLOCK)) + x // BLOCK
+    order = np.argsort(block, kind="stable")
+    s, block = s.subset(order), block[order]
+    basis = LightBasis.from_grid(64, 32)
+    vn = new.view_directions(s.points)
+    sp, truth, dif = [], [], []
+    for a in range(0, len(basis), 512):
+        d, spec = shade(scene, s, basis.directions[a:a + 512])
+        sp.append(spec)
+        dif.append(d)
+        # the simulator's specular seen from vn: the same shading with the view moved
+        moved = s.subset(np.arange(len(s)))
+        moved.views = vn
+        truth.append(shade(scene, moved, basis.directions[a:a + 512])[1])
+    S = np.concatenate(sp, 1)[..., 0] * np.sqrt(3)
+    truth = np.concatenate(truth, 1)[..., 0] * np.sqrt(3)
+    D = np.concatenate(dif, 1)
+    lit = visibility(scene, s, basis.directions) > 0
+    return s, block, basis, S, lit, vn, truth * lit, D
+
+
+def groups_of(block):
+    starts = np.flatnonzero(np.r_[True, block[1:] != block[:-1]])
+    return list(zip(starts, np.append(starts[1:], len(block))))
+
+
+def light_maps(basis, seed=0):
+    """Three light maps: smooth sky, random cells, and one very bright cell (a sun)."""
+    rng = np.random.default_rng(seed)
+    L = basis.directions
+    sky = 0.5 + 0.5 * np.abs(L @ [0.3, 0.8, 0.5])[:, None] * [1.0, 0.9, 0.8]
+    noise = rng.uniform(0.0, 1.0, (len(basis), 3))
+    sun = np.full((len(basis), 3), 0.02)
+    sun[basis.nearest(np.array([[0.2, 0.5, 0.85]]))[0]] = [400.0, 380.0, 350.0]
+    return [sky, noise, sun]
+
+
+def test_exactly_low_rank_groups_are_kept_exactly():
+    """Groups whose rows span r directions are reproduced to float rounding with rank r."""
+    rng = np.random.default_rng(3)
+    n, groups, rows = 300, [(0, 40), (40, 41), (41, 140)], []
+    ranks = [3, 1, 7]
+    for (a, b), r in zip(groups, ranks):
+        rows.append(rng.standard_normal((b - a, r)) @ rng.standard_normal((r, n)))
+    op = np.concatenate(rows).astype(np.float32)
+    red = reduce_operator(op, groups, rank=16, tolerance=1e-2)
+    assert [len(V) for _, _, V in red.groups] == ranks
+    np.testing.assert_allclose(red.dense()[0], op, atol=2e-5 * np.abs(op).max())
+    assert red.error < 1e-3
+    lm = rng.uniform(0, 1, (n, 3))
+    np.testing.assert_allclose(relight_reduced(red, lm), relight_specular(op, lm[None])[0],
+                               rtol=1e-4, atol=1e-4 * np.abs(op).max())
+
+
+def test_relight_reduced_is_the_dense_relight_of_what_it_keeps(texels):
+    """relight_reduced equals relight_specular / relight_slope of the operator it stands for
+    (its dense() form), for one plane and for three."""
+    s, block, basis, S, lit, vn, truth, D = texels
+    Bs = build_specular(S, lit, s.normals, s.views, vn, basis, 1.4)
+    G = build_slope(D, s.normals, s.views, s.material.alpha0, s.material.alpha1, basis)
+    groups = groups_of(block)
+    for lm in light_maps(basis):
+        red = reduce_operator(Bs, groups)
+        want = relight_specular(red.dense()[0], lm[None])[0]
+        np.testing.assert_allclose(relight_reduced(red, lm), want, rtol=1e-4,
+                                   atol=1e-5 * np.abs(want).max())
+        red = reduce_operator(G, groups)
+        want = relight_slope(red.dense(), lm[None])[0]
+        np.testing.assert_allclose(relight_reduced(red, lm), want, rtol=1e-4,
+                                   atol=1e-5 * np.abs(want).max())
+
+
+def test_stated_error_bounds_the_discarded_part(texels):
+    """The error a reduction states is its groups' largest relative discarded norm, measured
+    here from the dense operator; each group is within the tolerance or at the rank cap; and
+    under any light map a group's relit error is at most ||X - U V|| ||L|| (per channel)."""
+    s, block, basis, S, lit, vn, truth, D = texels
+    Bs = build_specular(S, lit, s.normals, s.views, vn, basis, 1.4)
+    groups = groups_of(block)
+    red = reduce_operator(Bs, groups, rank=24, tolerance=0.05)
+    dense = red.dense()[0]
+    worst = 0.0
+    for (a, b), (_, _, V) in zip(groups, red.groups):
+        X, R = Bs[a:b].astype(np.float64), dense[a:b].astype(np.float64)
+        rel = np.linalg.norm(X - R) / max(np.linalg.norm(X), 1e-30)
+        worst = max(worst, rel)
+        assert rel <= 0.05 + 1e-4 or len(V) == 24
+        for lm in light_maps(basis):
+            got = relight_reduced(red, lm)[a:b]
+            exact = relight_specular(Bs[a:b], lm[None])[0]
+            bound = np.linalg.norm(X - R) * np.linalg.norm(lm, axis=0) * skin.WHITE
+            assert np.all(np.linalg.norm(got - exact, axis=0) <= bound * (1 + 1e-3) + 1e-9)
+    assert abs(red.error - worst) <= 1e-3 * max(worst, 1e-6)
+
+
+def test_reduced_specular_is_as_close_to_the_truth_as_the_dense_one(texels):
+    """Against the simulator's own specular part seen from the new view (eq. 4 of its
+    samples there), the reduced operator's relit specular is within 0.2 dB of the dense
+    operator's under a sky, random cells and a sun."""
+    s, block, basis, S, lit, vn, truth, D = texels
+    Bs = build_specular(S, lit, s.normals, s.views, vn, basis, 1.4)
+    red = reduce_operator(Bs, groups_of(block))
+    for name, lm in zip(("sky", "random", "sun"), light_maps(basis)):
+        want = (truth * basis.solid_angles) @ lm * skin.WHITE
+        dense = relight_specular(Bs, lm[None])[0]
+        got = relight_reduced(red, lm)
+        peak = want.max()
+        db = [20 * np.log10(peak / np.sqrt(np.mean((x - want) ** 2))) for x in (dense, got)]
+        print(f"specular at the new view vs the simulator's, {name}: dense operator "
+              f"{db[0]:.2f} dB, reduced {db[1]:.2f} dB (stated error {red.error:.3f})")
+        assert db[1] >= db[0] - 0.2
+
+
+def test_grouped_chunks_cover_runs_within_the_step():
+    tiles = np.array([0] * 5 + [3] * 12 + [1] * 2 + [7])
+    chunks = _grouped_chunks(tiles, 6)
+    seen = []
+    for sl, groups in chunks:
+        assert sl.stop - sl.start <= 6
+        for a, b in groups:
+            idx = np.arange(sl.start + a, sl.start + b)
+            assert len(set(tiles[idx])) == 1
+            seen.extend(idx)
+        assert groups[0][0] == 0 and groups[-1][1] == sl.stop - sl.start
+    assert seen == list(range(len(tiles)))
+    assert shading.REDUCED_RANK >= 1
