@@ -18,10 +18,12 @@ texel_view`):
 - ``view_directions`` ``v0 (m, 3)``: surface toward the camera, the view ``S`` was seen from;
 - ``shadow (m, n)`` bool: light reaches the texel (all lit before analysis).
 
-Per-pixel arrays are resampled with the mask-aware bilinear taps of
-:func:`lightstage.texture.space.bilinear_taps`: a texel's function is the weighted sum of the (up to)
-four pixels around its projection, as a sparse matrix product over the pixels a tile needs,
-gathered straight from the field's memory-mapped chunks. Everything runs per texel tile
+Per-pixel arrays are resampled by a sparse operator over the pixels a tile needs, gathered
+straight from the field's memory-mapped chunks: the back-projected bake of
+:mod:`lightstage.texture.backproject` (the texel values whose rendering at the camera reproduces
+its image; a few dozen pixels a texel), or with ``backproject=False`` the plain mask-aware
+bilinear taps of :func:`lightstage.texture.space.bilinear_taps` (the four pixels around the
+texel's projection). Everything runs per texel tile
 (:data:`lightstage.texture.space.DEFAULT_TILE` texels square), so memory is bounded by a tile's
 functions, not by the texture.
 
@@ -49,6 +51,7 @@ from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
 from lightstage.relight.weighted_sum import relight_field
 from lightstage.core.sphere import normalize
+from lightstage.texture.backproject import BackProjection, texel_footprint
 from lightstage.texture.space import (
     DEFAULT_TILE, TexelGeometry, TexelView, bake_mesh, default_resolution, texel_geometry,
     texel_view,
@@ -153,11 +156,13 @@ class Baker:
                  default_resolution`: about one texel per camera pixel on the face)
     tile:        texel tile edge (the unit of baking and of per-tile compression)
     feather_px:  see :func:`lightstage.texture.space.texel_view`
+    backproject: bake by iterative back-projection (:mod:`lightstage.texture.backproject`,
+                 the default) rather than by the plain bilinear taps
     """
 
     def __init__(self, field, mesh: Mesh | str | Path | None = None,
                  resolution: int | None = None, tile: int = DEFAULT_TILE,
-                 feather_px: float | None = None):
+                 feather_px: float | None = None, backproject: bool = True):
         self.field = field if isinstance(field, ReflectanceField) else ReflectanceField.open(field)
         if mesh is None:
             path = self.field.geometry_path
@@ -195,6 +200,9 @@ class Baker:
             if not self.analysed[c]:
                 log.info("camera %s has no analysis maps: D = R, S = 0, every light lit", c)
         self._gather = {c: PixelGather(self.field, c) for c in self.cameras}
+        self.backproject = backproject
+        self._bp: dict[str, BackProjection] = {}
+        self._tracer = tracer
 
     # -- texels ---------------------------------------------------------------------------------
     @property
@@ -225,7 +233,29 @@ class Baker:
         m = len(rows)
         matrix = scipy.sparse.csr_matrix(
             (taps.weights[used], (np.nonzero(used)[0], inverse)), shape=(m, len(uniq)))
+        if self.backproject:
+            # the bake as the inverse of the renderer's lookup (texture/backproject.py)
+            full = self._backprojection(camera).operator(rows * self.resolution + cols)
+            used = np.flatnonzero(np.diff(full.tocsc().indptr) > 0)
+            return full[:, used].tocsr(), used // W, used % W
         return matrix, uniq // W, uniq % W
+
+    def _backprojection(self, camera: str) -> BackProjection:
+        bp = self._bp.get(camera)
+        if bp is None:
+            view = self.views[camera]
+            held = view.weight > 0
+            rows, cols = np.nonzero(held)
+            taps = view.taps(rows, cols, self.masks[camera])
+            W, H = view.camera.width, view.camera.height
+            texels = np.repeat(rows * self.resolution + cols, 4)
+            A = scipy.sparse.csr_matrix(
+                (taps.weights.ravel(), (texels, (taps.rows * W + taps.cols).ravel())),
+                shape=(self.resolution ** 2, W * H))
+            footprint = texel_footprint(self.mesh, view.camera, self.geometry.shape,
+                                        self._tracer, self.masks[camera])
+            bp = self._bp[camera] = BackProjection.build(A, footprint, held.ravel())
+        return bp
 
     def layer_tile(self, camera: str, tile: Tile) -> LayerTile | None:
         """The camera's layer over one texel tile (None when it sees none of its texels)."""

@@ -52,8 +52,17 @@ VISIBILITY_EPSILON = 2e-4
 #: a texel is in a camera's view where at least this much of its bilinear footprint lies on
 #: the subject mask (the mask-aware taps are renormalised over that part)
 MIN_FOOTPRINT = 0.5
+#: every texel a camera sees keeps at least this blend weight, however grazing or near the
+#: mask's edge: the camera's own view then renders from its own observation up to the
+#: silhouette (its share there is MIN_WEIGHT / BLEND_EPSILON against another camera's
+#: ~1 / (1 - cos)), while at other views it is negligible beside a camera that sees the texel
+#: well and fills what no other camera sees
+MIN_WEIGHT = 1e-3
 #: smallest and largest texture edge :func:`default_resolution` picks, and its rounding
 MIN_RESOLUTION, MAX_RESOLUTION = 64, 8192
+#: :func:`default_resolution` gives at least one texel per camera pixel on this fraction of
+#: the face each camera sees (texel density varies over the UV layout: 0.5 is the median)
+DENSITY_QUANTILE = 0.5
 RESOLUTION_STEP = 32
 
 
@@ -266,7 +275,8 @@ def texel_view(geometry: TexelGeometry, camera: Camera, mask: np.ndarray | None,
         feather_px = max(1.0, FEATHER_FRACTION * max(H, W))
     dist = np.ones((H, W)) * feather_px if mask is None else feather_distance(mask)
     feather = np.clip(bilinear_taps(u, v, None, (H, W)).sample(dist) / feather_px, 0.0, 1.0)
-    w = np.where(ok, np.clip(c, 0.0, 1.0) * smoothstep(*GRAZING_COS, c) * feather, 0.0)
+    w = np.clip(c, 0.0, 1.0) * smoothstep(*GRAZING_COS, c) * feather
+    w = np.where(ok, np.maximum(w, MIN_WEIGHT), 0.0)
     out_u[rows, cols] = u
     out_v[rows, cols] = v
     visible[rows, cols] = ok
@@ -278,10 +288,12 @@ def texel_view(geometry: TexelGeometry, camera: Camera, mask: np.ndarray | None,
 
 # -- how many texels -------------------------------------------------------------------------------
 def texel_density(mesh: Mesh, camera: Camera, mask: np.ndarray | None = None,
-                  tracer: Tracer | None = None) -> float:
-    """Texels per unit of UV that give one texel per pixel of ``camera`` on the surface it
-    sees: over the pixels (on ``mask``) whose ray hits the mesh, the median of
-    ``sqrt(projected area in pixels / UV area)`` of the triangle hit (0 if none is seen)."""
+                  tracer: Tracer | None = None, quantile: float | None = None) -> float:
+    """Texels per unit of UV that give at least one texel per pixel of ``camera`` on the
+    ``quantile`` (default :data:`DENSITY_QUANTILE`) of the surface it sees: over the pixels
+    (on ``mask``) whose ray hits the mesh, that quantile of ``sqrt(projected area in pixels /
+    UV area)`` of the triangle hit (0 if none is seen)."""
+    quantile = DENSITY_QUANTILE if quantile is None else float(quantile)
     tracer = tracer or Tracer([mesh])
     origins, directions = camera.rays()
     hits = tracer.intersect(origins, directions)
@@ -300,10 +312,10 @@ def texel_density(mesh: Mesh, camera: Camera, mask: np.ndarray | None = None,
     if not good.any():
         return 0.0
     density = np.sqrt(pixel_area[good] / uv_area[good])
-    # the median over pixels: each triangle counts as often as the camera sees it
+    # the quantile over pixels: each triangle counts as often as the camera sees it
     order = np.argsort(density)
     cumulative = np.cumsum(counts[good][order])
-    return float(density[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
+    return float(density[order][np.searchsorted(cumulative, quantile * cumulative[-1])])
 
 
 def default_resolution(mesh: Mesh, cameras: list[Camera], masks: list[np.ndarray | None],
