@@ -122,12 +122,17 @@ def test_artifacts_are_found_and_relighting_survives(artifact_capture, tmp_path)
     light_map = rng.uniform(0.5, 1.5, (len(field.basis), 3))
     for name in field.cameras:
         flagged = field.camera_attrs(name)["flagged"]
-        for kind in ("flare", "bar"):
-            true = set(truth_arts[name][kind])
-            found = set(flagged.get(kind, []))
-            recall = len(true & found) / max(1, len(true))
-            print(f"{name} {kind}: true {sorted(true)} found {sorted(found)} recall {recall:.2f}")
-            assert recall >= 0.75
+        # truth: every unusable light and why (energy over the subject above the threshold)
+        unusable = {int(i): why for i, why in truth_arts[name]["unusable"].items()}
+        given = {i: k for k, v in flagged.items() for i in v}
+        for reason in ("glare", "occluder"):
+            true = {i for i, why in unusable.items() if why == reason}
+            found = true & set(given)
+            right = [i for i in found if given[i] in (reason, "dead")]
+            print(f"{name} {reason}: true {sorted(true)} found {sorted(found)}")
+            assert len(found) >= 0.75 * len(true) and len(right) >= 0.75 * len(found)
+        clean = set(truth_arts[name]["clean"]) & set(given)
+        assert len(clean) <= 0.02 * len(field.basis), clean
         assert set(flagged["declared"]) == set(truth_arts[name]["dead"])
         relit = relight_field(field, name, eq4_weights(field.basis, light_map))[0]
         truth = basis_truth(artifact_capture, field, name, light_map)

@@ -48,6 +48,13 @@ def add_arguments(p):
                    help="what a real rig adds: lens flare, phi bar, sRGB 16-bit PNG frames with "
                         "noise, flat-field falloff, dark frame, lens distortion, per-light "
                         "intensity, dead lights")
+    p.add_argument("--families", help="seeded artifact families instead of the fixed flare, "
+                   "bar and dead lights (implies --artifacts), comma separated: flare (compact "
+                   "spots), ghost, glare_floor (veiling glare with a floor), glare (peaking over "
+                   "the subject, no floor), occluder (a bar of random width for a curve of "
+                   "lights), led (undeclared LED spread, dead lights), noise (black level at "
+                   "or above zero, dark frame declared or not), exposure (random passes unless "
+                   "--exposures); truth/artifacts.json lists every unusable light and why")
     p.add_argument("--exposures", help="exposure passes as stops, e.g. -3,0 (16-bit frames; "
                                        "the longer passes clip their highlights)")
     p.add_argument("--seed", type=int, default=0, help="random seed (materials, noise)")
@@ -91,6 +98,17 @@ def _clothing(text: str | None):
     return tuple(vals)
 
 
+def _families(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    from lightstage.simulate.artifacts import FAMILIES
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [n for n in names if n not in FAMILIES]
+    if unknown or not names:
+        raise LightstageError(None, f"--families {text!r}: choose from {', '.join(FAMILIES)}")
+    return names
+
+
 def _object(text: str | None):
     if text is None:
         return None, None, None
@@ -114,6 +132,13 @@ def run(args):
     region = tuple(numbers(args.matte_region, "--matte-region", 4))
     if not (region[0] < region[1] and region[2] < region[3]):
         raise LightstageError(None, f"--matte-region {args.matte_region!r} is empty")
+    families = _families(args.families)
+    exposures = numbers(args.exposures, "--exposures") if args.exposures else None
+    if families and "exposure" in families:
+        families.remove("exposure")
+        if exposures is None:
+            import numpy as np
+            exposures = [0.0, float(-np.random.default_rng(args.seed).integers(1, 5))]
     if args.cloth_bounce < 1:
         raise LightstageError(None, "--cloth-bounce needs at least 1 ray")
     opts = SimulationOptions(
@@ -122,8 +147,8 @@ def run(args):
         lights=args.lights, size=_pair(args.size, "x", "--size"),
         cameras=parse_cameras(args.cameras),
         light_color=tuple(numbers(args.light_color, "--light-color", 3)),
-        artifacts=args.artifacts,
-        exposures=numbers(args.exposures, "--exposures") if args.exposures else None,
+        artifacts=args.artifacts or families is not None, artifact_families=families,
+        exposures=exposures,
         seed=args.seed, encoding=args.encoding, format=args.format,
         clothing=_clothing(args.clothing), cloth_bounce=args.cloth_bounce,
         backdrop=args.backdrop, object=kind, object_center=centre, object_radius=radius,

@@ -1,17 +1,28 @@
-"""Unusable lights: finding lens flare and the phi bar, and filling unusable lights.
+"""Unusable lights: finding what spoils a light's frames, and filling unusable lights.
 
 The paper (fig. 4): each reflectance function "exhibits a thin black curve in its lower half
 where the phi axis bar occasionally obscures the view of the face, and a bright spot due to
 lens flare where the light points into the camera. These regions appear in the same places
-across images and are ignored in the lighting analysis." So a light is judged over the whole
-image at once, on thumbnails of the frames:
+across images and are ignored in the lighting analysis." A light is judged over the whole
+image at once, on thumbnails of the frames, against what its neighbours on the sphere predict:
 
-* **flare**: veiling glare lifts the background, which every other light leaves dark;
-* **bar**: a large share of the subject is much darker than the neighbouring lights predict,
-  while a cast shadow darkens only the pixels along its edge.
+* the **energy** of a light's artifact over the subject, ``e_i = m_i - median over opposite
+  neighbour pairs of (m_a + m_c) / 2`` where ``m`` is a frame's mean luminance over the subject
+  (a second difference: the clean ``m`` is smooth over the sphere). Positive: light added
+  (**flare**: a compact spot or ghost; **glare**: a veiling glare over much of the frame);
+  negative: light taken away (**occluder** in front of the lens, or a **dead** light, which
+  keeps under a third of what its neighbours predict);
+* the **background** near the subject, which every clean light leaves at the same dark level:
+  a light whose ring around the subject stands above the per-pixel median of all lights has
+  glare (this finds glare clusters, whose neighbours carry the glare too);
+* the phi bar's **notch**: much darker (< 1/2) than two usable lights on opposite sides of it
+  over a large share of the subject, for a curve of lights.
 
-Scores are compared with the robust spread over all lights. Unusable lights are then filled,
-for relighting, with an inverse-distance blend of their nearest usable neighbours.
+A light is flagged when its energy is at least :data:`DETECT_SHARE` of the median light's
+subject level and stands out from all lights' by :data:`DETECT_SIGMAS` robust sigmas. Rounds
+leave lights found in one round out of the references of the next, so a cluster or a wide
+occluder is found from its edges in. Unusable lights are then filled, for relighting, from
+usable lights only (:func:`fill_matrix`).
 """
 
 from __future__ import annotations
@@ -25,11 +36,37 @@ from lightstage.core.log import get_logger
 
 log = get_logger(__name__)
 
+#: Reasons a light is unusable, in the order they are reported.
+REASONS = ("declared", "dead", "flare", "glare", "occluder")
+#: A light is flagged when its artifact's energy over the subject is at least this share of
+#: the median light's mean luminance over the subject ...
+DETECT_SHARE = 0.01
+#: ... and stands out by this many robust sigmas from the energies of all usable lights.
+DETECT_SIGMAS = 6.0
+#: A dead light keeps less than this share of what its neighbours predict, ...
+DEAD_SHARE = 1 / 3
+#: ... and is dark (a notch) over at least this share of the subject pixels they light.
+DEAD_COVER = 0.9
+#: An added light covering less than this share of the frame is a flare (spot, ghost), more
+#: is glare.
+FLARE_AREA = 0.15
+#: The background ring around the subject is this share of the thumbnail's size wide.
+RING_SHARE = 0.12
+#: A light darker than its neighbours predict is an occluder or dead only where at least this
+#: share of the subject reads under half of both lights of an opposite pair (a notch).
+MIN_NOTCH_SHARE = 0.02
+#: Above this median light spacing (degrees) a light's frame is not predicted from its
+#: neighbours (the clean function changes too much between them).
+MAX_PREDICT_SPACING_DEG = 10.0
 #: A bar light darkens at least this share of the subject below half its neighbours.
 MIN_BAR_SHARE = 0.05
 #: Above this median light spacing (degrees) a thin bar and the thin shadows that fall between
 #: two lights look alike, so the bar is not looked for.
 MAX_BAR_SPACING_DEG = 10.0
+#: Neighbours over which a light's energy is compared with the clean lights' nearby.
+LOCAL_LIGHTS = 24
+#: Opposite pairs used for each light's prediction (the nearest usable ones).
+PREDICT_PAIRS = 4
 
 
 def _robust_sigma(x: np.ndarray) -> float:
@@ -38,20 +75,13 @@ def _robust_sigma(x: np.ndarray) -> float:
 
 
 def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
-           mask: np.ndarray | None = None, rounds: int = 3) -> dict[str, np.ndarray]:
-    """Lights with lens flare or the phi bar, from frame thumbnails ``(n, h, w, 3)``.
+           mask: np.ndarray | None = None, rounds: int = 16) -> dict[str, np.ndarray]:
+    """Unusable lights and why, from frame thumbnails ``(n, h, w, 3)``.
 
     ``declared``: lights already known to be unusable (never used as references).
     ``mask``: the subject in thumbnail pixels, or None to derive it from the frames.
-    Returns ``{"flare": indices, "bar": indices}``.
-
-    flare: the background's median brightness, which ordinary lights leave at the dark level,
-    stands out from all lights' by 8 robust sigmas.
-    bar: a *notch*: the light is much darker (< 1/2) than two usable lights on opposite sides
-    of it (nearby on the sphere), over a large share of the subject. A cast shadow darkens a
-    pixel on one side of its edge only, so it does not make notches over the face; an occluder
-    in front of the lens does, for a thin curve of lights. Lights found in one round are left
-    out of the references in the next, so a bar several lights wide is found from its edges in.
+    Returns ``{"dead": indices, "flare": ..., "glare": ..., "occluder": ...}`` (disjoint, none
+    of them declared). See the module docstring for the tests.
     """
     n = len(basis)
     lum = np.tensordot(thumbs, LUMINANCE.astype(np.float32), axes=1)
@@ -61,42 +91,195 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         mean = np.median(Y[~bad], axis=0)
         mask = (mean > 0.05 * np.percentile(mean, 99)).reshape(thumbs.shape[1:3])
     subject = mask.reshape(-1)
-    background = ~_dilate(mask, 2).reshape(-1)
-    pairs = opposite_pairs(basis)
-    flare = np.zeros(n, bool)
+    out = {k: np.zeros(n, bool) for k in REASONS[1:]}
+    if not subject.any() or bad.all():
+        return {k: np.flatnonzero(v) for k, v in out.items()}
+    m = Y[:, subject].mean(axis=1)                                              # (n,)
+    level = float(np.median(m[~bad]))
+    floor = DETECT_SHARE * level
+    pairs = _pair_table(basis)
+    wide = _pair_table(basis, k=60, max_pairs=24)
+    nbr = basis.neighbours(min(LOCAL_LIGHTS, n - 1))[0]
+    # background ring around the subject: clean lights leave it at the per-pixel median
+    h, w = mask.shape
+    radius = max(1, int(round(RING_SHARE * max(h, w))))
+    ring = (_dilate(mask, radius) & ~_dilate(mask, 1)).reshape(-1)
+    bg = np.zeros(n)
+    if ring.sum() >= 8:
+        R = Y[:, ring]
+        bg = (R - np.median(R[~bad], axis=0)).mean(axis=1)
+    added = np.zeros(n, bool)
+    taken = np.zeros(n, bool)
+    spacing = float(np.degrees(np.median(basis.neighbours(1)[1])))
+    coarse = spacing > MAX_PREDICT_SPACING_DEG
+    if coarse:
+        log.info("light spacing %.1f deg: too coarse to predict a light from its neighbours; "
+                 "only glare over the background is looked for", spacing)
+    for _ in range(rounds):
+        usable = ~(bad | added | taken)
+        pred = _predict(m, pairs, usable)
+        e = m - pred                                                            # (n,)
+        ok = np.isfinite(e)
+        # the prediction's error grows with the light's level (the curvature of m): each
+        # light's energy is judged on the spread of e / max(level, m, pred) over all lights
+        scale = np.maximum(level, np.maximum(m, np.where(ok, pred, 0)))
+        r = np.where(ok, e / scale, 0.0)
+        ref = r[usable & ok]
+        sig = max(_robust_sigma(ref), 1e-12) if len(ref) > 8 else 0.0
+        med = float(np.median(ref)) if len(ref) else 0.0
+        # where the clean lights' own e spread (a rim of lights grazing the head), more so
+        sig = np.maximum(sig, _local_sigma(r, nbr, usable & ok))
+        new_add = ok & (e > floor) & (r - med > DETECT_SIGMAS * sig) & (not coarse)
+        # darker than predicted from the nearest usable lights further out (a wide
+        # occluder darkens a band of neighbouring lights), then held to a notch below
+        others = usable & ~new_add          # glare lights would make their neighbours dark
+        wide_e = m - _predict(m, wide, others)
+        new_take = np.isfinite(wide_e) & (-wide_e > floor) & (not coarse)
+        bref = bg[usable]
+        bsig = max(_robust_sigma(bref), 1e-12)
+        new_add |= (bg - np.median(bref) > max(floor, 2 * DETECT_SIGMAS * bsig))
+        new_add &= ~bad
+        new_take &= ~bad & ~new_add
+        # a shadow's terminator also makes a light darker than its neighbours' mean; an
+        # occluder or a dead light makes a notch, darker than both lights of a pair
+        cand = np.flatnonzero(new_take & ~taken)
+        if len(cand):
+            share, _ = _notch_share(Y[:, subject], wide, others, cand)
+            new_take[cand[share < MIN_NOTCH_SHARE]] = False
+        # a dark light lifts its neighbours above their prediction: lights taken away are
+        # settled first, lights added once no more are taken
+        if np.any(new_take & ~taken):
+            taken |= new_take
+            continue
+        if not np.any(new_add & ~added):
+            break
+        added |= new_add
+    pred = _predict(m, wide, ~(bad | added | taken))
+    pred = np.where(np.isfinite(pred), pred, m)
+    dead = taken & (m < DEAD_SHARE * pred)
+    if dead.any():   # dark over nearly all it should light: dead; over a band: an occluder
+        _, cover = _notch_share(Y[:, subject], wide, ~(bad | added | taken), np.flatnonzero(dead))
+        dead[np.flatnonzero(dead)[cover < DEAD_COVER]] = False
+    out["dead"] = dead
+    out["occluder"] = taken & ~dead
+    if added.any():
+        compact = _compact(Y, added, ~(bad | added | taken), basis, thumbs.shape[1:3])
+        out["flare"] = added & compact
+        out["glare"] = added & ~compact
+    return {k: np.flatnonzero(v) for k, v in out.items()}
+
+
+def _local_sigma(r: np.ndarray, nbr: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """Robust spread of ``r`` over each light's usable neighbours ``nbr (n, k)``."""
+    vals = np.where(usable[nbr], r[nbr], np.nan)
+    enough = np.count_nonzero(usable[nbr], axis=1) >= 6
+    out = np.zeros(len(r))
+    v = vals[enough]
+    med = np.nanmedian(v, axis=1, keepdims=True)
+    out[enough] = 1.4826 * np.nanmedian(np.abs(v - med), axis=1)
+    return out
+
+
+def _pair_table(basis: LightBasis, k: int = 24, max_pairs: int = 12) -> np.ndarray:
+    """``(n, P, 2)`` opposite neighbour pairs of each light, nearest first (-1: none)."""
+    table = opposite_pairs(basis, k=k, max_pairs=max_pairs)
+    P = max(1, max(len(t) for t in table))
+    out = np.full((len(table), P, 2), -1, int)
+    for i, t in enumerate(table):
+        if t:
+            out[i, :len(t)] = t
+    return out
+
+
+def _predict(m: np.ndarray, pairs: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """Each light's ``m`` as the median of its nearest :data:`PREDICT_PAIRS` usable opposite
+    pairs' means (NaN where it has none)."""
+    a, c = pairs[..., 0], pairs[..., 1]
+    valid = (a >= 0) & usable[np.maximum(a, 0)] & usable[np.maximum(c, 0)]
+    take = valid & (np.cumsum(valid, axis=1) <= PREDICT_PAIRS)
+    means = np.where(take, 0.5 * (m[np.maximum(a, 0)] + m[np.maximum(c, 0)]), np.nan)
+    out = np.full(len(m), np.nan)
+    has = take.any(axis=1)
+    out[has] = np.nanmedian(means[has], axis=1)
+    return out
+
+
+def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
+                 max_pairs: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """For each of ``lights``: the largest share, over its nearest usable opposite pairs
+    (a, c), of the lit subject pixels ``V (n, S)`` where the light reads under half of
+    min(V_a, V_c), and the share of those lit pixels that are in the notch for that pair."""
+    strong = 0.05 * np.percentile(V[usable], 99)
+    out = np.zeros(len(lights))
+    cover = np.zeros(len(lights))
+    for k, i in enumerate(lights):
+        a, c = pairs[i, :, 0], pairs[i, :, 1]
+        ok = (a >= 0) & usable[np.maximum(a, 0)] & usable[np.maximum(c, 0)]
+        a, c = a[ok][:max_pairs], c[ok][:max_pairs]
+        if len(a) == 0:
+            continue
+        ref = np.minimum(V[a], V[c])                                   # (p, S)
+        lit = ref > strong
+        notch = lit & (V[i] < 0.5 * ref)
+        counts = notch.sum(axis=1)
+        best = int(np.argmax(counts))
+        out[k] = float(counts[best] / max(V.shape[1], 1))
+        cover[k] = float(counts[best] / max(lit[best].sum(), 1))
+    return out, cover
+
+
+def _compact(Y: np.ndarray, added: np.ndarray, usable: np.ndarray, basis: LightBasis,
+             shape) -> np.ndarray:
+    """Whether each added light's excess over its nearest usable lights covers less than
+    :data:`FLARE_AREA` of the frame (a spot or a ghost) rather than much of it (glare)."""
+    out = np.zeros(len(Y), bool)
+    idx = np.flatnonzero(usable)
+    if len(idx) == 0:
+        return out
+    cos = basis.directions[added] @ basis.directions[idx].T
+    near = idx[np.argsort(-cos, axis=1)[:, :4]]
+    for i, nb in zip(np.flatnonzero(added), near):
+        excess = Y[i] - np.median(Y[nb], axis=0)
+        top = np.percentile(excess, 99.5)
+        if top <= 0:
+            continue
+        out[i] = np.mean(excess > 0.25 * top) < FLARE_AREA
+    return out
+
+
+def _bar_notches(V: np.ndarray, basis: LightBasis, bad: np.ndarray, rounds: int = 3) -> np.ndarray:
+    """The phi bar: lights in a *notch*, much darker (< 1/2) than two usable lights on
+    opposite sides of it (nearby on the sphere) over a large share of the subject ``V (n, S)``.
+    A cast shadow darkens a pixel on one side of its edge only, so it does not make notches
+    over the face; an occluder in front of the lens does, for a thin curve of lights."""
+    n = len(basis)
     bar = np.zeros(n, bool)
-    if background.any():
-        b = np.median(Y[:, background], axis=1)
-        ref = b[~bad]
-        level = np.median(ref) + 8 * max(_robust_sigma(ref), 1e-7)
-        bright = np.percentile(Y[:, subject], 90, axis=1) if subject.any() else b
-        flare = (b > level) & (b > 2e-3 * np.median(bright[~bad])) & ~bad
     spacing = float(np.degrees(np.median(basis.neighbours(1)[1])))
     if spacing > MAX_BAR_SPACING_DEG:
         log.info("light spacing %.1f deg: too coarse to tell a thin bar from thin shadows; "
                  "phi-bar detection skipped", spacing)
-    elif subject.any():
-        V = Y[:, subject]
-        strong_level = 0.05 * np.percentile(V, 99)
-        for _ in range(rounds):
-            usable = ~(bad | flare | bar)
-            share = np.zeros(n)   # share of the subject in a notch at light i
-            for i in range(n):
-                if not usable[i] and not bar[i]:
+        return bar
+    pairs = opposite_pairs(basis)
+    strong_level = 0.05 * np.percentile(V, 99)
+    for _ in range(rounds):
+        usable = ~(bad | bar)
+        share = np.zeros(n)   # share of the subject in a notch at light i
+        for i in range(n):
+            if not usable[i] and not bar[i]:
+                continue
+            for a, c in pairs[i]:
+                if not (usable[a] and usable[c]):
                     continue
-                for a, c in pairs[i]:
-                    if not (usable[a] and usable[c]):
-                        continue
-                    ref = np.minimum(V[a], V[c])
-                    notch = (ref > strong_level) & (V[i] < 0.5 * ref)
-                    share[i] = max(share[i], np.count_nonzero(notch) / len(ref))
-            scored = share[usable]
-            level = max(MIN_BAR_SHARE, np.median(scored) + 8 * _robust_sigma(scored))
-            new = _curves(basis, share, level) & ~bad & ~flare
-            if not np.any(new & ~bar):
-                break
-            bar |= new
-    return {"flare": np.flatnonzero(flare), "bar": np.flatnonzero(bar)}
+                ref = np.minimum(V[a], V[c])
+                notch = (ref > strong_level) & (V[i] < 0.5 * ref)
+                share[i] = max(share[i], np.count_nonzero(notch) / len(ref))
+        scored = share[usable]
+        level = max(MIN_BAR_SHARE, np.median(scored) + 8 * _robust_sigma(scored))
+        new = _curves(basis, share, level) & ~bad
+        if not np.any(new & ~bar):
+            break
+        bar |= new
+    return bar
 
 
 def _curves(basis: LightBasis, share: np.ndarray, level: float, min_lights: int = 3) -> np.ndarray:
@@ -147,9 +330,88 @@ def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
 
 # --- filling ---------------------------------------------------------------------------------
 
-def fill_matrix(basis: LightBasis, valid: np.ndarray, k: int = 4):
-    """How to fill each unusable light: ``(targets (m,), sources (m, k), weights (m, k))``,
-    an inverse-angular-distance blend of the ``k`` nearest usable lights."""
+#: Sectors around an unusable light, each giving its nearest usable lights to the fill, so
+#: that a large unusable region is filled from its whole rim, not its nearest side.
+FILL_SECTORS = 6
+FILL_PER_SECTOR = 2
+#: Usable lights considered for each fill (the nearest by angle).
+FILL_CANDIDATES = 48
+
+
+def fill_matrix(basis: LightBasis, valid: np.ndarray, k: int | None = None):
+    """How to fill each unusable light from usable lights only: ``(targets (m,), sources
+    (m, K), weights (m, K))``.
+
+    Sources: the :data:`FILL_PER_SECTOR` nearest usable lights in each of
+    :data:`FILL_SECTORS` sectors around the light (its tangent plane), so a large unusable
+    region is interpolated from its whole rim. Weights: interpolation on the sphere by a
+    polyharmonic spline (``phi(r) = r^3`` of the chord) with a linear term in the light's
+    direction, which reproduces a reflectance function that varies linearly with it; where that is ill-posed or overshoots (weights outside [-0.5, 1.5]),
+    the inverse-angular-distance blend of the same sources. ``k`` (the nearest-neighbour
+    blend of earlier versions) gives :func:`nearest_fill_matrix`'s ``k`` nearest instead."""
+    if k is not None:
+        return nearest_fill_matrix(basis, valid, k)
+    targets = np.flatnonzero(~valid)
+    K = FILL_SECTORS * FILL_PER_SECTOR
+    if len(targets) == 0 or not valid.any():
+        return targets, np.zeros((0, K), int), np.zeros((0, K))
+    usable = np.flatnonzero(valid)
+    d = basis.directions
+    cos = d[targets] @ d[usable].T                                         # (m, u)
+    c = min(FILL_CANDIDATES, len(usable))
+    order = np.argsort(-cos, axis=1)[:, :c]
+    sources = np.zeros((len(targets), K), int)
+    weights = np.zeros((len(targets), K))
+    for row, t in enumerate(targets):
+        cand = usable[order[row]]
+        e1, e2 = _tangent(d[t])
+        off = d[cand] - d[t]
+        sector = (np.floor((np.arctan2(off @ e2, off @ e1) + np.pi) / (2 * np.pi)
+                           * FILL_SECTORS).astype(int)) % FILL_SECTORS
+        picked = []
+        for s_ in range(FILL_SECTORS):
+            picked.extend(cand[sector == s_][:FILL_PER_SECTOR])   # cand is nearest first
+        picked = np.array(picked[:K] if picked else cand[:1], int)
+        w = _spline_weights(d[t], d[picked], e1, e2)
+        sources[row, :len(picked)] = picked
+        sources[row, len(picked):] = picked[0]
+        weights[row, :len(picked)] = w
+    return targets, sources, weights
+
+
+def _tangent(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
+def _spline_weights(t: np.ndarray, src: np.ndarray, e1, e2) -> np.ndarray:
+    """Weights of ``src (K, 3)`` that interpolate at ``t``: polyharmonic ``r^3`` plus a linear
+    term in the direction (t's tangent plane and its normal); the inverse-distance blend where that fails or overshoots."""
+    ang = np.arccos(np.clip(src @ t, -1, 1))
+    idw = 1.0 / np.maximum(ang, 1e-6)
+    idw /= idw.sum()
+    K = len(src)
+    if K < 6:
+        return idw
+    r = np.linalg.norm(src[:, None] - src[None], axis=-1) ** 3
+    P = np.stack([np.ones(K), (src - t) @ e1, (src - t) @ e2, (src - t) @ t], axis=1)
+    A = np.zeros((K + 4, K + 4))
+    A[:K, :K], A[:K, K:], A[K:, :K] = r, P, P.T
+    b = np.concatenate([np.linalg.norm(src - t, axis=1) ** 3, [1.0, 0.0, 0.0, 0.0]])
+    try:
+        w = np.linalg.solve(A, b)[:K]
+    except np.linalg.LinAlgError:
+        return idw
+    if not np.all(np.isfinite(w)) or w.min() < -0.5 or w.max() > 1.5:
+        return idw
+    return w
+
+
+def nearest_fill_matrix(basis: LightBasis, valid: np.ndarray, k: int = 4):
+    """The inverse-angular-distance blend of the ``k`` nearest usable lights (the fill of
+    earlier versions, kept as the benchmark's reference)."""
     targets = np.flatnonzero(~valid)
     if len(targets) == 0 or not valid.any():
         return targets, np.zeros((0, k), int), np.zeros((0, k))

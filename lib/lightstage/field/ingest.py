@@ -173,35 +173,98 @@ def subject_mask(layout: CameraLayout, cap: Capture | None = None) -> np.ndarray
 
 
 def unusable_lights(layout: CameraLayout, cap: Capture, thumbs: np.ndarray,
-                    mask: np.ndarray | None, detect: bool = True) -> tuple[dict, np.ndarray]:
-    """Lights to leave out of analysis: declared, flare and bar. Returns the flags and
+                    mask: np.ndarray | None, detect: bool = True,
+                    operator: dict | None = None) -> tuple[dict, np.ndarray]:
+    """Lights to leave out of analysis and why: declared, dead, flare, glare, occluder, and
+    the operator's choice (:func:`read_lights_file`), which wins: ``operator`` lights marked
+    unusable are flagged ``"operator"``, those marked usable are taken out of every other
+    reason (declared included) and listed under ``"operator_usable"``. Returns the flags and
     ``valid (n,)``."""
     spec = cap.camera(layout.camera)
     n = layout.n_lights
     thumb_mask = None if mask is None else _block_mean(
         mask.astype(np.float32)[..., None], layout.thumb_factor)[..., 0] > 0.5
+    forced_bad, forced_good = _operator_lights(operator, layout.camera, n)
     declared = np.zeros(n, bool)
     declared[list(spec.invalid_lights)] = True
-    flagged = {"declared": sorted(int(i) for i in spec.invalid_lights)}
+    declared &= ~forced_good
+    flagged = {"declared": np.flatnonzero(declared).tolist()}
     if detect:
-        found = artifacts.detect(thumbs, cap.basis, declared, thumb_mask)
-        flagged.update({k: v.tolist() for k, v in found.items()})
-        for kind, lights in found.items():
-            if len(lights):
-                log.info("camera %s: %s in %d light(s): %s", layout.camera, kind, len(lights),
-                         _ranges(lights))
-    valid = ~declared
-    for kind in ("flare", "bar"):
-        valid[flagged.get(kind, [])] = False
+        found = artifacts.detect(thumbs, cap.basis, declared | forced_bad, thumb_mask)
+        flagged.update({k: sorted(set(v.tolist()) - set(forced_good.nonzero()[0].tolist()))
+                        for k, v in found.items()})
+    if forced_bad.any() or forced_good.any():
+        flagged["operator"] = np.flatnonzero(forced_bad).tolist()
+        flagged["operator_usable"] = np.flatnonzero(forced_good).tolist()
+    for kind, lights in flagged.items():
+        if len(lights) and kind != "declared":
+            log.info("camera %s: %s: %d light(s): %s", layout.camera, kind, len(lights),
+                     _ranges(lights))
+    valid = np.ones(n, bool)
+    for kind, lights in flagged.items():
+        if kind != "operator_usable":
+            valid[lights] = False
     if not valid.any():
         raise CaptureError(cap.manifest_path, f"camera {layout.camera!r}: none of its {n} lights "
-                           f"is usable ({len(flagged['declared'])} declared invalid, "
-                           f"{len(flagged.get('flare', []))} with flare, "
-                           f"{len(flagged.get('bar', []))} with the phi bar); nothing to fill "
-                           "the others from")
-    log.info("camera %s: %d of %d lights usable; the others are filled from neighbours",
+                           "is usable (" + ", ".join(f"{len(v)} {k}" for k, v in flagged.items()
+                                                    if k != "operator_usable")
+                           + "); nothing to fill the others from")
+    log.info("camera %s: %d of %d lights usable; the others are filled from usable neighbours",
              layout.camera, int(valid.sum()), n)
     return flagged, valid
+
+
+def read_lights_file(path) -> dict:
+    """The operator's choice of lights (``ingest --lights-file``), a JSON file::
+
+        {"unusable": {"left": [12, 13], "*": [40]}, "usable": {"right": [7]}}
+
+    camera name (or ``"*"``: every camera) -> light indices; either key may be left out. A
+    light both usable and unusable for one camera is an error, as are a missing file, bad
+    JSON, unknown keys and indices that are not integers (a :class:`LightstageError` naming
+    the file)."""
+    import json
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise LightstageError(path, "--lights-file: not found") from None
+    except (OSError, ValueError) as e:
+        raise LightstageError(path, f"--lights-file: not readable JSON ({e})") from None
+    if not isinstance(data, dict) or set(data) - {"usable", "unusable"}:
+        raise LightstageError(path, "--lights-file: expected an object with 'usable' and/or "
+                              "'unusable' (camera -> light indices)")
+    out = {}
+    for key in ("usable", "unusable"):
+        per = data.get(key, {})
+        if not isinstance(per, dict) or not all(
+                isinstance(v, list) and all(isinstance(i, int) and not isinstance(i, bool)
+                                            and i >= 0 for i in v) for v in per.values()):
+            raise LightstageError(path, f"--lights-file: {key!r} must map camera names to "
+                                  "lists of non-negative light indices")
+        out[key] = {str(c): sorted(set(v)) for c, v in per.items()}
+    for cam in set(out["usable"]) | set(out["unusable"]) | {"*"}:
+        both = (set(out["usable"].get(cam, [])) | set(out["usable"].get("*", []))) & \
+               (set(out["unusable"].get(cam, [])) | set(out["unusable"].get("*", [])))
+        if both and (cam in out["usable"] or cam in out["unusable"]):
+            raise LightstageError(path, f"--lights-file: light(s) {sorted(both)} marked both "
+                                  f"usable and unusable for camera {cam!r}")
+    out["path"] = str(path)
+    return out
+
+
+def _operator_lights(operator: dict | None, camera: str, n: int):
+    bad, good = np.zeros(n, bool), np.zeros(n, bool)
+    if not operator:
+        return bad, good
+    for key, arr in (("unusable", bad), ("usable", good)):
+        for cam in ("*", camera):
+            for i in operator.get(key, {}).get(cam, []):
+                if i >= n:
+                    raise LightstageError(operator.get("path"), f"--lights-file: light {i} "
+                                          f"of camera {camera!r}: the capture has {n} lights")
+                arr[i] = True
+    return bad, good
 
 
 def mask_threshold(thumbs: np.ndarray, valid: np.ndarray) -> float:

@@ -1,0 +1,191 @@
+"""Artifact families (issue 17 items 1-3): detection recall and false positives, and the error
+of the filled lights against the truth, per family over many seeded draws at 64 x 48 with the
+paper's full 64 x 32 = 2048-light grid.
+
+Each draw: one family drawn from its seed (simulate.artifacts.draw_family) on the clean frames
+of the virtual stage (rendered once per camera), through the simulator's own sensor model
+(simulate.artifacts.degrade: flat field, black level, noise, clipping, exposure passes), then
+decoded in memory as ingest decodes (dark frame subtracted, flat field and exposure divided,
+unclipped passes merged, declared LED intensity divided out; the 16-bit quantisation and the
+lens distortion are left out) and given to ingest's own detection and fill
+(field.artifacts.detect, fill_matrix). At 64 x 48 the thumbnails ingest detects on are the
+frames themselves.
+
+Figures: recall over the truly unusable lights (truth: artifact energy over the subject >= 2%
+of the median light's level), false positives over the clean lights (< 0.5%) as a share of all
+2048 lights, and the RMS error over the subject of the filled lights against the clean truth,
+as a share of the median light's level, for the spline fill and the nearest-neighbour blend of
+earlier versions on the same flagged lights: the median and the worst 5% of draws.
+
+``LIGHTSTAGE_BENCH_ARTIFACT_DRAWS`` (default 50) and ``LIGHTSTAGE_BENCH_ARTIFACT_SEED`` (the
+first seed, default 1000; seeds below 1000 were used while developing) set the draws.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from lightstage.core.colour import LUMINANCE
+from lightstage.field import artifacts as fa
+from lightstage.simulate import artifacts as sa
+from lightstage.simulate.render import sample_camera
+from lightstage.simulate.scene import Scene
+from lightstage.simulate.stage import (CameraPlacement, SimulationOptions, make_basis,
+                                       make_camera, scene_description)
+from lightstage.simulate.truth import render_frames
+
+SIZE = (64, 48)
+CAMERAS = (CameraPlacement("left", -30.0), CameraPlacement("right", 30.0))
+
+
+def clean_stage(work):
+    """The clean frames ``(n, H, W, 3)`` and subject masks of both cameras, rendered once."""
+    opts = SimulationOptions(out=work / "unused", size=SIZE)
+    basis = make_basis(opts)
+    scene = Scene(scene_description(opts))
+    out = []
+    for p in CAMERAS:
+        cam = make_camera(p, opts)
+        cache = work / f"clean_{p.name}_{SIZE[0]}x{SIZE[1]}.npy"
+        if cache.exists():
+            frames = np.load(cache)
+        else:
+            frames = render_frames(scene, cam, basis, np.arange(len(basis)))
+            np.save(cache, frames)
+        sample = sample_camera(scene, cam)
+        subject = sample.to_image(np.ones(len(sample), np.float32)).reshape(SIZE[::-1]) > 0
+        out.append((cam, frames, subject))
+    return basis, out
+
+
+def one_draw(family, seed, basis, cam, clean, subject):
+    """Detection and fill of one seeded draw; returns a dict of figures."""
+    rng = np.random.default_rng(seed)
+    n = len(basis)
+    stops = [0.0]
+    gain = 3.0
+    draw_stops = sa.draw_family(family, basis, cam, np.random.default_rng(seed)).stops
+    if draw_stops:
+        stops, gain = sorted(draw_stops, reverse=True), 6.0
+    arts = sa.camera_artifacts(basis, cam, rng, gain, [family])
+    arts.set_subject(subject, n)
+    intensity = sa.light_intensity(n, rng)
+    color = np.ones(3)
+    dark = arts.dark if arts.dark_declared else 0.0
+    frames = np.zeros_like(clean)
+    for i in range(n):
+        total = np.zeros(clean.shape[1:])
+        weight = np.zeros(clean.shape[1:3] + (1,))
+        shortest = None
+        for stop, values in sa.degrade(cam, i, clean[i], color, intensity[i], arts, stops, rng):
+            est = (values - dark) / arts.flat[..., None] / 2.0 ** stop
+            ok = ~np.any(values >= 1.0, axis=-1, keepdims=True)
+            total += ok * 2.0 ** stop * est
+            weight += ok * 2.0 ** stop
+            if shortest is None or stop < shortest[0]:
+                shortest = (stop, est)
+        merged = total / np.maximum(weight, 1e-30)
+        none = weight[..., 0] == 0
+        merged[none] = shortest[1][none]
+        frames[i] = merged / intensity[i]
+    truth = arts.truth
+    unusable = np.array(sorted(truth.unusable()), int)
+    clean_set = truth.clean()
+    t0 = time.perf_counter()
+    found = fa.detect(frames, basis, np.zeros(n, bool), subject)
+    seconds = time.perf_counter() - t0
+    flagged = np.zeros(n, bool)
+    for v in found.values():
+        flagged[v] = True
+    res = {"unusable": len(unusable), "seconds": seconds,
+           "recall": float(flagged[unusable].mean()) if len(unusable) else np.nan,
+           "fp": float(np.count_nonzero(flagged[clean_set])) / n,
+           "reasons_ok": _reasons_ok(found, truth.unusable()),
+           "fp_lights": {k: sorted(set(v.tolist()) & set(clean_set.tolist()))
+                         for k, v in found.items()}}
+    if os.environ.get("LIGHTSTAGE_BENCH_ARTIFACT_DEBUG"):
+        np.save(f"/tmp/d/frames_{family}_{seed}.npy", frames)
+        missed = sorted(set(unusable.tolist()) - set(np.flatnonzero(flagged).tolist()))
+        print(family, seed, "missed", [(i, truth.unusable()[i], round(truth.energy[i] / truth.reference, 3)) for i in missed],
+              "fp", res["fp_lights"])
+    level = truth.reference
+    F = frames[:, subject].transpose(1, 0, 2).copy()                  # (P, n, 3)
+    C = clean[:, subject].transpose(1, 0, 2)
+    for name, matrix in (("fill", fa.fill_matrix(basis, ~flagged)),
+                         ("nearest", fa.nearest_fill_matrix(basis, ~flagged))):
+        targets = matrix[0]
+        if len(targets) == 0:
+            res[name] = np.nan
+            continue
+        filled = fa.apply_fill(F.copy(), matrix)
+        err = (filled[:, targets] - C[:, targets]) @ LUMINANCE
+        res[name] = float(np.sqrt(np.mean(err ** 2) / max(np.mean((C[:, targets] @ LUMINANCE)
+                                                                  ** 2), 1e-30)))
+    return res
+
+
+def _reasons_ok(found, truth_reasons) -> float:
+    """Share of the truly unusable lights found that were given the true reason."""
+    given = {int(i): k for k, v in found.items() for i in v}
+    hits = [i for i in truth_reasons if i in given]
+    if not hits:
+        return np.nan
+    return float(np.mean([given[i] in truth_reasons[i].split("+") for i in hits]))
+
+
+def _stats(values):
+    v = np.asarray([x for x in values if np.isfinite(x)])
+    if len(v) == 0:
+        return np.nan, np.nan, 0
+    return float(np.median(v)), v, len(v)
+
+
+def run(work, report, families=None, draws=None, first_seed=None):
+    draws = draws or int(os.environ.get("LIGHTSTAGE_BENCH_ARTIFACT_DRAWS", 50))
+    first_seed = first_seed if first_seed is not None else int(
+        os.environ.get("LIGHTSTAGE_BENCH_ARTIFACT_SEED", 1000))
+    basis, cams = clean_stage(work)
+    for family in families or list(sa.FAMILIES):
+        rows = []
+        for k in range(draws):
+            cam, clean, subject = cams[k % len(cams)]
+            rows.append(one_draw(family, first_seed + k, basis, cam, clean, subject))
+        tag = f"{family} ({draws} draws, seeds {first_seed}-{first_seed + draws - 1})"
+        rec = [r["recall"] for r in rows]
+        med, v, m = _stats(rec)
+        if m:
+            report.add(f"{tag}: recall median", med)
+            report.add(f"  recall worst 5% (5th percentile)", float(np.percentile(v, 5)))
+            report.add(f"  draws with unusable lights / mean count", f"{m} / "
+                       f"{np.mean([r['unusable'] for r in rows]):.1f}")
+            _, rv, rm = _stats([r["reasons_ok"] for r in rows])
+            if rm:
+                report.add(f"  right reason (mean share of lights found)", float(np.mean(rv)))
+        else:
+            report.add(f"{tag}: no unusable lights in truth", "-")
+        fp = np.array([r["fp"] for r in rows])
+        report.add(f"  false positives median (share of {len(basis)} lights)",
+                   float(np.median(fp)))
+        report.add(f"  false positives worst 5% (95th percentile)", float(np.percentile(fp, 95)))
+        for name, label in (("fill", "spline fill"), ("nearest", "nearest blend")):
+            med, v, m = _stats([r[name] for r in rows])
+            if m:
+                report.add(f"  {label} relative RMS error: median", med)
+                report.add(f"  {label}: worst 5% (95th percentile)", float(np.percentile(v, 95)))
+        report.add("  detect seconds per draw (median)",
+                   float(np.median([r["seconds"] for r in rows])), "s")
+
+
+if __name__ == "__main__":
+    import sys
+    from pathlib import Path
+    from lightstage_tools.bench import Report
+    fams = sys.argv[1].split(",") if len(sys.argv) > 1 else None
+    nd = int(sys.argv[2]) if len(sys.argv) > 2 else 6
+    seed = int(sys.argv[3]) if len(sys.argv) > 3 else 0
+    w = Path("out/bench/artifacts")
+    w.mkdir(parents=True, exist_ok=True)
+    run(w, Report(), fams, nd, seed)
