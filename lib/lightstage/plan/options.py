@@ -39,6 +39,9 @@ class PlanOptions:
                         type=int)
     detect_artifacts: bool = _option(True, (INGEST,), "do not look for lens flare and the phi "
                                      "bar (only the declared lights)", flag="--no-detect")
+    lights_file: Path | None = _option(None, (INGEST,), "JSON of lights the operator marks "
+                                       "unusable or usable per camera; their choice wins "
+                                       "(see docs/artifacts.md)", type=Path)
     threads: int = _option(max(1, min(4, os.cpu_count() or 1)), (INGEST,),
                            "frame-decoding threads per task", type=int)
     batch: int = _option(64, (INGEST,), "lights decoded per task", type=int)
@@ -107,6 +110,10 @@ class PlanOptions:
                 raise LightstageError(env, "--preview-env: not found" if not env.exists()
                                       else "--preview-env: not a file")
             imageio.image_info(env, LightstageError)       # unreadable: exit 2 naming it
+        if self.lights_file is not None:
+            from lightstage.field.ingest import read_lights_file
+            self.lights_file = Path(self.lights_file).resolve()
+            read_lights_file(self.lights_file)            # a bad file: exit 2 naming it
         self.analysis.backend = self.backend
         return self
 

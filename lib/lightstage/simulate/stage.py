@@ -77,6 +77,8 @@ class SimulationOptions:
         CameraPlacement("left", -30.0), CameraPlacement("right", 30.0)])
     light_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
     artifacts: bool = False
+    #: seeded artifact families (simulate.artifacts.FAMILIES) instead of the fixed set
+    artifact_families: list[str] | None = None
     exposures: list[float] | None = None      # stops, e.g. [-3, 0]
     seed: int = 0
     encoding: str | None = None               # linear | srgb (default: srgb with artifacts)
@@ -253,7 +255,8 @@ def _render_camera(scene, cam: Camera, basis, color, intensity, options, rng, tm
 def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp, stops, ext,
                           encoding, gain, encoders, pending):
     (tmp / cam.name).mkdir()
-    arts = art.camera_artifacts(basis, cam, rng, gain) if options.artifacts else None
+    arts = (art.camera_artifacts(basis, cam, rng, gain, options.artifact_families)
+            if options.artifacts else None)
     # the ideal (undistorted) camera gives the truth; a distorting lens sees other rays
     ideal = sample_camera(scene, cam)
     if arts is not None:
@@ -272,6 +275,8 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
     for name, img in truth_maps(scene, ideal).items():
         imageio.write_image(truth_dir / f"{name}.exr", img)
     subject = seen.to_image(np.ones(len(seen), np.float32))
+    if arts is not None:
+        arts.set_subject(subject, len(basis))
     imageio.write_png(tmp / cam.name / "mask.png", subject)
     entry = cam.to_dict()
     entry["encoding"] = encoding
@@ -284,9 +289,11 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
     if arts is not None:
         entry["distortion"] = arts.distortion.tolist()
         imageio.write_image(tmp / cam.name / "flatfield.exr", arts.flat)
-        imageio.write_image(tmp / cam.name / "dark.png", art.srgb_encode(arts.dark), dtype="uint16")
         entry["flat_field"] = f"{cam.name}/flatfield.exr"
-        entry["dark_frame"] = f"{cam.name}/dark.png"
+        if arts.dark_declared:
+            imageio.write_image(tmp / cam.name / "dark.png", art.srgb_encode(arts.dark),
+                                dtype="uint16")
+            entry["dark_frame"] = f"{cam.name}/dark.png"
         entry["invalid_lights"] = arts.dead_lights
     # reflectance functions of a sparse pixel lattice, for the fig. 3 mosaic
     lattice = _mosaic_lattice(ideal)
@@ -351,6 +358,8 @@ def _render_camera_frames(scene, cam, basis, color, intensity, options, rng, tmp
         # others darken only background or unlit skin, which changes nothing)
         truth_art = {"flare": arts.flare_lights.tolist(), "bar": sorted(bar_hides),
                      "bar_all": arts.bar_lights.tolist(), "dead": arts.dead_lights}
+        truth_art.update(arts.truth_dict())
+        arts.write_signal(truth_dir)
     if options.matte:
         _write_matte_patterns(tmp, cam, escapes, options, ext, encoding, gain, flat, arts)
     mosaic = pictures.reflectance_mosaic(functions, _lattice_shape(ideal), basis, cam)
@@ -367,7 +376,8 @@ def _write_polarized(encoders, tmp, cam, i, kind, radiance, color, intensity, fl
         if ext != "exr":
             sensor = np.clip(sensor, 0, 1)
     else:
-        sensor = next(_degrade(cam, i, radiance, color, intensity, arts, [0.0], rng))[1]
+        sensor = next(art.degrade(cam, i, radiance, color, intensity, arts, [0.0], rng,
+                                  record=False))[1]
     if encode is not None:
         sensor = encode(sensor)
     return [encoders.submit(imageio.write_image, path, sensor,
@@ -412,17 +422,7 @@ def _write_pass(tmp, cam_name, light, stop, codes, ext, encode):
 
 def _degrade(cam, i, frame, color, intensity, arts, stops, rng):
     """The linear sensor values, clipped, of light ``i``'s frame in each exposure pass."""
-    radiance = frame * color * intensity
-    if arts.flare[i] > 0:
-        radiance = radiance + art.flare_image(cam, float(arts.flare[i]))
-    hit = np.flatnonzero(arts.bar_lights == i)
-    if len(hit):
-        radiance = radiance * art.bar_image(cam, float(arts.bar_offset[hit[0]]))
-    if i in arts.dead_lights:
-        radiance = radiance * 0.0
-    for stop in stops:
-        linear = (2.0 ** stop) * arts.flat[..., None] * radiance + arts.dark
-        yield stop, np.clip(art.sensor_noise(linear, rng), 0, 1)
+    yield from art.degrade(cam, i, frame, color, intensity, arts, stops, rng)
 
 
 def _lattice(sample: SurfaceSample, rows: int = 14) -> tuple[np.ndarray, np.ndarray]:
