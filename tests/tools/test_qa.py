@@ -106,6 +106,9 @@ def test_qa_report_names_every_flagged_light_with_its_reason(art_capture, tmp_pa
         noise = got["noise_floor"]
         assert noise["source"] == "dark frame" and all(s > 0 for s in noise["sigma"])
         assert got["passes"] and got["passes"][0]["lights_measured"] == len(field.basis)
+        # the LEDs' spread left after the declared calibration: small, as declared exactly
+        led = got["led_residual_spread"]
+        assert led["lights"] > 20 and all(led[c] < 0.02 for c in ("B/G", "R/G"))
     assert (report / "contact_sheet.png").is_file()
     assert "LED intensity spread" in page and "What was filled" in page
     # the spread shown is the manifest's

@@ -51,6 +51,8 @@ KIND = "qa-report"
 FORMAT = 1
 #: Lights whose passes are measured for a report made from a field (every light from a capture).
 FIELD_SAMPLE_LIGHTS = 64
+#: Subject tiles of a field read to measure the LEDs' residual spread (a report from a field).
+FIELD_SAMPLE_TILES = 16
 #: Light-map colours per reason (others: :data:`OTHER_COLOUR`); usable lights are grey.
 REASON_COLOURS = {"declared": (0.55, 0.25, 0.95), "dead": (0.1, 0.1, 0.1),
                   "flare": (1.0, 0.85, 0.1), "glare": (1.0, 0.5, 0.0),
@@ -73,6 +75,7 @@ class CameraQA:
     clipped_every_pass: int | None     # pixels clipped in every pass (None: not counted)
     filled: list                       # (light, [source lights], [weights])
     model: object = None               # the Camera (its azimuth centres the light map)
+    led_residual: dict | None = None   # measured_spread() of the calibrated frames
 
     def reasons(self) -> dict[int, list[str]]:
         """light -> its reasons, for every flagged light."""
@@ -122,6 +125,40 @@ def _pass_figures(decoder: FrameDecoder, measured: str) -> list[dict]:
     return out
 
 
+def measured_spread(means: np.ndarray, basis: LightBasis, valid: np.ndarray, k: int = 8) -> dict:
+    """What is left of the LEDs' spread after the declared calibration, measured on the
+    calibrated frames: each usable lit light's mean over the subject ``means (n, 3)`` against
+    the mean of its ``k`` nearest usable neighbours (the clean value varies smoothly over the
+    sphere). Per channel the robust (1.4826 MAD) relative spread of ``m_i / prediction``, and
+    the colour spread (B/G and R/G), in which the shading, common to the channels, cancels."""
+    nbr, _ = basis.neighbours(min(k, len(basis) - 1))
+    lum = means @ LUMINANCE
+    use = valid.astype(float)
+    w = use[nbr]
+    pred = np.einsum("nk,nkc->nc", w, means[nbr]) / np.maximum(w.sum(axis=1), 1)[:, None]
+    lit = valid & (w.sum(axis=1) >= 3) & (lum > 0.05 * np.median(lum[valid])) & \
+        np.all(pred > 0, axis=1)
+    if lit.sum() < 8:
+        return {"lights": int(lit.sum())}
+    ratio = means[lit] / pred[lit]
+
+    def spread(x):
+        return float(1.4826 * np.median(np.abs(x - np.median(x))))
+
+    out = {"lights": int(lit.sum())}
+    out.update({c: spread(ratio[:, q]) for q, c in enumerate("RGB")})
+    out["B/G"] = spread(ratio[:, 2] / ratio[:, 1])
+    out["R/G"] = spread(ratio[:, 0] / ratio[:, 1])
+    return out
+
+
+def _subject_means(frames: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """``(n, 3)`` mean of each frame ``(n, h, w, 3)`` over ``mask`` (all pixels if None)."""
+    if mask is None or not mask.any():
+        return frames.reshape(len(frames), -1, 3).mean(axis=1)
+    return frames[:, mask].mean(axis=1)
+
+
 def _filled(basis: LightBasis, valid: np.ndarray) -> list:
     targets, sources, weights = artifacts.fill_matrix(basis, valid)
     return [(int(t), [int(s) for s in src], [round(float(w), 4) for w in wts])
@@ -157,12 +194,15 @@ def from_capture(cap: Capture | str | Path, threads: int = 1, detect: bool = Tru
             list(jobs)
         flagged, valid = ingest.unusable_lights(layout, cap, thumbs, decoder.mask, detect)
         floor = decoder.noise_floor
+        thumb_mask = None if decoder.mask is None else ingest._block_mean(
+            decoder.mask.astype(np.float32)[..., None], layout.thumb_factor)[..., 0] > 0.5
         qa.cameras.append(CameraQA(
             spec.name, {k: sorted(int(v) for v in vs) for k, vs in flagged.items()}, valid,
             sheet, _pass_figures(decoder, "every light"),
             None if floor is None else floor.summary(),
             decoder.clipped_pixels if len(cap.exposures) > 1 else None,
-            _filled(cap.basis, valid), spec.camera))
+            _filled(cap.basis, valid), spec.camera,
+            measured_spread(_subject_means(thumbs, thumb_mask), cap.basis, valid)))
     return qa
 
 
@@ -196,6 +236,15 @@ def from_field(field_path, capture=None) -> CaptureQA:
             for tile in field.tiles(name):
                 img[tile.y0:tile.y1, tile.x0:tile.x1] = field.read_tile(name, tile)[:, :, light]
             sheet[int(light)] = img
+        mask = field.mask(name)
+        tiles = [t for t in field.tiles(name) if mask[t.slices].any()]
+        tiles = [tiles[i] for i in np.unique(np.linspace(0, len(tiles) - 1, min(
+            len(tiles), FIELD_SAMPLE_TILES)).astype(int))] if tiles else []
+        sums, count = np.zeros((n, 3)), 0
+        for tile in tiles:
+            m = mask[tile.slices]
+            sums += field.read_tile(name, tile)[m].sum(axis=0)
+            count += int(m.sum())
         decoder = FrameDecoder(cap, spec)
         for light in sample:
             decoder.frame(int(light))
@@ -204,7 +253,8 @@ def from_field(field_path, capture=None) -> CaptureQA:
         qa.cameras.append(CameraQA(
             name, flagged, valid, sheet, _pass_figures(decoder, f"{len(sample)} lights"),
             None if floor is None else floor.summary(), attrs.get("clipped_pixels"),
-            _filled(field.basis, valid), cam))
+            _filled(field.basis, valid), cam,
+            measured_spread(sums / max(count, 1), field.basis, valid) if count else None))
     return qa
 
 
@@ -253,6 +303,7 @@ def report_data(qa: CaptureQA) -> dict:
                                for l, r in cam.reasons().items()],
             "passes": cam.passes, "noise_floor": cam.noise,
             "pixels_clipped_in_every_pass": cam.clipped_every_pass,
+            "led_residual_spread": cam.led_residual,
             "filled": [{"light": t, "from": s, "weights": w} for t, s, w in cam.filled]})
     return {"subject": qa.subject, "source": qa.source, "lights": len(qa.basis),
             "grid": list(qa.basis.grid) if qa.basis.grid else None,
@@ -305,6 +356,7 @@ def report_html(qa: CaptureQA, data: dict) -> str:
                   "<p>Pixels clipped in every pass: "
                   f"{e(_fmt(cam.clipped_every_pass))}.</p>",
                   _noise_text(cam.noise),
+                  _led_text(cam.led_residual),
                   f"<h3>What was filled</h3><p>{len(cam.filled)} light(s) filled for relighting"
                   " from their usable neighbours (analysis ignores them).</p>",
                   _table(["light", "from lights", "weights"],
@@ -322,6 +374,16 @@ def _noise_text(noise: dict | None) -> str:
     return (f"<p>Noise floor (from the {html.escape(noise['source'])}), linear sensor units, "
             "removed at ingest:</p>" +
             _table(["channel", "read noise sigma", "black level", "black / sigma"], rows))
+
+
+def _led_text(led: dict | None) -> str:
+    if not led or "R" not in led:
+        return "<p>LED spread left after calibration: not measured (too few lit lights).</p>"
+    keys = ["R", "G", "B", "B/G", "R/G"]
+    return ("<p>LED spread left after the declared calibration, measured on the frames "
+            f"({led['lights']} lit lights, each against its usable neighbours; robust relative "
+            "s.d.; the colour ratios are free of shading):</p>" +
+            _table(keys, [[led[k] for k in keys]]))
 
 
 def _grid_text(basis: LightBasis) -> str:
