@@ -47,8 +47,8 @@ from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
-    CHUNK_BYTES, build_slope, build_specular, light_lookup, reduce_operator, relight_reduced,
-    shift_factor,
+    CHUNK_BYTES, REDUCED_RANK, SLOPE_RANK, build_slope, build_specular, light_lookup,
+    reduce_operator, relight_reduced, shift_factor,
 )
 from lightstage.render.usdlights import LightRig
 
@@ -404,7 +404,7 @@ class Renderer:
             return build_specular(S, lit, no[sl], v0o[sl], vno[sl], fa.basis, fa.eta, fa.lut)
 
         return _through_operator(entry, "specular_op", _tile_of(fa, ro, qo), 8 * n, build,
-                                 lambda op: relight_reduced(op, fa.light_map))
+                                 lambda op: relight_reduced(op, fa.light_map), REDUCED_RANK)
 
     def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The chroma-shift slopes of the entry's texels under the asset's lighting, from the
@@ -428,7 +428,7 @@ class Renderer:
 
         cache[ro[idx], qo[idx]] = _through_operator(
             entry, "slope_op", _tile_of(fa, ro[idx], qo[idx]), 24 * n, build,
-            lambda op: relight_reduced(op, fa.light_map), keep)
+            lambda op: relight_reduced(op, fa.light_map), SLOPE_RANK, keep)
         done[ro[idx], qo[idx]] = True
         return cache[ro, qo]
 
@@ -440,16 +440,16 @@ def _tile_of(fa: FaceAsset, rows, cols) -> np.ndarray:
 
 
 def _through_operator(entry: dict, name: str, tiles: np.ndarray, chunk_bytes: int,
-                      build, relight, keep: bool = True) -> np.ndarray:
+                      build, relight, rank: int, keep: bool = True) -> np.ndarray:
     """``(m, 3)``: ``relight`` applied to the reduced operator on the lighting of ``m``
     texels whose groups are ``tiles (m,)`` (runs of equal values). A kept one
     (``entry[name]``: its chunks' slices and :class:`.shading.ReducedOperator`) is used as it
     is; else ``build(slice)`` makes the dense operator for chunks of whole groups (a group
     split where it alone is over the chunk) whose operator and inputs (``chunk_bytes`` a
-    texel) fit :data:`.shading.CHUNK_BYTES`, each reduced, relit and, when ``keep``, kept in
-    ``entry`` (memory: one dense chunk while it is built; the reduced forms after). Every
-    frame goes through the reduced form, so a view's pixels do not depend on what the
-    renderer kept."""
+    texel) fit :data:`.shading.CHUNK_BYTES`, each reduced (at most ``rank`` directions a
+    group), relit and, when ``keep``, kept in ``entry`` (memory: one dense chunk while it is
+    built; the reduced forms after). Every frame goes through the reduced form, so a view's
+    pixels do not depend on what the renderer kept."""
     m = len(tiles)
     out = np.empty((m, 3))
     if name in entry:
@@ -458,7 +458,7 @@ def _through_operator(entry: dict, name: str, tiles: np.ndarray, chunk_bytes: in
         return out
     kept = []
     for sl, groups in _grouped_chunks(tiles, max(1, CHUNK_BYTES // chunk_bytes)):
-        op = reduce_operator(build(sl), groups)
+        op = reduce_operator(build(sl), groups, rank)
         out[sl] = relight(op)
         kept.append((sl, op))
     if keep:

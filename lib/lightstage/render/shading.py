@@ -285,8 +285,11 @@ def relight_resynthesized(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: Ligh
 
 
 # -- reduced operators (lighting-independent, memory texels x rank + groups x rank x lights) ------
-#: The most singular directions a group of a reduced operator keeps (:func:`reduce_operator`).
+#: The most singular directions a group of a reduced operator keeps (:func:`reduce_operator`):
+#: the specular lobes, and the chroma-shift slopes (smooth in the light, and scaled by the
+#: small :func:`shift_factor`, so that few directions are plenty).
 REDUCED_RANK = 48
+SLOPE_RANK = 16
 #: A group keeps the fewest directions whose discarded part of its operator is at most this
 #: fraction of the whole (Frobenius norm).
 REDUCED_ERROR = 0.02
@@ -342,8 +345,14 @@ def reduce_operator(op: np.ndarray, groups, rank: int = REDUCED_RANK,
         if total <= 0.0:
             out.append((a, b, np.zeros((0, n), np.float32)))
             continue
-        V = principal_axes(X, min(rank, n), REDUCED_OVERSAMPLE, REDUCED_ITERATIONS)
-        C = X @ V.T                                              # (P m, rank)
+        # on the lights where the group's operator is not 0 (its lobes' union, unshadowed)
+        support = np.flatnonzero(np.any(X != 0, axis=0))
+        Xs = np.ascontiguousarray(X[:, support])
+        Vs = principal_axes(Xs, min(rank, len(support)), REDUCED_OVERSAMPLE,
+                            REDUCED_ITERATIONS)
+        C = Xs @ Vs.T                                            # (P m, rank)
+        V = np.zeros((len(Vs), n), np.float32)
+        V[:, support] = Vs
         energy = np.einsum("ij,ij->j", C, C, dtype=np.float64)  # sigma_j^2, decreasing
         kept = np.cumsum(energy)
         r = int(np.searchsorted(kept, (1.0 - tolerance ** 2) * total)) + 1
@@ -351,7 +360,8 @@ def reduce_operator(op: np.ndarray, groups, rank: int = REDUCED_RANK,
         worst = max(worst, float(np.sqrt(max(total - kept[r - 1], 0.0) / total)))
         out.append((a, b, np.ascontiguousarray(V[:r])))
         U[:, a:b, :r] = C[:, :r].reshape(P, b - a, r)
-    return ReducedOperator(out, U, worst)
+    used = max([len(V) for _, _, V in out] + [1])
+    return ReducedOperator(out, np.ascontiguousarray(U[:, :, :used]), worst)
 
 
 def relight_reduced(op: ReducedOperator, light_map: np.ndarray, s_rgb=None) -> np.ndarray:
