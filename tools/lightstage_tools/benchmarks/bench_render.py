@@ -1,7 +1,10 @@
 """New viewpoints: seconds per 720 x 480 frame of `lightstage render`'s renderer, the first
 frame (asset loaded, lighting projected, every visible texel resynthesised) and after a camera
 move (the renderer's caches kept: only view-dependent work redone), and after turning the
-dome. The asset is the compression benchmark's (64 x 32 grid, two cameras at 160 x 120).
+dome or changing the exposure at a kept view (through the view's reduced operators,
+:func:`lightstage.render.shading.reduce_operator`), with the memory those operators keep and
+the process's peak resident size. The asset is the compression benchmark's (64 x 32 grid,
+two cameras at 160 x 120).
 
 And the render at the capture cameras against relighting the field (:func:`capture_camera`),
 of the asset published at the defaults from the benchmark capture at 160 x 120 and at the
@@ -19,6 +22,15 @@ RES = (720, 480)
 
 
 def run(work: Path, report):
+    from .bench_view import prepared_asset
+    new_view_figures(prepared_asset(work.parent / "compress"), report)
+    from .bench_compress import PAPER_SIZE
+    capture_camera(work.parent / "compress", report)
+    capture_camera(work.parent / "compress", report, size=PAPER_SIZE)
+
+
+def new_view_figures(asset: Path, report, azimuth: float = 0.0) -> None:
+    """The new-view rows (the module doc) for ``asset``, the first view at ``azimuth``."""
     from lightstage.asset import plugin_path
     plugin_path.register()
     from pxr import Sdf, Usd, UsdGeom, UsdLux
@@ -26,8 +38,6 @@ def run(work: Path, report):
     from lightstage.render.scene import SceneReader
     from lightstage.render.usdcamera import define_camera
     from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
-    from .bench_view import prepared_asset
-    asset = prepared_asset(work.parent / "compress")
     env = str(resources.files("lightstage") / "data" / "envmaps" / "royal_esplanade_1k.hdr")
     stage = Usd.Stage.CreateInMemory()
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
@@ -38,7 +48,7 @@ def run(work: Path, report):
     def camera(az):
         define_camera(stage, "/cam", make_camera(CameraPlacement("c", az, 0.0), opts))
 
-    camera(0.0)
+    camera(azimuth)
     dome = UsdLux.DomeLight.Define(stage, "/dome")
     dome.CreateTextureFileAttr(Sdf.AssetPath(env))
     rot = UsdGeom.Xformable(dome).AddRotateYOp()
@@ -52,22 +62,45 @@ def run(work: Path, report):
         return time.perf_counter() - t0, res
 
     first, res = frame()
-    report.add("new view (azimuth 0), first frame 720x480", first, "s",
+    report.add(f"new view (azimuth {azimuth:g}), first frame 720x480", first, "s",
                f"{int(res.face.sum())} face pixels, {res.stats.get('texels', 0)} texels")
     moves = []
     for k in range(1, 6):
-        camera(2.0 * k)
+        camera(azimuth + 2.0 * k)
         moves.append(frame()[0])
     report.add("after a camera move (2 degrees), median of 5", statistics.median(moves), "s",
-               "aim < 1 s")
+               "aim <= 0.5 s")
     turns = []
-    for k in range(1, 4):
+    for k in range(1, 6):
         rot.Set(15.0 * k)
         turns.append(frame()[0])
-    report.add("after turning the dome (15 degrees), median of 3", statistics.median(turns), "s")
-    from .bench_compress import PAPER_SIZE
-    capture_camera(work.parent / "compress", report)
-    capture_camera(work.parent / "compress", report, size=PAPER_SIZE)
+    report.add("after turning the dome (15 degrees), median of 5", statistics.median(turns), "s",
+               "aim <= 0.05 s")
+    exposures = []
+    for k in range(1, 6):
+        dome.CreateExposureAttr(0.1 * k)
+        exposures.append(frame()[0])
+    report.add("after an exposure change (0.1 stop), median of 5", statistics.median(exposures),
+               "s", "aim <= 0.05 s")
+    ops = kept_operators(renderer)
+    report.add("reduced operators kept for the last views", sum(op.nbytes for op in ops) / 2**20,
+               "MiB", f"{len(ops)} chunks; largest stated group error "
+               f"{max([op.error for op in ops] + [0.0]):.3f} (relative Frobenius)")
+    report.add("peak resident size of the process", peak_rss_mib(), "MiB", "aim <= 4096")
+
+
+def kept_operators(renderer) -> list:
+    """The reduced operators (:class:`lightstage.render.shading.ReducedOperator`) the
+    renderer keeps for its cached views."""
+    return [op for v in renderer._views.values() for c in v["items"].values()
+            for e in c.get("texels", ([],))[0] for name in ("specular_op", "slope_op")
+            if name in e for _, op in e[name]]
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident size (VmHWM), MiB."""
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def capture_camera(work: Path, report=None, size=(160, 120)) -> dict:
@@ -164,8 +197,15 @@ if __name__ == "__main__":
     parser.add_argument("--out", type=Path, default=Path("out/bench/compress"))
     parser.add_argument("--size", default="160x120", help="the capture's size (WxH); "
                         "720x480 is the paper's")
+    parser.add_argument("--new-views", type=Path, metavar="ASSET", help="print only the "
+                        "new-view rows, of this asset")
+    parser.add_argument("--azimuth", type=float, default=0.0, help="of the first new view")
     args = parser.parse_args()
     log.configure(-1)
+    if args.new_views:
+        from lightstage_tools.bench import Report
+        new_view_figures(args.new_views, Report(), args.azimuth)
+        sys.exit(0)
     args.out.mkdir(parents=True, exist_ok=True)
     capture_camera(args.out, size=tuple(int(x) for x in args.size.split("x")))
     sys.exit(0)
