@@ -69,17 +69,24 @@ def server_figures(asset: Path, report) -> None:
             views.append("Un-tone-mapped")
         rotate = lambda s, i: dataclasses.replace(s, rotation=s.rotation + 2.0 * i)  # noqa: E731
         expose = lambda s, i: dataclasses.replace(s, exposure=0.1 * i)  # noqa: E731
+        move = lambda s, i: dataclasses.replace(s, orbit=dataclasses.replace(  # noqa: E731
+            s.orbit, azimuth=s.orbit.azimuth + 2.0 * i))
         for view in views:
             base = ViewState(env=info["env"], camera=cam.name, display=display, view=view)
+            at_orbit = dataclasses.replace(base, camera="orbit", orbit=orbit)
             for what, state, change in (
                     ("capture camera, rotation step", base, rotate),
                     ("capture camera, exposure step", base, expose),
-                    ("orbit view, rotation step", dataclasses.replace(
-                        base, camera="orbit", orbit=orbit), rotate)):
+                    ("orbit view, rotation step", at_orbit, rotate),
+                    ("orbit view, exposure step", at_orbit, expose),
+                    ("orbit drag step (a new view each step)", at_orbit, move)):
                 t = server_steps(session, state, change)
                 report.add(f"server {what} [{view}]", t["total"], "ms",
                            f"render {t['render']:.1f}, display {t['display']:.1f}, "
                            f"stage {t['stage']:.1f}")
+        import resource
+        report.add("server process peak resident size", resource.getrusage(
+            resource.RUSAGE_SELF).ru_maxrss / 1024.0, "MiB", "aim <= 4096 (issue 16)")
     finally:
         session.close()
 
