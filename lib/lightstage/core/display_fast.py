@@ -209,30 +209,42 @@ def _code(v):
     return np.uint8(min(max(v + np.float32(0.5), np.float32(0.0)), np.float32(CODE_MAX)))
 
 
-@numba.njit(parallel=True, **_JIT)
-def _codes_kernel(pixels, bits, table, flagged, ints, floats, out, exact):
-    """8-bit codes of ``pixels (n, 3)`` float32 into ``out (n, 3)``; ``exact[p] = 1`` where
-    pixel ``p`` needs the exact transform (outside the domain or in a flagged cell).
+@numba.njit(inline="always", **_JIT)
+def _pixel_codes(p, pixels, bits, table, flagged, ints, floats, out, exact):
+    """8-bit codes of pixel ``p`` of ``pixels (n, 3)`` float32 into ``out[p]``; ``exact[p] =
+    1`` where it needs the exact transform (outside the domain or in a flagged cell).
     ``table``: the flat table; ``flagged``: the flat cell flags (uint8). Black (all bits 0,
     a render's background) is the first node's value, exact, without interpolating."""
-    black0, black1, black2 = _code(table[0]), _code(table[1]), _code(table[2])
-    for p in numba.prange(pixels.shape[0]):
-        if bits[p, 0] == 0 and bits[p, 1] == 0 and bits[p, 2] == 0:
-            exact[p] = 0
-            out[p, 0], out[p, 1], out[p, 2] = black0, black1, black2
-            continue
-        ur = _coordinate(pixels[p, 0], bits[p, 0], ints, floats)
-        ug = _coordinate(pixels[p, 1], bits[p, 1], ints, floats)
-        ub = _coordinate(pixels[p, 2], bits[p, 2], ints, floats)
-        if ur < 0 or ug < 0 or ub < 0:
-            exact[p] = 1
-            continue
-        cell, v0, v1, v2 = _interpolate(table, ur, ug, ub, ints)
-        if flagged[cell]:
-            exact[p] = 1
-            continue
+    if bits[p, 0] == 0 and bits[p, 1] == 0 and bits[p, 2] == 0:
         exact[p] = 0
-        out[p, 0], out[p, 1], out[p, 2] = _code(v0), _code(v1), _code(v2)
+        out[p, 0], out[p, 1], out[p, 2] = _code(table[0]), _code(table[1]), _code(table[2])
+        return
+    ur = _coordinate(pixels[p, 0], bits[p, 0], ints, floats)
+    ug = _coordinate(pixels[p, 1], bits[p, 1], ints, floats)
+    ub = _coordinate(pixels[p, 2], bits[p, 2], ints, floats)
+    if ur < 0 or ug < 0 or ub < 0:
+        exact[p] = 1
+        return
+    cell, v0, v1, v2 = _interpolate(table, ur, ug, ub, ints)
+    if flagged[cell]:
+        exact[p] = 1
+        return
+    exact[p] = 0
+    out[p, 0], out[p, 1], out[p, 2] = _code(v0), _code(v1), _code(v2)
+
+
+@numba.njit(parallel=True, **_JIT)
+def _codes_kernel(pixels, bits, table, flagged, ints, floats, out, exact):
+    """:func:`_pixel_codes` of every pixel, on numba's threads."""
+    for p in numba.prange(pixels.shape[0]):
+        _pixel_codes(p, pixels, bits, table, flagged, ints, floats, out, exact)
+
+
+@numba.njit(**_JIT)
+def _codes_serial(pixels, bits, table, flagged, ints, floats, out, exact):
+    """:func:`_pixel_codes` of every pixel, on this thread (a few pixels: no threads woken)."""
+    for p in range(pixels.shape[0]):
+        _pixel_codes(p, pixels, bits, table, flagged, ints, floats, out, exact)
 
 
 @numba.njit(parallel=True, **_JIT)
@@ -462,6 +474,10 @@ def table(key: str, exact: Callable[[np.ndarray], np.ndarray],
 
 # --- applying ---------------------------------------------------------------------------------
 
+#: From this many pixels on, :func:`codes` runs on numba's threads.
+_PARALLEL_PIXELS = 16384
+
+
 def codes(tab: Table, pixels, exact: Callable[[np.ndarray], np.ndarray],
           counts: dict | None = None) -> np.ndarray:
     """8-bit display codes ``(..., 3)`` uint8 of ``pixels (..., 3)`` through ``tab``; pixels
@@ -474,7 +490,8 @@ def codes(tab: Table, pixels, exact: Callable[[np.ndarray], np.ndarray],
     out = np.empty(flat.shape, np.uint8)
     need = np.empty(len(flat), np.uint8)
     if len(flat):
-        _codes_kernel(flat, flat.view(np.int32), tab.codes.reshape(-1),
+        kernel = _codes_kernel if len(flat) >= _PARALLEL_PIXELS else _codes_serial
+        kernel(flat, flat.view(np.int32), tab.codes.reshape(-1),
                       tab.flagged.reshape(-1).view(np.uint8), tab.layout.ints(),
                       tab.layout.floats(), out, need)
     rows = np.flatnonzero(need)
