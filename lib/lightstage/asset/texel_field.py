@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from lightstage.asset import read
+from lightstage.asset.relight_kernel import CodedComponent
 from lightstage.texture.bake import WHITE, Baker, LayerTile
 from lightstage.texture.compress import Component, blend, unpack_shadow_bits
 from lightstage.core.errors import AssetError, LightstageError
@@ -180,28 +181,50 @@ class TexelLayer:
             return None
         return self.decode(lr + tile.y0, lc + tile.x0, tile)
 
+    def coded(self, which: str) -> CodedComponent | None:
+        """The ``diffuse`` or ``specular`` component in the form the relight kernels read
+        (:class:`lightstage.asset.relight_kernel.CodedComponent`: its 8-bit codes), made once;
+        None if absent or stored uncompressed."""
+        key = f"coded {which}"
+        if key not in self._cache:
+            comp = self.component(which)
+            self._cache[key] = (None if comp is None or isinstance(comp, RawComponent)
+                                else CodedComponent(comp))
+        return self._cache[key]
+
+    def texels(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(rows, cols)`` of the layer's texels (weight positive), row-major."""
+        if "texels" not in self._cache:
+            self._cache["texels"] = np.nonzero(self.weight > 0)
+        return self._cache["texels"]
+
     def relight(self, weights: np.ndarray) -> np.ndarray:
         """``float32 (L, H, W, 3)``: the layer relit by eq. 4 weights ``(L, n, 3)`` straight
-        from its coefficients (0 where it has no texel)."""
+        from its coefficients (0 where it has no texel): per component the weights lit onto
+        each tile's bases, then ``K`` multiply-adds a texel and channel from its 8-bit codes
+        (:mod:`lightstage.asset.relight_kernel`)."""
         weights = np.asarray(weights)
         if weights.ndim == 2:
             weights = weights[None]
-        if "mask" not in self._cache:
-            self._cache["mask"] = self.weight > 0
-        mask = self._cache["mask"]
+        rows, cols = self.texels()
         diffuse = self.component("diffuse")
         if isinstance(diffuse, RawComponent):
             out = diffuse.relight(weights)
             spec = self.component("specular")
             if spec is not None:
                 out = out + spec.relight(weights)
+            mask = np.zeros(self.weight.shape, bool)
+            mask[rows, cols] = True
             out[:, ~mask] = 0.0
             return out.astype(np.float32)
-        out = diffuse.relight(weights, mask)
-        spec = self.component("specular")
-        if spec is not None:
-            out += spec.relight(weights, mask)
-        return out
+        H, W = self.weight.shape
+        out = np.zeros((len(weights), H * W, 3), np.float32)
+        index = rows * W + cols
+        for which in ("diffuse", "specular"):
+            coded = self.coded(which)
+            if coded is not None:
+                coded.relight(coded.lit(weights), rows, cols, out=out, index=index)
+        return out.reshape(len(weights), H, W, 3)
 
 
 class TexelAsset:
