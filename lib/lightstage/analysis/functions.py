@@ -109,6 +109,9 @@ class AnalysisOptions:
     #: from its light-to-light scatter (~0 for noise-free data: the paper's max(a_s, 0);
     #: :func:`.separation.separate`)
     specular_noise_k: float = 2.0
+    #: passes of Tukey-reweighted refits of the final Lambertian lobe (0: none): lights the lobe
+    #: cannot explain (an undetected occluder, a glare in front of the surface) drop out
+    robust_passes: int = 2
     #: add the fitted lobe's specular energy at invalid lights (a dead light under the peak)
     fill_invalid_energy: bool = True
     #: functions per call of analyze_functions in analyze_tile
@@ -273,8 +276,8 @@ def analyze_functions(R, basis: LightBasis, views, valid=None, eta: float = brdf
         c = _analyze_colour(Rv[colour], lit[colour], w[colour], d0[colour], L, dOmega,
                             views[colour], s, opts, steps, sub, lum[colour])
         (normal[colour], k[colour], alpha0[colour], alpha1[colour], d0[colour], S[colour],
-         m_rough[colour], rho_s[colour], E[colour], T[colour], lit[colour]) = c
-        w[colour] = lit[colour] * w_light
+         m_rough[colour], rho_s[colour], E[colour], T[colour], lit[colour], w_fit) = c
+        w[colour] = w_fit
     if len(other):
         c = _analyze_grey(Rv[other], w[other], d0[other], L, dOmega, views[other], s, eta,
                           opts, steps)
@@ -574,8 +577,18 @@ def _analyze_colour(Rv, lit, w, d0, L, dOmega, views, s, opts, steps: _Steps, su
     base = ramp.base_chromaticity(theta, u, s)
     S, y = steps.separate_ramp(Rv, lit, L, normal, views, base, alpha0, alpha1)
     normal, k, E, T = steps.lobe(y, w, L, normal, (), opts.polish_iterations)
+    # what the lobe cannot explain at a few lights (an undetected occluder's notch, a glare
+    # in front of the surface) is down-weighted: Tukey's biweight on the residuals
+    if opts.robust_passes:
+        def refit(y, w, L, normal):
+            n, k, _, _ = steps.lobe(y, w, L, normal, (), opts.polish_iterations)
+            return n, k
+
+        normal, k, w = lobe.robust_fit(y, w, L, views, normal, iterations=opts.robust_passes,
+                                       step=refit, kernels=kernels if steps.fast else None)
+        E, k = lobe.lobe_objective(y, w, L, normal)
     m_rough, rho_s, _ = steps.fit_lobe(S, L, dOmega, normal, views)
-    return normal, k, alpha0, alpha1, base, S, m_rough, rho_s, E, T, lit
+    return normal, k, alpha0, alpha1, base, S, m_rough, rho_s, E, T, lit, w
 
 
 def _analyze_grey(Rv, w, d0, L, dOmega, views, s, eta, opts, steps: _Steps):
