@@ -318,11 +318,13 @@ def display_8bit(pixels, src: str, display: str | None = None, view: str | None 
                  ) -> np.ndarray:
     """:func:`display` as 8-bit codes ``(..., 3)`` uint8, within one code of
     ``floor(255 display(...) + 1/2)``, through a guarded table of the transform
-    (:mod:`lightstage.core.display_fast`: built once per transform, a few seconds, and kept
-    on disk); pixels the table does not cover, and transforms with dynamic properties, go
-    through the exact processor. Every 8-bit image lightstage shows or writes (``lightstage
-    render --display``, ``relight``, the viewer's page) comes from here, so they agree to the
-    code. ``counts``, if given, gets ``"exact"``: how many pixels the exact processor did."""
+    (:mod:`lightstage.core.display_fast`: built once per transform from about 30 million
+    exact pixels, seconds on an idle machine, and kept on disk under the user's cache
+    folder); pixels the table does not cover, and transforms with dynamic properties, go
+    through the exact processor. The display images of ``lightstage render --display`` and
+    ``lightstage relight --display`` and the viewer's page come from here, so they agree to
+    the code. ``counts``, if given, gets ``"exact"``: how many pixels the exact processor
+    did."""
     cfg = as_config(config)
     proc = _display_processor(cfg, src, display, view, looks)
     exact = lambda px: _apply(proc, px)  # noqa: E731
