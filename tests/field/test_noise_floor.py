@@ -54,8 +54,12 @@ def relight(frames, weights):
     return np.tensordot(weights, frames, axes=1)
 
 
-CASES = [("black at zero, dark frame", 0.0, True), ("black above, dark frame", 3.0, True),
-         ("black at zero, no dark frame", 0.0, False), ("black above, no dark frame", 2.0, False)]
+#: (name, black level in sigmas, dark frame: the mean of clipped dark exposures, the black
+#: level itself (noise-free), or none)
+CASES = [("black at zero, dark frame", 0.0, "mean"), ("black above, dark frame", 3.0, "mean"),
+         ("black at zero, dark frame = black level", 0.0, "level"),
+         ("black above, dark frame = black level", 1.0, "level"),
+         ("black at zero, no dark frame", 0.0, None), ("black above, no dark frame", 2.0, None)]
 
 
 @pytest.mark.parametrize("name,black_sigmas,with_dark", CASES)
@@ -67,13 +71,18 @@ def test_floor_is_estimated_and_removed(name, black_sigmas, with_dark):
         sigma = rng.uniform(2e-4, 1e-3)
         black = np.full(3, black_sigmas * sigma * rng.uniform(0.7, 1.3))
         frames = np.stack([integer_frames(s, black, sigma, rng) for s in signal])
-        # the dark frame: the mean of dark exposures, itself lifted by the clip
+        # the dark frame: the mean of dark exposures, itself lifted by the clip, or the black
+        # level itself
         dark = (np.mean([integer_frames(np.zeros((H, W, 3)), black, sigma, rng)
-                         for _ in range(64)], axis=0) if with_dark else None)
+                         for _ in range(64)], axis=0) if with_dark == "mean" else
+                np.broadcast_to(black, (H, W, 3)).astype(np.float32) if with_dark == "level"
+                else None)
         outside = ~inside
         sample = frames[np.linspace(0, LIGHTS - 1, nf.SAMPLE_LIGHTS).astype(int)]
         floor = nf.estimate(sample, dark, outside)
-        assert floor.source == ("dark frame" if with_dark else "dark pixels")
+        assert floor.source.startswith("dark frame" if with_dark else "dark pixels")
+        if with_dark and black_sigmas < 1.5:                # the two kinds tell apart
+            assert floor.source.endswith("(the black level)") == (with_dark == "level")
         np.testing.assert_allclose(floor.sigma, sigma, rtol=0.06)
         truth = relight(signal, weights) / gain
         fixed = relight(np.stack([floor.remove(f) for f in frames]), weights) / gain

@@ -104,7 +104,7 @@ def test_qa_report_names_every_flagged_light_with_its_reason(art_capture, tmp_pa
         assert len(got["filled"]) == n_flagged
         assert {f["light"] for f in got["filled"]} == {l for c, l, _ in truth if c == cam}
         noise = got["noise_floor"]
-        assert noise["source"] == "dark frame" and all(s > 0 for s in noise["sigma"])
+        assert noise["source"].startswith("dark frame") and all(s > 0 for s in noise["sigma"])
         assert got["passes"] and got["passes"][0]["lights_measured"] == len(field.basis)
         # the LEDs' spread left after the declared calibration: small, as declared exactly
         led = got["led_residual_spread"]

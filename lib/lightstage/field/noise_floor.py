@@ -25,9 +25,10 @@ be dark: the pixels outside the subject (or the darkest pixels of a sample of fr
 sampled lights whose dark pixels are darkest (a flare or glare light is not dark). On those,
 ``x_q = black + sigma z_q`` for the quantiles ``q`` of the values above the clipped share
 (a least-squares line in the normal scores ``z_q``: the clip does not touch them). With a dark
-frame (the mean of dark exposures, itself lifted by the clip: ``D = g(black)``) the black level
-is per pixel, ``g^-1(D)``, and the line's offset is the residual after it; without, one level
-per channel. Shot noise is not modelled: near zero the read noise dominates.
+frame the black level is per pixel: ``g^-1(D)`` where it is the mean of dark exposures (itself
+lifted by the clip: ``D = g(black)``), ``D`` where it is the black level itself (a noise-free
+dark frame); the dark pixels' mean tells which (``D`` or ``g(D)``). Without, one level per
+channel. Shot noise is not modelled: near zero the read noise dominates.
 """
 
 from __future__ import annotations
@@ -206,5 +207,14 @@ def estimate(frames: np.ndarray, dark: np.ndarray | None = None,
     for c in range(3):
         _, sigma[c] = noise_line(values[..., c] - dark[pix][:, c],
                                  float(np.mean(values[..., c] <= 0.0)))
-    black = clipped_mean_inverse(dark, sigma)
-    return NoiseFloor(sigma, black.astype(np.float32), "dark frame", pix)
+    # which dark frame: the mean of clipped dark exposures (D = g(black): the dark pixels'
+    # mean equals D) or the black level itself (D = black: their mean is g(D)); they differ
+    # only where the black level is within ~2 sigma of zero, and the frames tell them apart
+    observed = values.reshape(-1, 3).mean(axis=0)
+    d = dark[pix]
+    as_mean = np.abs(observed - d.mean(axis=0))
+    as_level = np.abs(observed - clipped_mean(d, sigma).mean(axis=0))
+    level = as_level < as_mean
+    black = np.where(level, dark, clipped_mean_inverse(dark, sigma))
+    source = "dark frame" if not level.any() else "dark frame (the black level)"
+    return NoiseFloor(sigma, black.astype(np.float32), source, pix)
