@@ -26,10 +26,14 @@ def capture(tmp_path_factory):
                                       size=(96, 64), seed=3))
 
 
+#: the reference's plan options: a texture of 3 x 3 texel tiles, a task per tile
+PLAN = dict(tile=16, batch=64, tiles_per_task=1, texel_tiles_per_task=1, resolution=150)
+
+
 def options(workers=None, **kw):
     from lightstage.plan import PlanOptions
     from lightstage_pipeline import PipelineOptions
-    plan = dict(tile=16, batch=64, tiles_per_task=1)
+    plan = dict(PLAN)
     if workers is not None:
         plan["workers"] = workers
     return PipelineOptions(plan=PlanOptions(**plan), **kw)
@@ -113,7 +117,8 @@ def test_interrupted_run_resumes_with_only_the_remaining_tiles(capture, referenc
     code = ("import sys; from lightstage.plan import PlanOptions; "
             "from lightstage_pipeline import PipelineOptions, run_pipeline; "
             "run_pipeline(sys.argv[1], sys.argv[2], PipelineOptions(work=sys.argv[3], "
-            "plan=PlanOptions(workers=0, tile=16, batch=64, tiles_per_task=1)))")
+            "plan=PlanOptions(workers=0, tile=16, batch=64, tiles_per_task=1, "
+            "texel_tiles_per_task=1, resolution=150)))")
     env = dict(os.environ, LIGHTSTAGE_PROGRESS="0")
     proc = subprocess.Popen([sys.executable, "-c", code, str(capture), str(out), str(work)],
                             env=env, start_new_session=True, stdout=subprocess.DEVNULL,
@@ -153,3 +158,77 @@ def test_work_of_another_capture_is_refused(capture, reference, tmp_path):
     (work / "pipeline.json").write_text(json.dumps({"capture": "elsewhere"}))
     with pytest.raises(LightstageError, match="another capture"):
         run_pipeline(capture, tmp_path / "x.usd", options(workers=0, work=work))
+
+
+# --- results identical whatever the tiles per task and the workers ---------------------------
+
+def test_one_worker_and_more_tiles_per_task_give_the_identical_asset(capture, reference,
+                                                                     tmp_path):
+    """A one-worker cluster, 3 pixel tiles and 3 texel tiles per task (the reference: this
+    process, 1 and 1): the same asset, byte for byte."""
+    from distributed import LocalCluster
+    from lightstage.plan import PlanOptions
+    from lightstage_pipeline import PipelineOptions, run_pipeline
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        report = run_pipeline(capture, tmp_path / "face.usd", PipelineOptions(
+            plan=PlanOptions(**dict(PLAN, tiles_per_task=3, texel_tiles_per_task=3)),
+            scheduler=cluster.scheduler_address))
+    assert report.counts["bake"]["done"] == reference.counts["bake"]["done"] >= 4
+    assert same_tree(reference.asset, report.asset) == []
+
+
+# --- each task's memory is bounded by its tile, not by the camera ----------------------------
+
+#: the memory test's capture: 2 cameras of 256 x 160 pixels under 32 x 16 lights
+BIG = dict(size=(256, 160), grid=(32, 16))
+#: what a task may add to its worker's resting size, in texel tiles' functions
+#: (64 x 64 texels x n lights x 3 float32)
+MARGIN_TILES = 7
+
+
+def _load_libraries():
+    """What every task's process loads once (USD, MaterialX, the asset writers): part of a
+    worker's resting size, not of a task's data."""
+    import lightstage.asset.look  # noqa: F401
+    import lightstage.asset.validate  # noqa: F401
+    import lightstage.asset.write  # noqa: F401
+    import lightstage.plan.steps  # noqa: F401
+    return True
+
+
+def test_each_task_peak_memory_is_bounded_by_the_tile_not_the_camera(tmp_path):
+    """A two-worker cluster: every task's peak resident size (VmHWM, reset as it starts)
+    stays within its worker's resting size (before the task) plus MARGIN_TILES texel tiles'
+    functions, while one camera's field is larger than that margin (a task holding a camera's
+    field, its whole bake or whole-size layer arrays would fail)."""
+    from distributed import Client, LocalCluster
+    from lightstage.plan import PlanOptions
+    from lightstage_pipeline import PipelineOptions, run_pipeline
+    from lightstage_pipeline.tasks import memory_records
+    cap = simulate(SimulationOptions(out=tmp_path / "cap", seed=5, **BIG))
+    (w, h), (gt, gp) = BIG["size"], BIG["grid"]
+    n = gt * gp
+    tile_bytes = 64 * 64 * n * 3 * 4
+    margin = MARGIN_TILES * tile_bytes
+    camera_bytes = w * h * n * 3 * 4
+    assert camera_bytes > margin
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        with Client(cluster) as client:
+            client.run(_load_libraries)
+        report = run_pipeline(cap, tmp_path / "face.usd", PipelineOptions(
+            plan=PlanOptions(tile=32, batch=32, tiles_per_task=1, texel_tiles_per_task=1,
+                             preview_env=["none"]),
+            scheduler=cluster.scheduler_address))
+    records = memory_records(report.work)
+    assert len({r["pid"] for r in records}) == 2            # both workers ran tasks
+    assert {r["step"] for r in records} >= {"decode", "assemble", "analyze", "bake", "publish"}
+    assert all(r["peak_kib"] >= r["rest_kib"] > 0 for r in records)
+    worst = max(records, key=lambda r: r["peak_kib"] - r["rest_kib"])
+    print(f"camera field {camera_bytes / 2**20:.0f} MiB, margin {margin / 2**20:.0f} MiB; "
+          f"largest increase {(worst['peak_kib'] - worst['rest_kib']) / 1024:.0f} MiB "
+          f"({worst['step']} {worst['camera']} {worst['index']})")
+    over = [(r["step"], r["camera"], r["index"], (r["peak_kib"] - r["rest_kib"]) // 1024)
+            for r in records if (r["peak_kib"] - r["rest_kib"]) * 1024 > margin]
+    assert over == [], f"tasks over the margin of {margin / 2**20:.0f} MiB (MiB): {over}"

@@ -256,3 +256,50 @@ def test_what_the_steps_decided_is_in_the_asset(both):
         for layer in view.layers:          # the manifest declares the simulator's dead lights
             assert layer.analysis["flagged"]["declared"] == sorted(truth[layer.camera_name]["dead"])
             assert layer.analysis["validLights"] <= 16 * 8 - len(truth[layer.camera_name]["dead"])
+
+
+# --- the publish assembles the layer files tile by tile ---------------------------------------
+
+@pytest.mark.slow
+def test_streamed_layer_files_equal_the_whole_layer(tmp_path, monkeypatch):
+    """The layer files the publish assembles from the bake's texel-tile pieces hold exactly
+    the whole layer :func:`compress_layer` computes in memory (coefficients, bases, means,
+    view directions, shadow bits, coverage), over a texture of several tiles, for 1 and 3
+    texel tiles per task (and the two assets are byte-identical)."""
+    from lightstage.asset.publish import make_baker
+    from lightstage.core import imageio
+    from lightstage.texture.compress import compress_layer
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", EPOCH)
+    cap = small_capture(tmp_path)
+    base = dict(OPTIONS, resolution=150, preview_env=["none"], workers=1)
+    field = ingest(cap, tmp_path / "field", PlanOptions(**base))
+    analyze_field(field, PlanOptions(**base))
+    roots = [publish_field(field, tmp_path / name / "face.usd",
+                           PlanOptions(**dict(base, texel_tiles_per_task=per)))
+             for name, per in (("one", 1), ("three", 3))]
+    files = [data_files(r) for r in roots]
+    assert sorted(files[0]) == sorted(files[1])
+    assert [n for n in files[0] if files[0][n] != files[1][n]] == []
+    baker = make_baker(ReflectanceField.open(field), resolution=150)
+    assert len(baker.tiles()) == 9                          # 150 texels: 3 x 3 tiles of 64
+    version = next((roots[0].parent / "face.data").glob("v*"))
+    for camera in baker.cameras:
+        layer = compress_layer(baker, camera, "pca", OPTIONS["k"])
+        folder = version / "field" / camera
+        read = lambda name: imageio.read_image(folder / name, AssertionError)[0]  # noqa: E731
+        np.testing.assert_array_equal(read("diffuse_coefficients.exr"),
+                                      layer.diffuse.coefficients)
+        np.testing.assert_array_equal(read("specular_coefficients.exr"),
+                                      layer.specular.coefficients)
+        np.testing.assert_array_equal(read("specular_view_directions.exr"),
+                                      layer.view_directions)
+        np.testing.assert_array_equal(read("coverage.exr")[..., 0],
+                                      layer.weight.astype(np.float16).astype(np.float32))
+        np.testing.assert_array_equal(
+            imageio.read_image(folder / "shadow_maps.exr", AssertionError, dtype="uint32")[0],
+            layer.shadow_bits)
+        for name, component in (("diffuse", layer.diffuse), ("specular", layer.specular)):
+            with np.load(folder / f"{name}_bases.npz") as z:
+                np.testing.assert_array_equal(z["bases"].astype(np.float32), component.bases)
+                np.testing.assert_array_equal(z["mean"].astype(np.float32), component.mean)
+        assert np.abs(layer.diffuse.coefficients).max() > 0      # not an empty layer
