@@ -91,6 +91,13 @@ def test_compressed_relight_equals_the_reference(basis, method, options, exact,
         untouched = np.ones(out.shape[1], bool)
         untouched[index] = False
         assert np.all(out[:, untouched] == 1.0)
+        # texel sets of one length, kept and reused: each relights its own texels
+        lit = coded.lit(weights)
+        for _ in range(2):
+            for seed in (1, 2):
+                order = np.random.default_rng(seed).permutation(len(rows))
+                close(coded.relight(lit, rows[order].copy(), cols[order].copy()),
+                      want[:, order])
 
 
 def test_a_texel_in_a_tile_without_bases_stays_as_it_is(basis, rng=np.random.default_rng(4)):

@@ -32,6 +32,8 @@ from lightstage.texture.compress import COEFFICIENT_BITS, Component
 
 #: the largest magnitude of an 8-bit signed code (``compress.COEFFICIENT_BITS``)
 CODE_MAX = 2 ** (COEFFICIENT_BITS - 1) - 1
+#: texel sets (their gathered codes) a :class:`CodedComponent` keeps
+TEXEL_SETS = 4
 
 
 class CodedComponent:
@@ -55,8 +57,6 @@ class CodedComponent:
         used = comp.used_tiles().astype(np.int64)
         self.tile = int(comp.tile)
         self.tiles_x = -(-W // self.tile) if self.tile > 0 else 1
-        power_of_two = self.tile > 0 and self.tile & (self.tile - 1) == 0
-        self.shift = self.tile.bit_length() - 1 if power_of_two else -1
         self.tile_row = np.full(T, -1, np.int32)
         self.tile_row[used] = np.arange(len(used), dtype=np.int32)
         self.channels, self.k, self.n = C, K, n
@@ -84,6 +84,7 @@ class CodedComponent:
             self.basis_power = np.ones((len(used), K), np.float32)
         self.mean = (np.zeros((len(used), C, n), np.float32) if comp.mean is None else
                      np.ascontiguousarray(np.moveaxis(comp.mean[used], 2, 1), np.float32))
+        self._sets: list = []
 
     def weight_rows(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Eq. 4 weights ``(L, n, 3)`` as the kernels take them: ``(3 L, n)`` float32 rows,
@@ -109,21 +110,41 @@ class CodedComponent:
                         P, M)
         return P, M
 
+    def texel_set(self, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The codes of texels ``(rows, cols)`` gathered, ``(m, K)`` contiguous, and the row
+        of each texel's tile among the used ones ``(m,)`` (-1: its tile has no bases): what
+        :func:`relight_codes` reads. The last :data:`TEXEL_SETS` sets are kept (a view's
+        visible texels are relit again under the next lighting)."""
+        for i, (r, c, found) in enumerate(self._sets):
+            if (r is rows and c is cols) or (len(r) == len(rows) and np.array_equal(r, rows)
+                                             and np.array_equal(c, cols)):
+                self._sets.insert(0, self._sets.pop(i))
+                return found
+        rows = np.asarray(rows)
+        cols = np.asarray(cols)
+        if self.tile > 0:
+            t = (rows // self.tile) * self.tiles_x + cols // self.tile
+        else:
+            t = np.zeros(len(rows), np.int64)
+        found = (np.ascontiguousarray(self.codes[rows, cols]),
+                 np.ascontiguousarray(self.tile_row[t], np.int32))
+        self._sets.insert(0, (rows, cols, found))
+        del self._sets[TEXEL_SETS:]
+        return found
+
     def relight(self, lit: tuple[np.ndarray, np.ndarray], rows: np.ndarray, cols: np.ndarray,
                 out: np.ndarray | None = None, index: np.ndarray | None = None) -> np.ndarray:
         """Texels ``(rows, cols)`` relit from their codes with lit bases from :meth:`lit`:
         ``float32 (L, m, 3)``, or added into ``out (L, N, 3)`` at ``index (m,)``."""
         P, M = lit
-        rows = np.ascontiguousarray(rows, np.int64)
-        cols = np.ascontiguousarray(cols, np.int64)
+        codes, tile_rows = self.texel_set(rows, cols)
         L = P.shape[1] // 3
         if out is None:
-            out = np.zeros((L, len(rows), 3), np.float32)
-            index = np.arange(len(rows), dtype=np.int64)
+            out = np.zeros((L, len(codes), 3), np.float32)
+            index = np.arange(len(codes), dtype=np.int64)
         index = np.ascontiguousarray(index, np.int64)
-        if len(rows):
-            relight_codes(self.codes, rows, cols, self.tile, self.shift, self.tiles_x,
-                          self.tile_row, P, M, index, out)
+        if len(codes):
+            relight_codes(codes, tile_rows, P, M, index, out)
         return out
 
 
@@ -218,39 +239,72 @@ def light_bases(basis, basis_power, code_power, mean, weights, source, P, M):
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def relight_codes(codes, rows, cols, tile, shift, tiles_x, tile_row, P, M, index, out):
-    """``out[l, index[i], c] += sum_j codes[row i, col i, j] P[r, 3 l + c, j] + M[r, 3 l + c]``
-    for texel ``i`` of tile row ``r`` (eq. 4 from the codes: the module doc), the texels split
-    over the threads; texels of tiles without bases are left as they are. ``shift``: log2 of
-    the tile edge when it is a power of two (else -1: divided by ``tile``)."""
-    m = len(rows)
-    L = P.shape[1] // 3
-    K = codes.shape[2]
-    for i in numba.prange(m):
-        y, x = rows[i], cols[i]
-        if tile <= 0:
-            t = 0
-        elif shift >= 0:
-            t = (y >> shift) * tiles_x + (x >> shift)
+def relight_codes(codes, tile_rows, P, M, index, out):
+    """``out[l, index[i], c] += sum_j codes[i, j] P[r, 3 l + c, j] + M[r, 3 l + c]`` for
+    texel ``i`` of tile row ``r = tile_rows[i]`` (eq. 4 from the codes: the module doc), the
+    texels split over the threads in pairs (two texels of one tile share each load of ``P``:
+    six sums in registers); a texel of a tile without bases (``r < 0``) is left as it is."""
+    m = codes.shape[0]
+    for h in numba.prange((m + 1) // 2):
+        i = 2 * h
+        if i + 1 < m and tile_rows[i] == tile_rows[i + 1]:
+            _relight_pair(codes, tile_rows[i], P, M, i, index, out)
         else:
-            t = (y // tile) * tiles_x + x // tile
-        r = tile_row[t]
-        if r < 0:
-            continue
+            for t in range(i, min(i + 2, m)):
+                _relight_one(codes, tile_rows[t], P, M, t, index, out)
+
+
+@numba.njit(inline="always")
+def _relight_one(codes, r, P, M, i, index, out):
+    if r < 0:
+        return
+    K = codes.shape[1]
+    for l in range(P.shape[1] // 3):        # the three channels in one pass over the codes
+        q = 3 * l
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        for j in range(K):
+            a = np.float32(codes[i, j])
+            a0 += a * P[r, q, j]
+            a1 += a * P[r, q + 1, j]
+            a2 += a * P[r, q + 2, j]
         o = index[i]
-        for l in range(L):                 # the three channels in one pass over the codes
-            q = 3 * l
-            acc0 = np.float32(0.0)
-            acc1 = np.float32(0.0)
-            acc2 = np.float32(0.0)
-            for j in range(K):
-                a = np.float32(codes[y, x, j])
-                acc0 += a * P[r, q, j]
-                acc1 += a * P[r, q + 1, j]
-                acc2 += a * P[r, q + 2, j]
-            out[l, o, 0] += acc0 + M[r, q]
-            out[l, o, 1] += acc1 + M[r, q + 1]
-            out[l, o, 2] += acc2 + M[r, q + 2]
+        out[l, o, 0] += a0 + M[r, q]
+        out[l, o, 1] += a1 + M[r, q + 1]
+        out[l, o, 2] += a2 + M[r, q + 2]
+
+
+@numba.njit(inline="always")
+def _relight_pair(codes, r, P, M, i, index, out):
+    if r < 0:
+        return
+    K = codes.shape[1]
+    for l in range(P.shape[1] // 3):
+        q = 3 * l
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        b0 = np.float32(0.0)
+        b1 = np.float32(0.0)
+        b2 = np.float32(0.0)
+        for j in range(K):
+            a = np.float32(codes[i, j])
+            b = np.float32(codes[i + 1, j])
+            p0, p1, p2 = P[r, q, j], P[r, q + 1, j], P[r, q + 2, j]
+            a0 += a * p0
+            a1 += a * p1
+            a2 += a * p2
+            b0 += b * p0
+            b1 += b * p1
+            b2 += b * p2
+        o, u = index[i], index[i + 1]
+        out[l, o, 0] += a0 + M[r, q]
+        out[l, o, 1] += a1 + M[r, q + 1]
+        out[l, o, 2] += a2 + M[r, q + 2]
+        out[l, u, 0] += b0 + M[r, q]
+        out[l, u, 1] += b1 + M[r, q + 1]
+        out[l, u, 2] += b2 + M[r, q + 2]
 
 
 def relight_reference(component: Component, weights: np.ndarray, rows: np.ndarray,
