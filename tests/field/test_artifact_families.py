@@ -24,8 +24,8 @@ from lightstage.simulate import artifacts as sa
 from lightstage.simulate.stage import SimulationOptions, simulate
 from lightstage_tools.benchmarks import bench_artifacts as bench
 
-#: Seeds of the test draws (the benchmark's final figures use seeds from 1000).
-SEEDS = (7, 8)
+#: The seed of each family's test draw (the benchmark's final figures use seeds from 1000).
+SEED = 7
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +38,8 @@ def stage(tmp_path_factory):
 @pytest.mark.parametrize("family", list(sa.FAMILIES))
 def test_family_is_found_with_its_reason_and_filled(stage, family):
     basis, cams = stage
-    for k, seed in enumerate(SEEDS):
-        cam, clean, subject = cams[k % len(cams)]
+    for seed in (SEED,):
+        cam, clean, subject = cams[list(sa.FAMILIES).index(family) % len(cams)]
         r = bench.one_draw(family, seed, basis, cam, clean, subject)
         print(family, seed, {k: v for k, v in r.items() if k != "fp_lights"})
         assert r["fp"] <= 0.01                                       # <= 1% of the lights

@@ -27,6 +27,8 @@ usable lights only (:func:`fill_matrix`).
 
 from __future__ import annotations
 
+import hashlib
+
 import cv2
 import numpy as np
 
@@ -54,10 +56,13 @@ FLARE_AREA = 0.15
 RING_SHARE = 0.12
 #: A light darker than its neighbours predict is an occluder or dead only where at least this
 #: share of the subject reads under half of both lights of an opposite pair (a notch).
-MIN_NOTCH_SHARE = 0.02
+MIN_NOTCH_SHARE = 0.05
 #: Above this median light spacing (degrees) a light's frame is not predicted from its
 #: neighbours (the clean function changes too much between them).
 MAX_PREDICT_SPACING_DEG = 10.0
+#: A light brighter than its neighbours predict has added light only where it reads over
+#: twice both lights of its opposite pairs over at least this share of the frame (a bump).
+MIN_BUMP_SHARE = 0.01
 #: A bar light darkens at least this share of the subject below half its neighbours.
 MIN_BAR_SHARE = 0.05
 #: Above this median light spacing (degrees) a thin bar and the thin shadows that fall between
@@ -108,6 +113,11 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
     if ring.sum() >= 8:
         R = Y[:, ring]
         bg = (R - np.median(R[~bad], axis=0)).mean(axis=1)
+    # the noise of a dark pixel: the spread of the ring's pixels over the lights
+    some = np.flatnonzero(~bad)[::7]                 # a sample of lights is enough here
+    eps = 3 * (_robust_sigma((R[some] - np.median(R[~bad], axis=0)).ravel())
+               if ring.sum() >= 8 else 0.0) + 1e-6 * float(np.percentile(Y[some], 99))
+    Vs = Y[:, subject].astype(np.float32)
     added = np.zeros(n, bool)
     taken = np.zeros(n, bool)
     spacing = float(np.degrees(np.median(basis.neighbours(1)[1])))
@@ -133,7 +143,7 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         # darker than predicted from the nearest usable lights further out (a wide
         # occluder darkens a band of neighbouring lights), then held to a notch below
         others = usable & ~new_add          # glare lights would make their neighbours dark
-        wide_e = m - _predict(m, wide, others)
+        wide_e = m - _predict(m, wide, others, np.nanmax)
         new_take = np.isfinite(wide_e) & (-wide_e > floor) & (not coarse)
         bref = bg[usable]
         bsig = max(_robust_sigma(bref), 1e-12)
@@ -144,8 +154,15 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         # occluder or a dead light makes a notch, darker than both lights of a pair
         cand = np.flatnonzero(new_take & ~taken)
         if len(cand):
-            share, _ = _notch_share(Y[:, subject], wide, others, cand)
+            share, cover = _notch_share(Vs, wide, others, cand)
             new_take[cand[share < MIN_NOTCH_SHARE]] = False
+        # a light grazing the head's rim is also brighter than its neighbours' mean; added
+        # light makes a bump, brighter than both lights of a pair over part of the frame
+        cand = np.flatnonzero(new_add & ~added & ~(bg - np.median(bref) > max(
+            floor, 2 * DETECT_SIGMAS * bsig)))
+        if len(cand):
+            share = _bump_share(Y, pairs, usable, cand, eps)
+            new_add[cand[share < MIN_BUMP_SHARE]] = False
         # a dark light lifts its neighbours above their prediction: lights taken away are
         # settled first, lights added once no more are taken
         if np.any(new_take & ~taken):
@@ -158,7 +175,7 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
     pred = np.where(np.isfinite(pred), pred, m)
     dead = taken & (m < DEAD_SHARE * pred)
     if dead.any():   # dark over nearly all it should light: dead; over a band: an occluder
-        _, cover = _notch_share(Y[:, subject], wide, ~(bad | added | taken), np.flatnonzero(dead))
+        _, cover = _notch_share(Vs, wide, ~(bad | added | taken), np.flatnonzero(dead))
         dead[np.flatnonzero(dead)[cover < DEAD_COVER]] = False
     out["dead"] = dead
     out["occluder"] = taken & ~dead
@@ -180,8 +197,22 @@ def _local_sigma(r: np.ndarray, nbr: np.ndarray, usable: np.ndarray) -> np.ndarr
     return out
 
 
+_PAIR_TABLES: dict = {}
+
+
 def _pair_table(basis: LightBasis, k: int = 24, max_pairs: int = 12) -> np.ndarray:
-    """``(n, P, 2)`` opposite neighbour pairs of each light, nearest first (-1: none)."""
+    """``(n, P, 2)`` opposite neighbour pairs of each light, nearest first (-1: none); kept
+    for the last few light sets (every camera of a capture shares one)."""
+    key = (hashlib.sha1(np.ascontiguousarray(basis.directions).tobytes()).hexdigest(), k,
+           max_pairs)
+    if key not in _PAIR_TABLES:
+        if len(_PAIR_TABLES) > 8:
+            _PAIR_TABLES.clear()
+        _PAIR_TABLES[key] = _build_pair_table(basis, k, max_pairs)
+    return _PAIR_TABLES[key]
+
+
+def _build_pair_table(basis: LightBasis, k: int, max_pairs: int) -> np.ndarray:
     table = opposite_pairs(basis, k=k, max_pairs=max_pairs)
     P = max(1, max(len(t) for t in table))
     out = np.full((len(table), P, 2), -1, int)
@@ -191,16 +222,17 @@ def _pair_table(basis: LightBasis, k: int = 24, max_pairs: int = 12) -> np.ndarr
     return out
 
 
-def _predict(m: np.ndarray, pairs: np.ndarray, usable: np.ndarray) -> np.ndarray:
-    """Each light's ``m`` as the median of its nearest :data:`PREDICT_PAIRS` usable opposite
-    pairs' means (NaN where it has none)."""
+def _predict(m: np.ndarray, pairs: np.ndarray, usable: np.ndarray, how=np.nanmedian
+             ) -> np.ndarray:
+    """Each light's ``m`` as the median (or ``how``) of its nearest :data:`PREDICT_PAIRS`
+    usable opposite pairs' means (NaN where it has none)."""
     a, c = pairs[..., 0], pairs[..., 1]
     valid = (a >= 0) & usable[np.maximum(a, 0)] & usable[np.maximum(c, 0)]
     take = valid & (np.cumsum(valid, axis=1) <= PREDICT_PAIRS)
     means = np.where(take, 0.5 * (m[np.maximum(a, 0)] + m[np.maximum(c, 0)]), np.nan)
     out = np.full(len(m), np.nan)
     has = take.any(axis=1)
-    out[has] = np.nanmedian(means[has], axis=1)
+    out[has] = how(means[has], axis=1)
     return out
 
 
@@ -209,7 +241,7 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
     """For each of ``lights``: the largest share, over its nearest usable opposite pairs
     (a, c), of the lit subject pixels ``V (n, S)`` where the light reads under half of
     min(V_a, V_c), and the share of those lit pixels that are in the notch for that pair."""
-    strong = 0.05 * np.percentile(V[usable], 99)
+    strong = 0.05 * np.percentile(V[np.flatnonzero(usable)[::7]], 99)
     out = np.zeros(len(lights))
     cover = np.zeros(len(lights))
     for k, i in enumerate(lights):
@@ -226,6 +258,23 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
         out[k] = float(counts[best] / max(V.shape[1], 1))
         cover[k] = float(counts[best] / max(lit[best].sum(), 1))
     return out, cover
+
+
+def _bump_share(Y: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights, eps: float,
+                max_pairs: int = 4) -> np.ndarray:
+    """For each of ``lights``: the share of the frame's pixels ``Y (n, Q)`` where the light
+    reads over twice max(Y_a, Y_c) + ``eps`` for every one of its nearest usable opposite
+    pairs (a, c)."""
+    out = np.zeros(len(lights))
+    for k, i in enumerate(lights):
+        a, c = pairs[i, :, 0], pairs[i, :, 1]
+        ok = (a >= 0) & usable[np.maximum(a, 0)] & usable[np.maximum(c, 0)]
+        a, c = a[ok][:max_pairs], c[ok][:max_pairs]
+        if len(a) == 0:
+            continue
+        top = np.maximum(Y[a], Y[c]).max(axis=0)
+        out[k] = float(np.mean(Y[i] > 2 * top + eps))
+    return out
 
 
 def _compact(Y: np.ndarray, added: np.ndarray, usable: np.ndarray, basis: LightBasis,
@@ -336,18 +385,26 @@ FILL_SECTORS = 6
 FILL_PER_SECTOR = 2
 #: Usable lights considered for each fill (the nearest by angle).
 FILL_CANDIDATES = 48
+#: An unusable light with a usable one within this many light spacings is filled by the
+#: inverse-distance blend of its NEAREST_K nearest usable lights; further inside an unusable
+#: region, by the spline over the sectors.
+NEAR_SPACINGS = 1.5
+NEAREST_K = 4
 
 
-def fill_matrix(basis: LightBasis, valid: np.ndarray, k: int | None = None):
+def fill_matrix(basis: LightBasis, valid: np.ndarray, k: int | None = None,
+                spline: bool = True):
     """How to fill each unusable light from usable lights only: ``(targets (m,), sources
     (m, K), weights (m, K))``.
 
-    Sources: the :data:`FILL_PER_SECTOR` nearest usable lights in each of
+    An unusable light next to a usable one (within :data:`NEAR_SPACINGS` light spacings) is
+    the inverse-angular-distance blend of its :data:`NEAREST_K` nearest usable lights. Inside a
+    larger unusable region: sources are the :data:`FILL_PER_SECTOR` nearest usable lights in each of
     :data:`FILL_SECTORS` sectors around the light (its tangent plane), so a large unusable
     region is interpolated from its whole rim. Weights: interpolation on the sphere by a
     polyharmonic spline (``phi(r) = r^3`` of the chord) with a linear term in the light's
     direction, which reproduces a reflectance function that varies linearly with it; where that is ill-posed or overshoots (weights outside [-0.5, 1.5]),
-    the inverse-angular-distance blend of the same sources. ``k`` (the nearest-neighbour
+    the inverse-angular-distance blend of the same sources (``spline`` False: always). ``k`` (the nearest-neighbour
     blend of earlier versions) gives :func:`nearest_fill_matrix`'s ``k`` nearest instead."""
     if k is not None:
         return nearest_fill_matrix(basis, valid, k)
@@ -362,8 +419,16 @@ def fill_matrix(basis: LightBasis, valid: np.ndarray, k: int | None = None):
     order = np.argsort(-cos, axis=1)[:, :c]
     sources = np.zeros((len(targets), K), int)
     weights = np.zeros((len(targets), K))
+    spacing = float(np.median(basis.neighbours(1)[1]))
+    near_t, near_s, near_w = nearest_fill_matrix(basis, valid, NEAREST_K)
     for row, t in enumerate(targets):
         cand = usable[order[row]]
+        if np.arccos(np.clip(cos[row, order[row, 0]], -1, 1)) < NEAR_SPACINGS * spacing:
+            # a usable neighbour next to it: the blend of the nearest usable lights
+            sources[row, :near_s.shape[1]] = near_s[row]
+            sources[row, near_s.shape[1]:] = near_s[row, 0]
+            weights[row, :near_s.shape[1]] = near_w[row]
+            continue
         e1, e2 = _tangent(d[t])
         off = d[cand] - d[t]
         sector = (np.floor((np.arctan2(off @ e2, off @ e1) + np.pi) / (2 * np.pi)
@@ -372,7 +437,7 @@ def fill_matrix(basis: LightBasis, valid: np.ndarray, k: int | None = None):
         for s_ in range(FILL_SECTORS):
             picked.extend(cand[sector == s_][:FILL_PER_SECTOR])   # cand is nearest first
         picked = np.array(picked[:K] if picked else cand[:1], int)
-        w = _spline_weights(d[t], d[picked], e1, e2)
+        w = _spline_weights(d[t], d[picked], e1, e2, spline)
         sources[row, :len(picked)] = picked
         sources[row, len(picked):] = picked[0]
         weights[row, :len(picked)] = w
@@ -386,14 +451,14 @@ def _tangent(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(n, e1)
 
 
-def _spline_weights(t: np.ndarray, src: np.ndarray, e1, e2) -> np.ndarray:
+def _spline_weights(t: np.ndarray, src: np.ndarray, e1, e2, spline: bool = True) -> np.ndarray:
     """Weights of ``src (K, 3)`` that interpolate at ``t``: polyharmonic ``r^3`` plus a linear
     term in the direction (t's tangent plane and its normal); the inverse-distance blend where that fails or overshoots."""
     ang = np.arccos(np.clip(src @ t, -1, 1))
     idw = 1.0 / np.maximum(ang, 1e-6)
     idw /= idw.sum()
     K = len(src)
-    if K < 6:
+    if K < 6 or not spline:
         return idw
     r = np.linalg.norm(src[:, None] - src[None], axis=-1) ** 3
     P = np.stack([np.ones(K), (src - t) @ e1, (src - t) @ e2, (src - t) @ t], axis=1)

@@ -107,7 +107,6 @@ def one_draw(family, seed, basis, cam, clean, subject):
            "fp_lights": {k: sorted(set(v.tolist()) & set(clean_set.tolist()))
                          for k, v in found.items()}}
     if os.environ.get("LIGHTSTAGE_BENCH_ARTIFACT_DEBUG"):
-        np.save(f"/tmp/d/frames_{family}_{seed}.npy", frames)
         missed = sorted(set(unusable.tolist()) - set(np.flatnonzero(flagged).tolist()))
         print(family, seed, "missed", [(i, truth.unusable()[i], round(truth.energy[i] / truth.reference, 3)) for i in missed],
               "fp", res["fp_lights"])
@@ -115,6 +114,7 @@ def one_draw(family, seed, basis, cam, clean, subject):
     F = frames[:, subject].transpose(1, 0, 2).copy()                  # (P, n, 3)
     C = clean[:, subject].transpose(1, 0, 2)
     for name, matrix in (("fill", fa.fill_matrix(basis, ~flagged)),
+                         ("sectors", fa.fill_matrix(basis, ~flagged, spline=False)),
                          ("nearest", fa.nearest_fill_matrix(basis, ~flagged))):
         targets = matrix[0]
         if len(targets) == 0:
@@ -170,7 +170,8 @@ def run(work, report, families=None, draws=None, first_seed=None):
         report.add(f"  false positives median (share of {len(basis)} lights)",
                    float(np.median(fp)))
         report.add(f"  false positives worst 5% (95th percentile)", float(np.percentile(fp, 95)))
-        for name, label in (("fill", "spline fill"), ("nearest", "nearest blend")):
+        for name, label in (("fill", "spline fill"), ("sectors", "sector blend"),
+                            ("nearest", "nearest blend")):
             med, v, m = _stats([r[name] for r in rows])
             if m:
                 report.add(f"  {label} relative RMS error: median", med)
