@@ -26,7 +26,8 @@ sampled lights whose dark pixels are darkest (a flare or glare light is not dark
 ``x_q = black + sigma z_q`` for the quantiles ``q`` of the values above the clipped share
 (a least-squares line in the normal scores ``z_q``: the clip does not touch them). With a dark
 frame the black level is per pixel: ``g^-1(D)`` where it is the mean of dark exposures (itself
-lifted by the clip: ``D = g(black)``), ``D`` where it is the black level itself (a noise-free
+lifted by the clip: ``D = g(black)``; 0 where ``D`` is 0), ``D`` where it is the black level
+itself (a noise-free
 dark frame); the dark pixels' mean tells which (``D`` or ``g(D)``). Without, one level per
 channel. Shot noise is not modelled: near zero the read noise dominates.
 """
@@ -210,11 +211,17 @@ def estimate(frames: np.ndarray, dark: np.ndarray | None = None,
     # which dark frame: the mean of clipped dark exposures (D = g(black): the dark pixels'
     # mean equals D) or the black level itself (D = black: their mean is g(D)); they differ
     # only where the black level is within ~2 sigma of zero, and the frames tell them apart
-    observed = values.reshape(-1, 3).mean(axis=0)
+    # (judged on the dark pixels where the two differ: g(D) - D above 2% of sigma)
+    observed = values.mean(axis=0)                                          # (p, 3)
     d = dark[pix]
-    as_mean = np.abs(observed - d.mean(axis=0))
-    as_level = np.abs(observed - clipped_mean(d, sigma).mean(axis=0))
-    level = as_level < as_mean
-    black = np.where(level, dark, clipped_mean_inverse(dark, sigma))
+    lifted = clipped_mean(d, sigma)
+    level = np.zeros(3, bool)
+    for c in range(3):
+        differ = lifted[:, c] - d[:, c] > 0.02 * sigma[c]
+        if differ.sum() >= 16:
+            o = observed[differ, c].mean()
+            level[c] = abs(o - lifted[differ, c].mean()) < abs(o - d[differ, c].mean())
+    # (a dark-frame pixel at code 0 is a black level at zero, not one far below it)
+    black = np.where(level | (dark <= 0.0), dark, clipped_mean_inverse(dark, sigma))
     source = "dark frame" if not level.any() else "dark frame (the black level)"
     return NoiseFloor(sigma, black.astype(np.float32), source, pix)
