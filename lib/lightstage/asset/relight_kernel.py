@@ -114,7 +114,8 @@ class CodedComponent:
         """The codes of texels ``(rows, cols)`` gathered, ``(m, K)`` contiguous, and the row
         of each texel's tile among the used ones ``(m,)`` (-1: its tile has no bases): what
         :func:`relight_codes` reads. The last :data:`TEXEL_SETS` sets are kept (a view's
-        visible texels are relit again under the next lighting)."""
+        visible texels are relit again under the next lighting), found again by the same
+        array objects (taken as unchanged) or equal contents."""
         for i, (r, c, found) in enumerate(self._sets):
             if (r is rows and c is cols) or (len(r) == len(rows) and np.array_equal(r, rows)
                                              and np.array_equal(c, cols)):
