@@ -161,3 +161,65 @@ def test_grouped_chunks_cover_runs_within_the_step():
         assert groups[0][0] == 0 and groups[-1][1] == sl.stop - sl.start
     assert seen == list(range(len(tiles)))
     assert shading.REDUCED_RANK >= 1
+
+
+@pytest.fixture(scope="module")
+def view_asset(tmp_path_factory):
+    from tests.conftest import shared_asset
+    return shared_asset(tmp_path_factory, "view-asset", grid=(16, 8), size=(160, 120), seed=1,
+                        workers=1)[1]
+
+
+def _stage(asset, folder, azimuth, rotation=0.0, exposure=0.0):
+    from lightstage.asset import plugin_path
+    plugin_path.register()
+    from pxr import Sdf, Usd, UsdGeom, UsdLux
+    from importlib import resources
+    from lightstage.render.usdcamera import define_camera
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.DefinePrim("/face").GetReferences().AddReference(str(asset))
+    cam = make_camera(CameraPlacement("new", azimuth, 8.0), SimulationOptions(out=None,
+                                                                             size=(96, 64)))
+    define_camera(stage, "/cam", cam)
+    dome = UsdLux.DomeLight.Define(stage, "/dome")
+    env = resources.files("lightstage") / "data" / "envmaps" / "royal_esplanade_1k.hdr"
+    dome.CreateTextureFileAttr(Sdf.AssetPath(str(env)))
+    dome.CreateExposureAttr(exposure)
+    UsdGeom.Xformable(dome).AddRotateYOp().Set(rotation)
+    return stage
+
+
+def _render(renderer, stage):
+    from lightstage.render.scene import SceneReader
+    reader = SceneReader(stage)
+    return renderer.render(reader.items(), reader.camera("/cam", resolution=(96, 64)))
+
+
+def test_kept_operators_give_a_fresh_renders_pixels(view_asset, tmp_path, monkeypatch):
+    """One renderer through a new view, a camera move, a dome turn and an exposure change
+    (its reduced operators kept and reused) gives the pixels of a fresh renderer that renders
+    the last stage at once; and both are close to the render through the dense operator."""
+    from lightstage.render import renderer as rmod
+    kept = rmod.Renderer()
+    _render(kept, _stage(view_asset, tmp_path, 10.0))
+    _render(kept, _stage(view_asset, tmp_path, 14.0))
+    _render(kept, _stage(view_asset, tmp_path, 14.0, rotation=35.0))
+    got = _render(kept, _stage(view_asset, tmp_path, 14.0, rotation=35.0, exposure=0.5))
+    assert got.face.sum() > 200
+    want = _render(rmod.Renderer(), _stage(view_asset, tmp_path, 14.0, 35.0, 0.5))
+    np.testing.assert_allclose(got.rgb, want.rgb, rtol=1e-5, atol=1e-6 * want.rgb.max())
+
+    def dense(op, groups, rank=None, tolerance=None):      # the operator itself, as a
+        P = np.asarray(op, np.float32)                     # "reduction" onto every light
+        P = P if P.ndim == 3 else P[None]
+        eye = np.eye(P.shape[2], dtype=np.float32)
+        return shading.ReducedOperator([(a, b, eye) for a, b in groups], P.copy(), 0.0)
+
+    monkeypatch.setattr(rmod, "reduce_operator", dense)
+    exact = _render(rmod.Renderer(), _stage(view_asset, tmp_path, 14.0, 35.0, 0.5))
+    from lightstage.core.metrics import psnr
+    value = psnr(got.rgb, exact.rgb, exact.face)
+    print(f"reduced against dense operators at a new view: {value:.1f} dB over the face")
+    assert value >= 40

@@ -12,18 +12,18 @@ colour under the lights' irradiance (a simple fallback, no shadows). Relit texel
 bilinearly at each hit.
 
 Caches (what "moving the camera does not reload the asset" means): the asset's data and texel
-geometry per asset; per layer and lighting, the lighting projected onto the compressed bases
-and the chroma-shift slopes of the texels computed so far (they do not depend on the view);
-per camera view (the last :data:`VIEW_CACHE` views), the rays' hits, each hit's texel
-footprint, the layers' blend shares and the operators on the lighting of the texels a layer
-fills in from another camera's view (:mod:`lightstage.render.shading`: the specular one, and
-the slope one once the lighting changes at that view), each built in chunks and kept reduced
-(:func:`.shading.reduce_operator`: per group of texels of one compression tile a few light
-directions, per texel a few coefficients; its memory does not grow as texels x lights). A
-camera move then costs the rays, the specular operator of the visible texels and the slopes
-of newly seen ones; a dome turn or an exposure change at an unchanged view costs the
-relighting alone: ``k`` multiply-adds per texel from the coefficients, each group's light
-directions lit once and a few multiply-adds per texel.
+geometry per asset; per layer and lighting, the lighting projected onto the compressed
+bases and the chroma-shift slopes of the texels computed so far; per layer and tile, the slope operator of its texels
+(it depends on neither the view nor the lighting), made once and kept reduced
+(:func:`.shading.reduce_operator`: per group of texels a few light directions, per texel a
+few coefficients); per camera view (the last :data:`VIEW_CACHE` views), the rays' hits,
+each hit's texel footprint, the layers' blend shares and the specular operator on the
+lighting of the texels a layer fills in from another camera's view
+(:mod:`lightstage.render.shading`), built in chunks and kept reduced in the same way. No
+kept operator grows as texels x lights. A camera move then costs the rays and the specular
+operator of the visible texels; a dome turn or an exposure change at an unchanged view costs
+the relighting alone: ``k`` multiply-adds per texel from the coefficients, each group's
+light directions lit once and a few multiply-adds per texel.
 """
 
 from __future__ import annotations
@@ -112,6 +112,7 @@ class FaceAsset:
         self._lighting_key = None
         self._projected: dict = {}
         self._slopes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._slope_ops: dict = {}
 
     def set_lighting(self, key, light_map: np.ndarray) -> None:
         """Invalidate the lighting caches when the light map changes."""
@@ -130,6 +131,32 @@ class FaceAsset:
         if c not in self._slopes:
             self._slopes[c] = (np.zeros(self.shape + (3,)), np.zeros(self.shape, bool))
         return self._slopes[c]
+
+    def slope_operator(self, c: int, tile: int):
+        """Layer ``c``'s chroma-shift slope operator (:func:`.shading.chroma_slope_operator`:
+        independent of the view and the lighting) on the texels it has in ``tile`` (the
+        compression tile, or :data:`GROUP_TILE` block), made once in chunks and kept
+        reduced (:func:`.shading.reduce_operator`, at most :data:`.shading.SLOPE_RANK`
+        directions a group): ``(rows, cols, [(slice, ReducedOperator)])``."""
+        key = (c, tile)
+        if key not in self._slope_ops:
+            layer = self.asset.layers[c]
+            edge = self.tile or GROUP_TILE
+            per_row = -(-self.shape[1] // edge)
+            r0, c0 = (tile // per_row) * edge, (tile % per_row) * edge
+            rr, cc = np.nonzero(layer.weight[r0:r0 + edge, c0:c0 + edge] > 0)
+            rows, cols = rr + r0, cc + c0
+            v0 = layer.view_directions[rows, cols].astype(np.float64)
+            n = len(self.basis)
+            ops = []
+            for sl, groups in _grouped_chunks(np.zeros(len(rows), np.int64),
+                                              max(1, CHUNK_BYTES // (24 * n))):
+                r, q = rows[sl], cols[sl]
+                G = build_slope(layer.decode_diffuse(r, q), self.normals[r, q], v0[sl],
+                                self.alpha0[r, q], self.alpha1[r, q], self.basis, WHITE)
+                ops.append((sl, reduce_operator(G, groups, SLOPE_RANK)))
+            self._slope_ops[key] = (rows, cols, ops)
+        return self._slope_ops[key]
 
     def relit_source(self, c: int, which: str, rows, cols) -> np.ndarray:
         """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
@@ -408,28 +435,18 @@ class Renderer:
 
     def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The chroma-shift slopes of the entry's texels under the asset's lighting, from the
-        layer's per-lighting cache (a camera move computes only newly seen texels); when
-        none is known (the lighting changed) the view's slope operator
-        (:func:`.shading.chroma_slope_operator`) is built in chunks, reduced and kept in
-        ``entry``, so the next lighting costs one pass over its reduced form."""
-        ro, qo, v0o, vno, no = entry["other"]
-        layer, n = fa.asset.layers[entry["c"]], len(fa.basis)
+        layer's per-lighting cache (they do not depend on the view); where none is known,
+        the slopes of every texel of the tiles they lie in, through each tile's reduced
+        operator (:meth:`FaceAsset.slope_operator`, made once: a camera move or a new
+        lighting costs the tiles' directions lit once and a few multiply-adds a texel)."""
+        ro, qo = entry["other"][:2]
         cache, done = fa.slopes(entry["c"])
         todo = np.flatnonzero(~done[ro, qo])
-        if not len(todo):
-            return cache[ro, qo]
-        keep = "slope_op" in entry or len(todo) == len(ro)     # all of them, by the operator
-        idx = np.arange(len(ro)) if keep else todo
-
-        def build(sl):
-            r, q = ro[idx[sl]], qo[idx[sl]]
-            return build_slope(layer.decode_diffuse(r, q), no[idx[sl]], v0o[idx[sl]],
-                               fa.alpha0[r, q], fa.alpha1[r, q], fa.basis, WHITE)
-
-        cache[ro[idx], qo[idx]] = _through_operator(
-            entry, "slope_op", _tile_of(fa, ro[idx], qo[idx]), 24 * n, build,
-            lambda op: relight_reduced(op, fa.light_map), SLOPE_RANK, keep)
-        done[ro[idx], qo[idx]] = True
+        for tile in np.unique(_tile_of(fa, ro[todo], qo[todo])):
+            rows, cols, ops = fa.slope_operator(entry["c"], int(tile))
+            for sl, op in ops:
+                cache[rows[sl], cols[sl]] = relight_reduced(op, fa.light_map)
+            done[rows, cols] = True
         return cache[ro, qo]
 
 

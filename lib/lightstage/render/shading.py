@@ -345,14 +345,8 @@ def reduce_operator(op: np.ndarray, groups, rank: int = REDUCED_RANK,
         if total <= 0.0:
             out.append((a, b, np.zeros((0, n), np.float32)))
             continue
-        # on the lights where the group's operator is not 0 (its lobes' union, unshadowed)
-        support = np.flatnonzero(np.any(X != 0, axis=0))
-        Xs = np.ascontiguousarray(X[:, support])
-        Vs = principal_axes(Xs, min(rank, len(support)), REDUCED_OVERSAMPLE,
-                            REDUCED_ITERATIONS)
-        C = Xs @ Vs.T                                            # (P m, rank)
-        V = np.zeros((len(Vs), n), np.float32)
-        V[:, support] = Vs
+        V = principal_axes(X, min(rank, n), REDUCED_OVERSAMPLE, REDUCED_ITERATIONS)
+        C = X @ V.T                                              # (P m, rank)
         energy = np.einsum("ij,ij->j", C, C, dtype=np.float64)  # sigma_j^2, decreasing
         kept = np.cumsum(energy)
         r = int(np.searchsorted(kept, (1.0 - tolerance ** 2) * total)) + 1

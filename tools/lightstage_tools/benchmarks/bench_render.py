@@ -91,10 +91,12 @@ def new_view_figures(asset: Path, report, azimuth: float = 0.0) -> None:
 
 def kept_operators(renderer) -> list:
     """The reduced operators (:class:`lightstage.render.shading.ReducedOperator`) the
-    renderer keeps for its cached views."""
-    return [op for v in renderer._views.values() for c in v["items"].values()
-            for e in c.get("texels", ([],))[0] for name in ("specular_op", "slope_op")
-            if name in e for _, op in e[name]]
+    renderer keeps: the specular ones of its cached views, the faces' slope ones."""
+    return ([op for v in renderer._views.values() for c in v["items"].values()
+             for e in c.get("texels", ([],))[0] if "specular_op" in e
+             for _, op in e["specular_op"]]
+            + [op for fa in renderer._faces.values() for _, _, ops in fa._slope_ops.values()
+               for _, op in ops])
 
 
 def peak_rss_mib() -> float:
