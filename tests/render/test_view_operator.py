@@ -197,6 +197,7 @@ def _render(renderer, stage):
     return renderer.render(reader.items(), reader.camera("/cam", resolution=(96, 64)))
 
 
+@pytest.mark.slow           # the shared published asset (tests/tools/test_view.py's)
 def test_kept_operators_give_a_fresh_renders_pixels(view_asset, tmp_path, monkeypatch):
     """One renderer through a new view, a camera move, a dome turn and an exposure change
     (its reduced operators kept and reused) gives the pixels of a fresh renderer that renders
