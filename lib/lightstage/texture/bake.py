@@ -19,11 +19,11 @@ texel_view`):
 - ``shadow (m, n)`` bool: light reaches the texel (all lit before analysis).
 
 Per-pixel arrays are resampled by a sparse operator over the pixels a tile needs, gathered
-straight from the field's memory-mapped chunks: the back-projected bake of
-:mod:`lightstage.texture.backproject` (the texel values whose rendering at the camera reproduces
-its image; a few dozen pixels a texel), or with ``backproject=False`` the plain mask-aware
-bilinear taps of :func:`lightstage.texture.space.bilinear_taps` (the four pixels around the
-texel's projection). Everything runs per texel tile
+straight from the field's memory-mapped chunks: the mask-aware bilinear taps of
+:func:`lightstage.texture.space.bilinear_taps` (the four pixels around the texel's projection),
+or with ``backproject=True`` the back-projected bake of :mod:`lightstage.texture.backproject`
+(the texel values whose rendering at the camera reproduces its image; a few dozen pixels a
+texel). Everything runs per texel tile
 (:data:`lightstage.texture.space.DEFAULT_TILE` texels square), so memory is bounded by a tile's
 functions, not by the texture.
 
@@ -156,13 +156,15 @@ class Baker:
                  default_resolution`: about one texel per camera pixel on the face)
     tile:        texel tile edge (the unit of baking and of per-tile compression)
     feather_px:  see :func:`lightstage.texture.space.texel_view`
-    backproject: bake by iterative back-projection (:mod:`lightstage.texture.backproject`,
-                 the default) rather than by the plain bilinear taps
+    backproject: bake by iterative back-projection (:mod:`lightstage.texture.backproject`)
+                 rather than by the plain bilinear taps: sharper at the capture cameras, but
+                 the compressed asset then loses about 2 dB against it under a sharp sun, so
+                 it is not the default (README, "Limits")
     """
 
     def __init__(self, field, mesh: Mesh | str | Path | None = None,
                  resolution: int | None = None, tile: int = DEFAULT_TILE,
-                 feather_px: float | None = None, backproject: bool = True):
+                 feather_px: float | None = None, backproject: bool = False):
         self.field = field if isinstance(field, ReflectanceField) else ReflectanceField.open(field)
         if mesh is None:
             path = self.field.geometry_path
