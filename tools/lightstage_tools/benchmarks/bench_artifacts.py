@@ -122,8 +122,10 @@ def one_draw(family, seed, basis, cam, clean, subject):
             continue
         filled = fa.apply_fill(F.copy(), matrix)
         err = (filled[:, targets] - C[:, targets]) @ LUMINANCE
+        # relative to the truth's RMS over those lights, or the median light's level where
+        # the filled lights are dark (a relative error of nothing is meaningless)
         res[name] = float(np.sqrt(np.mean(err ** 2) / max(np.mean((C[:, targets] @ LUMINANCE)
-                                                                  ** 2), 1e-30)))
+                                                                  ** 2), level ** 2)))
     return res
 
 
