@@ -7,10 +7,16 @@ worker and with any number of workers), idempotent (it writes the same bytes how
 runs, so a task rerun after a worker died is harmless), and resumable (its result is kept in
 the work store, so a rerun after a crash skips it).
 
-Each task also records its worker's memory (:func:`measured`): the resident size before it
-ran and the peak while it ran (Linux's ``VmHWM``, reset at the task's start through
-``/proc/self/clear_refs``), in ``WORK/memory/<step>/<camera>/<piece>.json``; the memory test
-and the benchmark read them (:func:`memory_records`).
+Each task also records its worker's memory: the resident size before it ran (``VmRSS`` read
+just after the reset) and the peak while it ran (Linux's ``VmHWM``, reset at the task's start
+through ``/proc/self/clear_refs``), in ``WORK/memory/<step>/<camera>/<piece>.json``; the memory
+test and the benchmark read them (:func:`memory_records`). The kernel resets ``VmHWM`` to the
+size at the reset and raises it only lazily (when it is read, and when pages are unmapped), so
+the resting size read a moment later (a few pages more: the read itself, the worker's other
+threads) can be above it, and a task during which the process shrank (the worker releasing an
+earlier task's data) would read a peak below its resting size; the resting size was itself
+resident while the task ran, so the recorded peak is the larger of the two (the rise over the
+resting size, the figure the memory test bounds, is then never negative and never inflated).
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ def task(step, context, camera, index, piece, inputs, *after):
     out = run_piece(step, context, camera, index, piece, results(inputs))
     record = {"step": step.name, "camera": camera, "index": index, "pid": os.getpid(),
               "ran": bool(out[1]), "seconds": time.perf_counter() - t0,
-              "rest_kib": rest, "peak_kib": _status_kib("VmHWM")}
+              "rest_kib": rest, "peak_kib": _peak_since(rest)}
     path = Path(context.work) / "memory" / step.name / (camera or "_") / f"{index}.json"
     with replace_piece(path) as tmp:
         Path(tmp).write_text(json.dumps(record))
@@ -57,6 +63,15 @@ def _status_kib(key: str) -> int | None:
     except OSError:
         pass
     return None
+
+
+def _peak_since(rest: int | None) -> int | None:
+    """The peak resident size in KiB since :func:`_reset_peak` returned ``rest``: ``VmHWM``,
+    or ``rest`` where the kernel's lazily kept mark is below it (see the module doc)."""
+    peak = _status_kib("VmHWM")
+    if peak is None or rest is None:
+        return peak
+    return max(peak, rest)
 
 
 def _reset_peak() -> int | None:
