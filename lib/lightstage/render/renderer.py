@@ -51,6 +51,7 @@ from lightstage.render.shading import (
     reduce_operator, relight_reduced, shift_factor,
 )
 from lightstage.render.usdlights import LightRig
+from lightstage.texture.space import texel_taps
 
 log = get_logger(__name__)
 
@@ -298,14 +299,8 @@ class Renderer:
             # hit -> uv -> bilinear texel footprint
             uv = fa.mesh.interpolate(fa.mesh.uvs, prim, bu, bv)
             Ht, Wt = fa.shape
-            x = uv[:, 0] * Wt - 0.5
-            y = (1.0 - uv[:, 1]) * Ht - 0.5
-            x0 = np.floor(x).astype(np.int64)
-            y0 = np.floor(y).astype(np.int64)
-            fx, fy = x - x0, y - y0
-            taps_r = np.stack([y0, y0, y0 + 1, y0 + 1], 1).clip(0, Ht - 1)
-            taps_c = np.stack([x0, x0 + 1, x0, x0 + 1], 1).clip(0, Wt - 1)
-            taps_w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+            taps = texel_taps(uv, None, Wt, Ht)
+            taps_r, taps_c, taps_w = taps.rows, taps.cols, taps.weights
             flat = taps_r * Wt + taps_c
             need, inverse = np.unique(flat.ravel(), return_inverse=True)
             rows, cols = np.divmod(need, Wt)

@@ -34,6 +34,7 @@ import scipy.sparse
 from lightstage.core.camera import Camera
 from lightstage.core.mesh import Mesh
 from lightstage.core.raytrace import Tracer
+from lightstage.texture.space import texel_taps
 
 #: back-projection steps (each about squares the remaining blur's error at mid frequencies;
 #: one step already keeps the operator at ~5x the plain taps)
@@ -47,7 +48,7 @@ def texel_footprint(mesh: Mesh, camera: Camera, shape: tuple[int, int], tracer: 
     """``B``: each pixel of ``camera`` as the bilinear blend of the texels (of a texture of
     ``shape (Ht, Wt)`` over ``mesh``'s UVs) at its ray's first hit, exactly as the renderer
     looks texels up: ``(H W, Ht Wt)`` sparse, rows of pixels off ``mask`` or missing the mesh
-    empty. Rows are not normalised (see :meth:`BackProjection.__init__`)."""
+    empty. Rows are not normalised (see :meth:`BackProjection.build`)."""
     H, W = camera.height, camera.width
     Ht, Wt = shape
     origins, directions = camera.rays()
@@ -56,15 +57,9 @@ def texel_footprint(mesh: Mesh, camera: Camera, shape: tuple[int, int], tracer: 
     pixels = np.flatnonzero(seen.ravel())
     uv = mesh.interpolate(mesh.uvs, hits.prim.ravel()[pixels], hits.u.ravel()[pixels],
                           hits.v.ravel()[pixels])
-    x = uv[:, 0] * Wt - 0.5
-    y = (1.0 - uv[:, 1]) * Ht - 0.5
-    x0 = np.floor(x).astype(np.int64)
-    y0 = np.floor(y).astype(np.int64)
-    fx, fy = x - x0, y - y0
-    r = np.stack([y0, y0, y0 + 1, y0 + 1], 1).clip(0, Ht - 1)
-    c = np.stack([x0, x0 + 1, x0, x0 + 1], 1).clip(0, Wt - 1)
-    w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
-    return scipy.sparse.csr_matrix((w.ravel(), (np.repeat(pixels, 4), (r * Wt + c).ravel())),
+    taps = texel_taps(uv, None, Wt, Ht)
+    return scipy.sparse.csr_matrix((taps.weights.ravel(),
+                                    (np.repeat(pixels, 4), (taps.rows * Wt + taps.cols).ravel())),
                                    shape=(H * W, Ht * Wt))
 
 

@@ -140,7 +140,7 @@ def principal_axes(X: np.ndarray, k: int, oversample: int = 10, iterations: int 
             keep = values[order] > values.max(initial=0.0) * 1e-12
             axes = vectors[:, order][:, keep].T
         out[:len(axes)] = axes
-        return out
+        return _signed(out)
     rng = np.random.default_rng(seed)
     Y = _orthonormal(X @ rng.standard_normal((d, r)).astype(np.float32))
     for _ in range(iterations):
@@ -153,7 +153,17 @@ def principal_axes(X: np.ndarray, k: int, oversample: int = 10, iterations: int 
     keep = min(k, int(np.sum(values > values.max(initial=0.0) * 1e-10)))
     vt = (vectors[:, :keep].T @ B) / np.sqrt(values[:keep])[:, None]    # rows of V^T
     out[:keep] = vt
-    return out
+    return _signed(out)
+
+
+def _signed(axes: np.ndarray) -> np.ndarray:
+    """``axes`` with each row's sign fixed (its largest-magnitude entry positive): a singular
+    vector's sign is arbitrary, and eigen-solvers pick it from rounding, which differs with
+    the BLAS's thread count; fixed, the same data gives the same bases in every process."""
+    if len(axes) == 0:
+        return axes
+    lead = axes[np.arange(len(axes)), np.argmax(np.abs(axes), axis=1)]
+    return axes * np.where(lead < 0, -1.0, 1.0).astype(axes.dtype)[:, None]
 
 
 def _orthonormal(Y: np.ndarray) -> np.ndarray:

@@ -52,12 +52,14 @@ VISIBILITY_EPSILON = 2e-4
 #: a texel is in a camera's view where at least this much of its bilinear footprint lies on
 #: the subject mask (the mask-aware taps are renormalised over that part)
 MIN_FOOTPRINT = 0.5
-#: every texel a camera sees keeps at least this blend weight, however grazing or near the
-#: mask's edge: the camera's own view then renders from its own observation up to the
-#: silhouette (its share there is MIN_WEIGHT / BLEND_EPSILON against another camera's
-#: ~1 / (1 - cos)), while at other views it is negligible beside a camera that sees the texel
-#: well and fills what no other camera sees
+#: every texel a camera sees keeps at least this blend weight times its foreshortening
+#: ``n . v`` (> 0 where it is seen), however grazing or near the mask's edge: the camera's
+#: own view then renders from its own observation up to the silhouette, while at other views
+#: it is negligible beside a camera that sees the texel well, and fills what no other sees
 MIN_WEIGHT = 1e-3
+#: and never less than this: the asset stores weights as half floats, whose smallest
+#: subnormal is 2^-24, so every held texel stays held when read back
+SMALLEST_WEIGHT = 2.0 ** -23
 #: smallest and largest texture edge :func:`default_resolution` picks, and its rounding
 MIN_RESOLUTION, MAX_RESOLUTION = 64, 8192
 #: :func:`default_resolution` gives at least one texel per camera pixel on this fraction of
@@ -185,7 +187,8 @@ def texel_from_uv(uv: np.ndarray, width: int, height: int) -> tuple[np.ndarray, 
 
 def texel_taps(uv: np.ndarray, covered: np.ndarray | None, width: int, height: int) -> Taps:
     """Bilinear lookup of a ``width x height`` texture at ``uv (m, 2)``, over the ``covered``
-    texels only (as UsdUVTexture would filter it, minus the empty texels)."""
+    texels only (as UsdUVTexture would filter it, minus the empty texels; None: all). The
+    renderer's lookup of a hit's texels, and the back-projected bake's model of it."""
     column, row = texel_from_uv(uv, width, height)
     return bilinear_taps(column, row, covered, (height, width))
 
@@ -275,8 +278,10 @@ def texel_view(geometry: TexelGeometry, camera: Camera, mask: np.ndarray | None,
         feather_px = max(1.0, FEATHER_FRACTION * max(H, W))
     dist = np.ones((H, W)) * feather_px if mask is None else feather_distance(mask)
     feather = np.clip(bilinear_taps(u, v, None, (H, W)).sample(dist) / feather_px, 0.0, 1.0)
-    w = np.clip(c, 0.0, 1.0) * smoothstep(*GRAZING_COS, c) * feather
-    w = np.where(ok, np.maximum(w, MIN_WEIGHT), 0.0)
+    foreshortening = np.clip(c, 0.0, 1.0)
+    w = foreshortening * smoothstep(*GRAZING_COS, c) * feather
+    floor = np.maximum(MIN_WEIGHT * foreshortening, SMALLEST_WEIGHT)
+    w = np.where(ok, np.maximum(w, floor), 0.0)
     out_u[rows, cols] = u
     out_v[rows, cols] = v
     visible[rows, cols] = ok
