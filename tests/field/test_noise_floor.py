@@ -179,3 +179,33 @@ def test_ingest_removes_the_floor_end_to_end(tmp_path):
         print(spec.name, "background", background, "darkest decile", dark_err)
         assert abs(background) < 1e-4
         assert abs(dark_err) < 0.01
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_lights_that_light_the_dark_pixels_are_not_taken_for_noise(seed):
+    """A backdrop: the pixels outside the subject see a few lights directly (a random share of
+    them, under half, at full scale). Those lights are left out (the mean of the dark pixels
+    tells them, a median misses a share under half) and the floor is the read noise's; a dark
+    set lit in most lights is refused (None), not fitted."""
+    rng = np.random.default_rng(200 + seed)
+    signal, inside, _, _ = scene(rng)
+    n = nf.SAMPLE_LIGHTS
+    sigma = rng.uniform(2e-4, 1e-3) * (seed % 2)                  # noise-free or not
+    black = np.full(3, rng.uniform(0.0, 2.0) * sigma)
+    sample = signal[np.linspace(0, LIGHTS - 1, n).astype(int)].copy()
+    outside = ~inside
+    seen = rng.choice(n, int(rng.integers(1, n // 8)), replace=False)
+    for i in seen:                                   # each lights a random share of the backdrop
+        lit = outside & (rng.uniform(size=(H, W)) < rng.uniform(0.2, 0.49))
+        sample[i][lit] = 1.0
+    frames = np.stack([integer_frames(s, black, sigma, rng) for s in sample])
+    floor = nf.estimate(frames, None, outside)
+    assert floor is not None
+    np.testing.assert_allclose(floor.sigma, sigma, rtol=0.06, atol=1e-6)
+    assert np.all(np.abs(floor.black - black) < 0.05 * sigma + 1e-6)
+    # every light lights some of the dark pixels: not a dark set
+    for i in range(n):
+        lit = outside & (rng.uniform(size=(H, W)) < rng.uniform(0.05, 0.3))
+        sample[i][lit] = 1.0
+    frames = np.stack([integer_frames(s, black, sigma, rng) for s in sample])
+    assert nf.estimate(frames, None, outside) is None

@@ -79,7 +79,9 @@ class FrameDecoder:
         """The camera's clipped-noise floor (:mod:`lightstage.field.noise_floor`), estimated
         from :data:`~lightstage.field.noise_floor.SAMPLE_LIGHTS` frames of the base pass spread
         over the lights, the dark frame and the pixels outside the subject mask; None for float
-        frames (they hold negative values: nothing is clipped)."""
+        frames (they hold negative values: nothing is clipped) and where the pixels taken as
+        dark are not (:func:`~lightstage.field.noise_floor.is_dark`): then the dark frame
+        alone is subtracted (:meth:`linear`)."""
         if self._floor is False:
             ex = min(self.cap.exposures, key=lambda e: abs(e.stop))
             key = (str(self.cap.manifest_path), self.spec.name, ex.frames)

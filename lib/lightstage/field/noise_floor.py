@@ -22,9 +22,12 @@ value more than ~5 ``sigma`` above zero unchanged: real signal is not biased.
 
 ``sigma`` and the black level are estimated (:func:`estimate`) from pixels and lights known to
 be dark: the pixels outside the subject (or the darkest pixels of a sample of frames), in the
-sampled lights whose dark pixels are darkest (a flare or glare light is not dark). On those,
+sampled lights whose dark pixels are darkest on average (a flare or glare light, a light seen
+directly or lighting a backdrop, is not dark). On those,
 ``x_q = black + sigma z_q`` for the quantiles ``q`` of the values above the clipped share
-(a least-squares line in the normal scores ``z_q``: the clip does not touch them). With a dark
+(a least-squares line in the normal scores ``z_q``: the clip does not touch them). Where the
+values are not read noise on that line (:func:`is_dark`: the "dark" pixels are lit) no floor is
+estimated (None): fitted to light, it would take the light for noise and its black level. With a dark
 frame the black level is per pixel: ``g^-1(D)`` where it is the mean of dark exposures (itself
 lifted by the clip: ``D = g(black)``; 0 where ``D`` is 0), ``D`` where it is the black level
 itself (a noise-free
@@ -48,6 +51,14 @@ U_RANGE = (-6.0, 6.0)
 QUANTILES = np.linspace(0.5, 0.97, 12)
 #: Lights sampled to estimate the floor (spread over the light set).
 SAMPLE_LIGHTS = 64
+#: Most share of the dark set's values allowed above ``black + 6 sigma`` (a Gaussian puts
+#: ~1e-9 there): more, and the set is not dark (a backdrop lit, a light seen directly) and the
+#: noise line fitted to it is not the noise's: no floor is estimated.
+NOT_DARK_SHARE = 0.01
+#: Most distance (in sigma, beyond a code step) of a dark set's fitted quantiles from its noise
+#: line: read noise's stay within ~0.05 (~0.4 with codes 1.5 sigma apart, the step allowed
+#: for), a set with 5% or more of its values lit departs by 0.75 or more.
+LINE_TOLERANCE = 0.2
 
 
 def clipped_mean(mu, sigma):
@@ -157,6 +168,17 @@ def local_mean(x: np.ndarray, region: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
+def fitted_quantiles(v: np.ndarray, clipped: float | None = None) -> np.ndarray:
+    """The quantiles of values ``v`` the noise line is fitted over: the :data:`QUANTILES` above
+    the share ``clipped`` of clipped values (default: the share at zero)."""
+    if clipped is None:
+        clipped = float(np.mean(v <= 0.0))
+    q = QUANTILES[QUANTILES > clipped + 0.03]
+    if len(q) < 3:                              # nearly all clipped: the top of the range
+        q = np.linspace(min(clipped + 0.01, 0.98), 0.995, 5)
+    return q
+
+
 def noise_line(values: np.ndarray, clipped: float | None = None) -> tuple[float, float]:
     """``(offset, sigma)`` of values ``max(0, offset + n)``: the line ``x_q = offset + sigma z_q``
     fitted over the :data:`QUANTILES` above the share ``clipped`` of clipped values (default:
@@ -164,11 +186,7 @@ def noise_line(values: np.ndarray, clipped: float | None = None) -> tuple[float,
     v = np.asarray(values, dtype=np.float64).ravel()
     if len(v) < 32:
         return (float(np.median(v)) if len(v) else 0.0), 0.0
-    if clipped is None:
-        clipped = float(np.mean(v <= 0.0))
-    q = QUANTILES[QUANTILES > clipped + 0.03]
-    if len(q) < 3:                              # nearly all clipped: the top of the range
-        q = np.linspace(min(clipped + 0.01, 0.98), 0.995, 5)
+    q = fitted_quantiles(v, clipped)
     x = np.quantile(v, q)
     z = ndtri(q)
     A = np.stack([np.ones_like(z), z], axis=1)
@@ -186,16 +204,45 @@ def dark_pixels(frames: np.ndarray, outside: np.ndarray | None) -> np.ndarray:
     return level <= np.percentile(level, 10)
 
 
+def is_dark(values: np.ndarray, black: np.ndarray, sigma: np.ndarray,
+            clipped: np.ndarray | None = None) -> bool:
+    """Whether ``values (..., 3)`` are read noise about ``black (3,)`` of ``sigma (3,)`` (their
+    noise line, :func:`noise_line`, with ``clipped (3,)`` shares or None): in every channel
+    at most :data:`NOT_DARK_SHARE` of them above ``black + 6 sigma``, and the fitted quantiles
+    on the line to :data:`LINE_TOLERANCE` sigma and a code step (the median gap between
+    distinct values: integer codes are steps); noise-free (``sigma = 0``), at most that share
+    away from ``max(0, black)``. Light in the set (a backdrop, a light seen
+    directly) puts a step in the quantiles a line does not follow, or values far above it."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+    for c in range(3):
+        b, s = float(black[c]), float(sigma[c])
+        if np.mean(v[:, c] > b + 6.0 * s + 1e-12) > NOT_DARK_SHARE:
+            return False
+        levels = np.unique(v[:, c])
+        step = float(np.median(np.diff(levels))) if len(levels) > 2 else 0.0
+        if s <= 0:                  # noise-free: every value at max(0, black)
+            if np.mean(np.abs(v[:, c] - max(b, 0.0)) > step + 1e-12) > NOT_DARK_SHARE:
+                return False
+            continue
+        q = fitted_quantiles(v[:, c], None if clipped is None else float(clipped[c]))
+        off = np.abs(np.quantile(v[:, c], q) - (b + s * ndtri(q))).max()
+        if off > LINE_TOLERANCE * s + step:
+            return False
+    return True
+
+
 def estimate(frames: np.ndarray, dark: np.ndarray | None = None,
-             outside: np.ndarray | None = None) -> NoiseFloor:
+             outside: np.ndarray | None = None) -> NoiseFloor | None:
     """The noise floor of a camera from linear sensor values ``frames (k, H, W, 3)`` of a
     sample of its lights, its dark frame (linear, or None) and the pixels ``outside`` its
-    subject (or None): see the module docstring."""
+    subject (or None): see the module docstring. None where the pixels taken as dark are not
+    (:func:`is_dark`): a floor fitted to lit pixels would take their light for noise."""
     frames = np.asarray(frames, dtype=np.float32)
     pix = dark_pixels(frames, outside)
     # lights known to be dark at those pixels: the darker three quarters (a flare or glare
-    # lifts the others)
-    level = np.array([np.median(f[pix]) for f in frames])
+    # lifts the others; judged on the mean, which any lit share of the pixels lifts: a
+    # median misses a light that lights under half of them, a backdrop or a light seen directly)
+    level = np.array([np.mean(f[pix]) for f in frames])
     lights = level <= np.percentile(level, 75)
     values = frames[lights][:, pix]                                       # (k', p, 3)
     sigma = np.zeros(3)
@@ -203,11 +250,16 @@ def estimate(frames: np.ndarray, dark: np.ndarray | None = None,
         black = np.zeros(3)
         for c in range(3):
             black[c], sigma[c] = noise_line(values[..., c])
+        if not is_dark(values, black, sigma):
+            return None
         return NoiseFloor(sigma, black, "dark pixels", pix)
     dark = np.asarray(dark, dtype=np.float64)
+    offset = np.zeros(3)
+    clipped = np.array([np.mean(values[..., c] <= 0.0) for c in range(3)])
     for c in range(3):
-        _, sigma[c] = noise_line(values[..., c] - dark[pix][:, c],
-                                 float(np.mean(values[..., c] <= 0.0)))
+        offset[c], sigma[c] = noise_line(values[..., c] - dark[pix][:, c], float(clipped[c]))
+    if not is_dark(values - dark[pix], offset, sigma, clipped):
+        return None
     # which dark frame: the mean of clipped dark exposures (D = g(black): the dark pixels'
     # mean equals D) or the black level itself (D = black: their mean is g(D)); they differ
     # only where the black level is within ~2 sigma of zero, and the frames tell them apart
