@@ -361,15 +361,18 @@ def open_asset_view(path) -> AssetView:
 def reload_cached_layers(root: Path, force: bool = True) -> None:
     """The asset's root layer and its current payload, if this process has them open, re-read
     from disk (after a publish, or when another process published since: USD keeps one copy
-    of each layer per process); layers with unsaved edits are left alone unless ``force``."""
+    of each layer per process); layers with unsaved edits are left alone unless ``force``, and
+    without ``force`` a layer unchanged on disk is not re-read (USD's own check of its
+    modification time: a reload resyncs every open stage that composes the layer, so a
+    renderer opening the asset would see its scene's geometry change)."""
     from pxr import Sdf
     root = Path(root)
     layer = Sdf.Layer.Find(os.fspath(root))
     if layer is not None and (force or not layer.dirty):
         with contextlib.suppress(Exception):
-            layer.Reload(force=True)
+            layer.Reload(force=force)
     folder = layout.version_folder(root, layer) if layer is not None else root.parent
     payload = Sdf.Layer.Find(os.fspath(folder / layout.payload_name(root.stem)))
     if payload is not None and (force or not payload.dirty):
         with contextlib.suppress(Exception):
-            payload.Reload(force=True)
+            payload.Reload(force=force)
