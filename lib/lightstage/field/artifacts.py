@@ -245,9 +245,7 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
     out = np.zeros(len(lights))
     cover = np.zeros(len(lights))
     for k, i in enumerate(lights):
-        a, c = pairs[i, :, 0], pairs[i, :, 1]
-        ok = (a >= 0) & usable[np.maximum(a, 0)] & usable[np.maximum(c, 0)]
-        a, c = a[ok][:max_pairs], c[ok][:max_pairs]
+        a, c = _usable_pairs(pairs, usable, i, max_pairs)
         if len(a) == 0:
             continue
         ref = np.minimum(V[a], V[c])                                   # (p, S)
@@ -260,6 +258,15 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
     return out, cover
 
 
+def _usable_pairs(pairs: np.ndarray, usable: np.ndarray, i: int,
+                  max_pairs: int) -> tuple[np.ndarray, np.ndarray]:
+    """Light ``i``'s nearest opposite pairs ``(a, c)`` (rows of ``pairs (n, P, 2)``, -1 for
+    none) whose two lights are both usable, at most ``max_pairs``."""
+    a, c = pairs[i, :, 0], pairs[i, :, 1]
+    ok = (a >= 0) & usable[np.maximum(a, 0)] & usable[np.maximum(c, 0)]
+    return a[ok][:max_pairs], c[ok][:max_pairs]
+
+
 def _bump_share(Y: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights, eps: float,
                 max_pairs: int = 4) -> np.ndarray:
     """For each of ``lights``: the share of the frame's pixels ``Y (n, Q)`` where the light
@@ -267,9 +274,7 @@ def _bump_share(Y: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights, ep
     pairs (a, c)."""
     out = np.zeros(len(lights))
     for k, i in enumerate(lights):
-        a, c = pairs[i, :, 0], pairs[i, :, 1]
-        ok = (a >= 0) & usable[np.maximum(a, 0)] & usable[np.maximum(c, 0)]
-        a, c = a[ok][:max_pairs], c[ok][:max_pairs]
+        a, c = _usable_pairs(pairs, usable, i, max_pairs)
         if len(a) == 0:
             continue
         top = np.maximum(Y[a], Y[c]).max(axis=0)
