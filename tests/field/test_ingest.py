@@ -73,6 +73,30 @@ def test_tile_view_equals_read_tile(small_field):
         np.testing.assert_array_equal(field.tile_view("left", tile), field.read_tile("left", tile))
 
 
+def test_kept_mappings_read_the_same_within_their_budget(small_field):
+    """keep_mapped: a kept chunk reads as the file does, the relight is unchanged, and the
+    mappings kept never exceed the budget (least recently read dropped)."""
+    fresh = ReflectanceField.open(small_field)
+    field = ReflectanceField.open(small_field)
+    tiles = [t for t in field.tiles("left") if not field.tile_is_empty("left", t)]
+    chunk_bytes = int(np.prod(fresh._reflectance("left")[0].chunks)) * 4
+    field.keep_mapped(3 * chunk_bytes)
+    for _ in range(2):
+        for tile in tiles:
+            np.testing.assert_array_equal(field.tile_view("left", tile),
+                                          fresh.read_tile("left", tile))
+            assert len(field._kept) <= 3 and field._kept_bytes <= 3 * chunk_bytes
+    assert [k[1:] for k in field._kept] == [(t.ty, t.tx) for t in tiles[-3:]]
+    again = field.tile_view("left", tiles[-1])
+    assert again is field.tile_view("left", tiles[-1])          # kept: the same mapping
+    w = np.random.default_rng(3).random((2, len(field.basis), 3))
+    field.keep_mapped()
+    np.testing.assert_array_equal(relight_field(field, "left", w, desc=""),
+                                  relight_field(fresh, "left", w, desc=""))
+    field.keep_mapped(0)
+    assert not field._kept and field._kept_bytes == 0
+
+
 def test_impulse_light_map_reproduces_the_frame(small_capture, small_field):
     field = ReflectanceField.open(small_field)
     cap = capture.load(small_capture)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lightstage.asset.relight_kernel import (
-    CODE_MAX, CodedComponent, code_sum, relight_reference,
+    CODE_MAX, CodedComponent, code_sum, relight_layer, relight_reference,
 )
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
@@ -98,6 +98,31 @@ def test_compressed_relight_equals_the_reference(basis, method, options, exact,
                 order = np.random.default_rng(seed).permutation(len(rows))
                 close(coded.relight(lit, rows[order].copy(), cols[order].copy()),
                       want[:, order])
+
+
+@pytest.mark.parametrize("lightings", [1, 2])
+def test_a_layer_relit_in_one_pass_equals_its_components_apart(basis, lightings,
+                                                               rng=np.random.default_rng(7)):
+    """relight_layer (diffuse and specular in one pass over the texels) adds the same as the
+    two components' references, at a texel subset in any order."""
+    codec, specular_codec = compress.layer_codecs("pca", basis, 6)
+    diffuse, texels = encoded(basis, codec, 3, None, rng, share=0.5)
+    specular, _ = encoded(basis, specular_codec, 1, WHITE, rng, share=1.0)
+    parts = [CodedComponent(diffuse), CodedComponent(specular)]
+    rows, cols = np.nonzero(texels)
+    pick = rng.permutation(len(rows))[: 2 * len(rows) // 3]
+    rows, cols = rows[pick], cols[pick]
+    weights = rng.uniform(0, 2, (lightings, len(basis), 3))
+    want = sum(relight_reference(c, weights, rows, cols) for c in (diffuse, specular))
+    W = diffuse.shape[1]
+    out = np.zeros((lightings, diffuse.shape[0] * W, 3), np.float32)
+    relight_layer(parts, [p.lit(weights) for p in parts], rows, cols, out, rows * W + cols)
+    close(out[:, rows * W + cols], want)
+    assert np.count_nonzero(np.any(out != 0, axis=(0, 2))) <= len(rows)
+    alone = np.zeros_like(out)                     # one part: the same as its own relight
+    relight_layer([parts[0], None], [parts[0].lit(weights), None], rows, cols, alone,
+                  rows * W + cols)
+    close(alone[:, rows * W + cols], relight_reference(diffuse, weights, rows, cols))
 
 
 def test_a_texel_in_a_tile_without_bases_stays_as_it_is(basis, rng=np.random.default_rng(4)):

@@ -216,19 +216,35 @@ def coefficient_codes(coefficients, tile, tiles_x, has_bases, codes, power, bad)
 @numba.njit(parallel=True, fastmath=True, cache=True)
 def light_bases(basis, basis_power, code_power, mean, weights, source, P, M):
     """``P[r, q, j] = 2^(p + e) (b_r,j(source q) . weights q)`` and ``M[r, q] = mu_r(source q)
-    . weights q`` (the module doc), the tiles' basis vectors split over the threads."""
+    . weights q`` (the module doc), the tiles' basis vectors split over the threads. A
+    one-channel component (every row's source 0, rows in threes: a lighting's ``R, G, B``)
+    reads each basis vector once for its three rows."""
     R, C, K, n = basis.shape
     Q = weights.shape[0]
     for rj in numba.prange(R * K + R):
         if rj < R * K:
             r, j = rj // K, rj % K
             scale = basis_power[r, j] * code_power[r, j]
-            for q in range(Q):
-                s = source[q]
-                acc = np.float32(0.0)
-                for i in range(n):
-                    acc += np.float32(basis[r, s, j, i]) * weights[q, i]
-                P[r, q, j] = acc * scale
+            if C == 1 and Q % 3 == 0:
+                for q in range(0, Q, 3):
+                    a0 = np.float32(0.0)
+                    a1 = np.float32(0.0)
+                    a2 = np.float32(0.0)
+                    for i in range(n):
+                        b = np.float32(basis[r, 0, j, i])
+                        a0 += b * weights[q, i]
+                        a1 += b * weights[q + 1, i]
+                        a2 += b * weights[q + 2, i]
+                    P[r, q, j] = a0 * scale
+                    P[r, q + 1, j] = a1 * scale
+                    P[r, q + 2, j] = a2 * scale
+            else:
+                for q in range(Q):
+                    s = source[q]
+                    acc = np.float32(0.0)
+                    for i in range(n):
+                        acc += np.float32(basis[r, s, j, i]) * weights[q, i]
+                    P[r, q, j] = acc * scale
         else:
             r = rj - R * K
             for q in range(Q):
@@ -243,16 +259,57 @@ def light_bases(basis, basis_power, code_power, mean, weights, source, P, M):
 def relight_codes(codes, tile_rows, P, M, index, out):
     """``out[l, index[i], c] += sum_j codes[i, j] P[r, 3 l + c, j] + M[r, 3 l + c]`` for
     texel ``i`` of tile row ``r = tile_rows[i]`` (eq. 4 from the codes: the module doc), the
-    texels split over the threads in pairs (two texels of one tile share each load of ``P``:
-    six sums in registers); a texel of a tile without bases (``r < 0``) is left as it is."""
+    texels split over the threads in fours (four texels of one tile share each load of ``P``:
+    twelve sums in registers); a texel of a tile without bases (``r < 0``) is left as it is."""
     m = codes.shape[0]
-    for h in numba.prange((m + 1) // 2):
-        i = 2 * h
-        if i + 1 < m and tile_rows[i] == tile_rows[i + 1]:
-            _relight_pair(codes, tile_rows[i], P, M, i, index, out)
+    for h in numba.prange((m + 3) // 4):
+        i = 4 * h
+        r = tile_rows[i]
+        if (i + 3 < m and tile_rows[i + 1] == r and tile_rows[i + 2] == r
+                and tile_rows[i + 3] == r):
+            _relight_four(codes, r, P, M, i, index, out)
         else:
-            for t in range(i, min(i + 2, m)):
+            for t in range(i, min(i + 4, m)):
                 _relight_one(codes, tile_rows[t], P, M, t, index, out)
+
+
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def relight_codes_two(codes, tile_rows, P, M, codes2, tile_rows2, P2, M2, index, out):
+    """:func:`relight_codes` of two components of the same texels (a layer's diffuse and
+    specular parts) in one pass: each texel's output is updated by both while it is in cache,
+    and the texels are split over the threads once."""
+    m = codes.shape[0]
+    for h in numba.prange((m + 3) // 4):
+        i = 4 * h
+        for cs, trs, PP, MM in ((codes, tile_rows, P, M), (codes2, tile_rows2, P2, M2)):
+            r = trs[i]
+            if i + 3 < m and trs[i + 1] == r and trs[i + 2] == r and trs[i + 3] == r:
+                _relight_four(cs, r, PP, MM, i, index, out)
+            else:
+                for t in range(i, min(i + 4, m)):
+                    _relight_one(cs, trs[t], PP, MM, t, index, out)
+
+
+def relight_layer(parts: list, lits: list, rows: np.ndarray, cols: np.ndarray,
+                  out: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """Texels ``(rows, cols)`` of a layer relit from its :class:`CodedComponent` ``parts``
+    (the diffuse and specular, None where absent) with their lit bases ``lits``
+    (:meth:`CodedComponent.lit`), added into ``out (L, N, 3)`` at ``index (m,)``: two
+    components in one pass (:func:`relight_codes_two`)."""
+    pairs = [(p, lit) for p, lit in zip(parts, lits) if p is not None]
+    index = np.ascontiguousarray(index, np.int64)
+    if len(rows) == 0:
+        return out
+    if len(pairs) == 2:
+        (a, la), (b, lb) = pairs
+        ca, ra = a.texel_set(rows, cols)
+        cb, rb = b.texel_set(rows, cols)
+        if ca.dtype == cb.dtype:
+            relight_codes_two(ca, ra, la[0], la[1], cb, rb, lb[0], lb[1], index, out)
+            return out
+    for p, lit in pairs:
+        p.relight(lit, rows, cols, out=out, index=index)
+    return out
 
 
 @numba.njit(inline="always")
@@ -277,35 +334,46 @@ def _relight_one(codes, r, P, M, i, index, out):
 
 
 @numba.njit(inline="always")
-def _relight_pair(codes, r, P, M, i, index, out):
+def _add(out, l, o, v0, v1, v2):
+    out[l, o, 0] += v0
+    out[l, o, 1] += v1
+    out[l, o, 2] += v2
+
+
+@numba.njit(inline="always")
+def _relight_four(codes, r, P, M, i, index, out):
     if r < 0:
         return
     K = codes.shape[1]
     for l in range(P.shape[1] // 3):
         q = 3 * l
-        a0 = np.float32(0.0)
-        a1 = np.float32(0.0)
-        a2 = np.float32(0.0)
-        b0 = np.float32(0.0)
-        b1 = np.float32(0.0)
-        b2 = np.float32(0.0)
+        a0 = a1 = a2 = np.float32(0.0)
+        b0 = b1 = b2 = np.float32(0.0)
+        c0 = c1 = c2 = np.float32(0.0)
+        d0 = d1 = d2 = np.float32(0.0)
         for j in range(K):
+            p0, p1, p2 = P[r, q, j], P[r, q + 1, j], P[r, q + 2, j]
             a = np.float32(codes[i, j])
             b = np.float32(codes[i + 1, j])
-            p0, p1, p2 = P[r, q, j], P[r, q + 1, j], P[r, q + 2, j]
+            c = np.float32(codes[i + 2, j])
+            d = np.float32(codes[i + 3, j])
             a0 += a * p0
             a1 += a * p1
             a2 += a * p2
             b0 += b * p0
             b1 += b * p1
             b2 += b * p2
-        o, u = index[i], index[i + 1]
-        out[l, o, 0] += a0 + M[r, q]
-        out[l, o, 1] += a1 + M[r, q + 1]
-        out[l, o, 2] += a2 + M[r, q + 2]
-        out[l, u, 0] += b0 + M[r, q]
-        out[l, u, 1] += b1 + M[r, q + 1]
-        out[l, u, 2] += b2 + M[r, q + 2]
+            c0 += c * p0
+            c1 += c * p1
+            c2 += c * p2
+            d0 += d * p0
+            d1 += d * p1
+            d2 += d * p2
+        m0, m1, m2 = M[r, q], M[r, q + 1], M[r, q + 2]
+        _add(out, l, index[i], a0 + m0, a1 + m1, a2 + m2)
+        _add(out, l, index[i + 1], b0 + m0, b1 + m1, b2 + m2)
+        _add(out, l, index[i + 2], c0 + m0, c1 + m1, c2 + m2)
+        _add(out, l, index[i + 3], d0 + m0, d1 + m1, d2 + m2)
 
 
 def relight_reference(component: Component, weights: np.ndarray, rows: np.ndarray,

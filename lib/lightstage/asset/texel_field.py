@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from lightstage.asset import read
-from lightstage.asset.relight_kernel import CodedComponent
+from lightstage.asset.relight_kernel import CodedComponent, relight_layer
 from lightstage.texture.bake import WHITE, Baker, LayerTile
 from lightstage.texture.compress import Component, blend, unpack_shadow_bits
 from lightstage.core.errors import AssetError, LightstageError
@@ -220,10 +220,9 @@ class TexelLayer:
         H, W = self.weight.shape
         out = np.zeros((len(weights), H * W, 3), np.float32)
         index = rows * W + cols
-        for which in ("diffuse", "specular"):
-            coded = self.coded(which)
-            if coded is not None:
-                coded.relight(coded.lit(weights), rows, cols, out=out, index=index)
+        parts = [self.coded(which) for which in ("diffuse", "specular")]
+        relight_layer(parts, [None if p is None else p.lit(weights) for p in parts], rows, cols,
+                      out, index)
         return out.reshape(len(weights), H, W, 3)
 
 

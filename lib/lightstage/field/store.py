@@ -36,6 +36,8 @@ import logging
 import mmap
 import os
 import shutil
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,6 +58,8 @@ OUTPUT_KIND = "field"
 DEFAULT_TILE = 32
 #: a camera's record of its written chunks (sizes and sha256), beside its zarr.json
 INTEGRITY = "integrity.json"
+#: the share of physical memory a field's kept mappings may hold (:meth:`ReflectanceField.keep_mapped`)
+KEPT_MAPPINGS_SHARE = 0.25
 
 log = logging.getLogger(__name__)
 _WARNED: set[str] = set()      # fields warned about (once per process) for carrying no record
@@ -111,6 +115,10 @@ class ReflectanceField:
         self.tile = int(attrs["tile"])
         self._cameras: dict[str, Camera] = {}
         self._integrity: dict[str, dict | None] = {}
+        self._kept: OrderedDict = OrderedDict()   # (camera, ty, tx) -> (mapped chunk, bytes)
+        self._kept_bytes = 0
+        self._kept_budget = 0
+        self._kept_lock = threading.Lock()
         for name in attrs.get("cameras", []):
             try:
                 self._cameras[name] = Camera.from_dict(dict(group[name].attrs)["camera"])
@@ -397,10 +405,38 @@ class ReflectanceField:
                                                     "file was changed or damaged")
         return warnings
 
+    def keep_mapped(self, budget: int | None = None) -> None:
+        """Keep the chunks :meth:`tile_view` maps between reads, up to ``budget`` bytes
+        (default :data:`KEPT_MAPPINGS_SHARE` of physical memory; 0: none), the least recently
+        read dropped first. For a session that reads the same field again and again (a
+        turntable, the viewer): mapping a chunk afresh (page tables filled, then torn down)
+        costs about three times reading it, so a kept chunk is read at memory speed. Off by
+        default: a pipeline task reads each chunk once, and kept mappings count towards its
+        resident size. The chunks are the field's committed, read-only files."""
+        if budget is None:
+            budget = int(KEPT_MAPPINGS_SHARE * os.sysconf("SC_PAGE_SIZE")
+                         * os.sysconf("SC_PHYS_PAGES"))
+        with self._kept_lock:
+            self._kept_budget = max(int(budget), 0)
+            self._trim_kept()
+
+    def _trim_kept(self) -> None:
+        while self._kept and self._kept_bytes > self._kept_budget:
+            _, (_, size) = self._kept.popitem(last=False)
+            self._kept_bytes -= size
+
     def tile_view(self, name: str, tile: Tile) -> np.ndarray:
         """Like :meth:`read_tile`, without a copy where possible: an uncompressed chunk is
         memory-mapped straight from its file (the Zarr v3 ``bytes`` codec stores a chunk as
-        raw little-endian values, edge chunks padded to the full chunk shape)."""
+        raw little-endian values, edge chunks padded to the full chunk shape); kept between
+        reads after :meth:`keep_mapped`."""
+        key = (name, tile.ty, tile.tx)
+        if self._kept_budget:
+            with self._kept_lock:
+                kept = self._kept.get(key)
+                if kept is not None:
+                    self._kept.move_to_end(key)
+                    return kept[0]
         arr, raw = self._reflectance(name)
         if raw:
             chunk = self._chunk_path(name, tile)
@@ -422,7 +458,14 @@ class ReflectanceField:
             if size != expected or size != int(np.prod(arr.chunks)) * 4:
                 raise FieldError(chunk, f"chunk is {size} bytes, expected {expected}: the "
                                         "field is damaged (truncated or extended)")
-            return _map_chunk(chunk, arr.chunks)[:h, :w]
+            view = _map_chunk(chunk, arr.chunks)[:h, :w]
+            if self._kept_budget:
+                with self._kept_lock:
+                    if key not in self._kept:
+                        self._kept[key] = (view, size)
+                        self._kept_bytes += size
+                        self._trim_kept()
+            return view
         return self.read_tile(name, tile)
 
     def tile_is_empty(self, name: str, tile: Tile) -> bool:

@@ -68,6 +68,7 @@ class FieldRelightable(Relightable):
 
     def __init__(self, path, camera: str | None = None, clothing_color=None):
         self.field = ReflectanceField.open(path)
+        self.field.keep_mapped()          # relit again and again: its chunks stay mapped
         self.basis = self.field.basis
         self.views = [camera] if camera else self.field.cameras
         for v in self.views:

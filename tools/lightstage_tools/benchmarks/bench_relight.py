@@ -125,6 +125,11 @@ def field_relight(field, maps: np.ndarray, streaming: Streaming, report) -> None
     w1 = eq4_weights(field.basis, maps[:1])
     w8 = eq4_weights(field.basis, maps)
     relight_field(field, "left", w1)                     # warm the page cache (and compile)
+    # each chunk mapped afresh (a field opened for one pass), then kept mapped as a relighting
+    # session keeps them (ReflectanceField.keep_mapped): the rounds below
+    fresh = _best(lambda: relight_field(field, "left", w1), 2)
+    field.keep_mapped()
+    relight_field(field, "left", w1)
     # what a pass reads: the tiles that hold data (Zarr stores no chunk for an empty tile)
     tiles = [t for t in field.tiles("left") if not field.tile_is_empty("left", t)]
     nbytes = sum(h * w for h, w in (t.shape for t in tiles)) * len(field.basis) * 3 * 4
@@ -143,7 +148,10 @@ def field_relight(field, maps: np.ndarray, streaming: Streaming, report) -> None
     t8_before = _best(lambda: serial_blas_relight(field, "left", w8), 2)
     report.add("relight: tiles with data / all tiles", len(tiles) / len(field.tiles("left")), "ratio")
     report.add("relight: bytes streamed per pass", nbytes / 2 ** 30, "GiB")
-    report.add("relight: seconds per frame (1 lighting per pass)", t1, "s")
+    report.add("relight: seconds per frame (1 lighting per pass)", t1, "s",
+               "chunks kept mapped (a relighting session)")
+    report.add("  each chunk mapped afresh (one pass of a newly opened field)", fresh, "s",
+               f"rate / streaming {nbytes / fresh / bw2:.2f}")
     report.add(f"relight: seconds per frame ({TURNS}-step turntable, one pass)", t8 / TURNS, "s")
     report.add("relight: streaming rate", nbytes / t1 / 1e9, "GB/s")
     report.add("streaming bandwidth, numpy sum, 1 thread", bw1 / 1e9, "GB/s")
@@ -175,7 +183,7 @@ def compressed_relight(work: Path, cap: Path, field_path: Path, maps: np.ndarray
                        report) -> None:
     """The asset relit from its codes at the texels its camera sees, a new lighting each
     frame (the turntable's), against the floor of reading those texels' codes once."""
-    from lightstage.asset.relight_kernel import code_sum
+    from lightstage.asset.relight_kernel import code_sum, relight_layer
     from lightstage.asset.texel_field import open_texel_asset
     from lightstage.relight.weighted_sum import eq4_weights
     asset = open_texel_asset(prepared_asset(work, cap, field_path))
@@ -190,8 +198,8 @@ def compressed_relight(work: Path, cap: Path, field_path: Path, maps: np.ndarray
 
     def frame(w, lit=None):
         out[:] = 0.0
-        for i, p in enumerate(parts):
-            p.relight(p.lit(w) if lit is None else lit[i], rows, cols, out=out, index=index)
+        relight_layer(parts, [p.lit(w) for p in parts] if lit is None else lit, rows, cols,
+                      out, index)
 
     turn = iter(range(10 ** 9))
     frame(weights[0])                                               # compile, read in
