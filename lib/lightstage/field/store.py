@@ -412,7 +412,10 @@ class ReflectanceField:
         turntable, the viewer): mapping a chunk afresh (page tables filled, then torn down)
         costs about three times reading it, so a kept chunk is read at memory speed. Off by
         default: a pipeline task reads each chunk once, and kept mappings count towards its
-        resident size. The chunks are the field's committed, read-only files."""
+        resident size; and drop them (``keep_mapped(0)``) when the session is over: with a
+        camera's 2.6 GiB still mapped, other memory-bound work in the process ran slower
+        (the compressed relight of bench_relight at 0.6 of its rate). The chunks are the
+        field's committed, read-only files."""
         if budget is None:
             budget = int(KEPT_MAPPINGS_SHARE * os.sysconf("SC_PAGE_SIZE")
                          * os.sysconf("SC_PHYS_PAGES"))

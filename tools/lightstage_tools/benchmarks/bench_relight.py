@@ -158,9 +158,12 @@ def field_relight(field, maps: np.ndarray, streaming: Streaming, report) -> None
     report.add("streaming bandwidth, numpy sum, 2 threads", bw2 / 1e9, "GB/s")
     report.add("relight rate / streaming bandwidth", ratio, "ratio",
                f"median of {ROUNDS} rounds; aim >= 0.7")
-    report.add("  before (serial mapping, BLAS threads): rate / streaming", ratio_before,
+    report.add("  before (serial, BLAS threads; on the kept mappings): rate / streaming", ratio_before,
                "ratio", f"best {before:.3f} s a frame")
     report.add(f"  before: seconds per frame ({TURNS}-step turntable)", t8_before / TURNS, "s")
+    # the session is over: its mappings go (with 2.6 GiB of chunks still mapped, the
+    # compressed relight that follows ran at 0.6 of its rate here, for reasons not found)
+    field.keep_mapped(0)
 
 
 def prepared_asset(work: Path, cap: Path, field_path: Path) -> Path:
