@@ -410,7 +410,7 @@ class ReflectanceField:
         (default :data:`KEPT_MAPPINGS_SHARE` of physical memory; 0: none), the least recently
         read dropped first. For a session that reads the same field again and again (a
         turntable, the viewer): mapping a chunk afresh (page tables filled, then torn down)
-        costs about three times reading it, so a kept chunk is read at memory speed. Off by
+        cost up to three times reading it here, so a kept chunk is read at memory speed. Off by
         default: a pipeline task reads each chunk once, and kept mappings count towards its
         resident size; and drop them (``keep_mapped(0)``) when the session is over: with a
         camera's 2.6 GiB still mapped, other memory-bound work in the process ran slower
