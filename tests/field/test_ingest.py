@@ -97,6 +97,25 @@ def test_kept_mappings_read_the_same_within_their_budget(small_field):
     assert not field._kept and field._kept_bytes == 0
 
 
+def test_a_kept_chunk_truncated_since_is_an_error_naming_it(small_field, tmp_path):
+    """A chunk file cut short after it was kept mapped is not read through its old mapping
+    (past the file's end: a SIGBUS) but refused as damaged, naming the file."""
+    import shutil
+    from lightstage.core.errors import LightstageError
+    copy = tmp_path / "copy.field"
+    shutil.copytree(small_field, copy)
+    field = ReflectanceField.open(copy)
+    field.keep_mapped()
+    tile = next(t for t in field.tiles("left") if not field.tile_is_empty("left", t))
+    field.tile_view("left", tile)
+    chunk = field._chunk_path("left", tile)
+    with open(chunk, "r+b") as f:
+        f.truncate(chunk.stat().st_size // 2)
+    with pytest.raises(LightstageError, match="damaged"):
+        field.tile_view("left", tile)
+    assert not field._kept and field._kept_bytes == 0
+
+
 def test_impulse_light_map_reproduces_the_frame(small_capture, small_field):
     field = ReflectanceField.open(small_field)
     cap = capture.load(small_capture)

@@ -437,8 +437,17 @@ class ReflectanceField:
         if self._kept_budget:
             with self._kept_lock:
                 kept = self._kept.get(key)
-                if kept is not None:
-                    self._kept.move_to_end(key)
+            # a kept chunk's file that changed size since (truncated: reading its mapping past
+            # the end would be a SIGBUS) is dropped, then mapped and checked afresh below
+            if kept is not None:
+                same = _size_or_none(self._chunk_path(name, tile)) == kept[1]
+                with self._kept_lock:
+                    if key in self._kept:
+                        if same:
+                            self._kept.move_to_end(key)
+                        else:
+                            self._kept_bytes -= self._kept.pop(key)[1]
+                if same:
                     return kept[0]
         arr, raw = self._reflectance(name)
         if raw:
@@ -604,6 +613,13 @@ def _map_chunk(path: Path, shape) -> np.ndarray:
     with open(path, "rb") as f:
         m = mmap.mmap(f.fileno(), 0, flags=flags, prot=mmap.PROT_READ)
     return np.frombuffer(m, dtype="<f4").reshape(shape)
+
+
+def _size_or_none(path: Path) -> int | None:
+    try:
+        return os.stat(path).st_size
+    except FileNotFoundError:
+        return None
 
 
 def _check_size(path: Path, size: int) -> None:

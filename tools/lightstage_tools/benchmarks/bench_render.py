@@ -64,24 +64,18 @@ def new_view_figures(asset: Path, report, azimuth: float = 0.0) -> None:
     first, res = frame()
     report.add(f"new view (azimuth {azimuth:g}), first frame 720x480", first, "s",
                f"{int(res.face.sum())} face pixels, {res.stats.get('texels', 0)} texels")
-    moves = []
-    for k in range(1, 6):
-        camera(azimuth + 2.0 * k)
-        moves.append(frame()[0])
-    report.add("after a camera move (2 degrees), median of 5", statistics.median(moves), "s",
-               "aim <= 0.5 s")
-    turns = []
-    for k in range(1, 6):
-        rot.Set(15.0 * k)
-        turns.append(frame()[0])
-    report.add("after turning the dome (15 degrees), median of 5", statistics.median(turns), "s",
-               "aim <= 0.05 s")
-    exposures = []
-    for k in range(1, 6):
-        dome.CreateExposureAttr(0.1 * k)
-        exposures.append(frame()[0])
-    report.add("after an exposure change (0.1 stop), median of 5", statistics.median(exposures),
-               "s", "aim <= 0.05 s")
+    def after(change, what: str, aim: str) -> None:
+        """Median frame time over 5 steps, each ``change(k)`` then a frame."""
+        times = []
+        for k in range(1, 6):
+            change(k)
+            times.append(frame()[0])
+        report.add(f"after {what}, median of 5", statistics.median(times), "s", aim)
+
+    after(lambda k: camera(azimuth + 2.0 * k), "a camera move (2 degrees)", "aim <= 0.5 s")
+    after(lambda k: rot.Set(15.0 * k), "turning the dome (15 degrees)", "aim <= 0.05 s")
+    after(lambda k: dome.CreateExposureAttr(0.1 * k), "an exposure change (0.1 stop)",
+          "aim <= 0.05 s")
     ops = kept_operators(renderer)
     report.add("reduced operators kept for the last views", sum(op.nbytes for op in ops) / 2**20,
                "MiB", f"{len(ops)} chunks; largest stated group error "
