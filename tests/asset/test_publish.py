@@ -242,9 +242,14 @@ def test_a_kill_during_publish_leaves_the_previous_asset(published, tmp_path, wh
     out = copy_asset(asset, tmp_path)
     before = folder_digest(tmp_path)
     _kill_publish(field, out, when)
-    # untouched, but for the killed publish's temporary (once it was writing)
+    # untouched, but for the killed publish's temporaries: its bake's pieces beside the asset
+    # (from the moment it read the field) and, once it was writing, its version's folder
     assert {k: v for k, v in folder_digest(tmp_path).items() if writer.TMP_TAG not in k} == before
-    assert bool(temporaries(tmp_path)) == (when == "writing")
+    data = layout.data_folder(out)
+    left = [p for p in temporaries(tmp_path) if not p.is_relative_to(data)]
+    assert all(p.relative_to(tmp_path).parts[0].startswith(f".{out.stem}.pieces.")
+               for p in left), left
+    assert bool(temporaries(data)) == (when == "writing")
     assert cli("validate", out).returncode == 0
     assert texrelight.open_texel_asset(out).k == DEFAULT_K
     # the next publish replaces the asset and clears what the killed one left

@@ -17,6 +17,7 @@ import OpenImageIO as oiio
 import pytest
 
 from lightstage.core import imageio, writer
+from lightstage.core.errors import LightstageError
 from lightstage.core.writer import OutputRefused
 
 
@@ -255,3 +256,27 @@ def test_without_exchange_or_unnamed_files_two_renames_still_replace_our_output(
     write_ours(tmp_path / "other", content="first")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["other", "out"]
     assert (tmp_path / "out" / "data").read_text() == "new"
+
+
+@pytest.mark.parametrize("tile", [None, 16])
+def test_bands_read_an_image_whole_in_any_band_size_and_name_a_damaged_band(tmp_path, tile):
+    """read_bands' bands, stacked, are the file's pixels (scanline and tiled EXRs, bands not
+    a multiple of the tile); a file cut short is an error naming the file and the rows, from
+    read_bands and from check_image (the asset validator's decode)."""
+    rng = np.random.default_rng(3)
+    pixels = rng.random((70, 50, 5)).astype(np.float32)
+    path = tmp_path / "a.exr"
+    imageio.write_image(path, pixels, tile=tile)
+    for rows in (1, 7, 33, 100):
+        bands = list(imageio.read_bands(path, band_rows=rows))
+        assert [y0 for y0, _ in bands] == sorted({y0 for y0, _ in bands})
+        assert max(len(b) for _, b in bands) <= max(rows, tile or 1) * 2
+        np.testing.assert_array_equal(np.concatenate([b for _, b in bands]), pixels)
+    assert imageio.check_image(path).channels == 5
+    cut = tmp_path / "cut.exr"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    for attempt in (lambda: list(imageio.read_bands(cut, band_rows=8)),
+                    lambda: imageio.check_image(cut)):
+        with pytest.raises(LightstageError) as e:
+            attempt()
+        assert "cut.exr" in str(e.value) and "cannot read pixels (rows" in str(e.value)

@@ -189,7 +189,11 @@ MARGIN_TILES = 7
 
 def _load_libraries():
     """What every task's process loads once (USD, MaterialX, the asset writers): part of a
-    worker's resting size, not of a task's data."""
+    worker's resting size, not of a task's data. (The writers import USD and MaterialX only
+    when they first write, so those are named here.)"""
+    import MaterialX  # noqa: F401
+    from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdValidation  # noqa: F401
+
     import lightstage.asset.look  # noqa: F401
     import lightstage.asset.validate  # noqa: F401
     import lightstage.asset.write  # noqa: F401

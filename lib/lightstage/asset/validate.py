@@ -107,7 +107,7 @@ def data_findings(stage, root: Path) -> list[Finding]:
         ext = p.suffix.lower()
         try:
             if ext in (".exr", ".png", ".tif", ".tiff", ".hdr", ".jpg"):
-                imageio.read_image(p, AssetError)
+                imageio.check_image(p, AssetError)      # band by band: any size
             elif ext == ".npz":
                 with np.load(p) as z:
                     for key in z.files:

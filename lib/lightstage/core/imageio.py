@@ -120,6 +120,63 @@ def read_image(path, error=LightstageError, channels: int | None = None, *,
     return pixels, info
 
 
+#: Values a band of :func:`read_bands` holds at most by default (16 MiB of float32).
+BAND_VALUES = 1 << 22
+
+
+def read_bands(path, error=LightstageError, band_rows: int | None = None, *,
+               dtype: str = "float"):
+    """``(y0, pixels (b, W, C))``: the image's rows ``y0..y0 + b`` in file order, read
+    ``band_rows`` at a time (default: about :data:`BAND_VALUES` values; whole tile rows of a
+    tiled file), so that an image of any size is decoded without holding it whole.
+
+    ``dtype``: ``float`` (float32), ``uint32`` (integers as stored) or ``auto`` (float16 for
+    an all-half file, exact and half the memory; float32 otherwise). A band that cannot be
+    decoded is an ``error`` naming the file and its rows.
+    """
+    path = existing_file(path, error)
+    with native_messages(log, path):   # libpng and OpenEXR print on stderr
+        inp = oiio.ImageInput.open(path)
+        if inp is None:
+            raise error(path, f"cannot read image: {one_line(oiio.geterror()) or 'unreadable'}")
+        try:
+            spec = inp.spec()
+            half = spec.format == oiio.HALF and not list(spec.channelformats)
+            kind, np_type = (oiio.HALF, np.float16) if dtype == "auto" and half else \
+                _READ_TYPES["float" if dtype == "auto" else dtype]
+            w, h, nch = spec.width, spec.height, spec.nchannels
+            step = max(1, int(band_rows or BAND_VALUES // max(1, w * nch)))
+            tile = spec.tile_height if spec.tile_width else 0
+            if tile:
+                step = max(tile, step // tile * tile)
+            for y0 in range(0, h, step):
+                y1 = min(h, y0 + step)
+                if tile:
+                    px = inp.read_tiles(0, 0, spec.x, spec.x + w, spec.y + y0, spec.y + y1,
+                                        spec.z, spec.z + max(1, spec.depth), 0, nch, kind)
+                else:
+                    px = inp.read_scanlines(0, 0, spec.y + y0, spec.y + y1, spec.z, 0, nch,
+                                            kind)
+                if px is None:
+                    problem = inp.geterror() or oiio.geterror() or "truncated file"
+                    oiio.geterror()   # nothing left pending (OpenImageIO prints it at exit)
+                    raise error(path, f"cannot read pixels (rows {y0} to {y1}): "
+                                      f"{one_line(problem)}")
+                yield y0, np.asarray(px, dtype=np_type).reshape(y1 - y0, w, nch)
+        finally:
+            inp.close()
+
+
+def check_image(path, error=LightstageError, band_rows: int | None = None) -> ImageInfo:
+    """Decode every pixel of the image at ``path`` band by band (:func:`read_bands`; memory:
+    one band), for a validator: an ``error`` naming the file where it cannot. Returns its
+    header."""
+    info = image_info(existing_file(path, error), error)
+    for _ in read_bands(path, error, band_rows):
+        pass
+    return info
+
+
 def write_image(path, pixels: np.ndarray, *, dtype: str = "float",
                 attributes: dict | None = None, compression: str | None = None,
                 tile: int | None = None, channel_names: list[str] | None = None,

@@ -51,14 +51,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import OpenImageIO as oiio
 import scipy.sparse
 from scipy.spatial import cKDTree
 
 from lightstage.core import colour, imageio, sphere
 from lightstage.core.basis import LightBasis
 from lightstage.core.errors import EnvironmentMapError, LightstageError
-from lightstage.core.log import get_logger, native_messages
+from lightstage.core.log import get_logger
 
 log = get_logger(__name__)
 
@@ -392,39 +391,14 @@ def _bands(source: _Source, band_rows: int | None = None):
     flipped back), read ``band_rows`` at a time (tile rows of a tiled file). float32, or
     float16 for an all-half file (exact; OpenImageIO's own conversion is slower than numpy's
     folding of half values into float64)."""
-    path = source.path
-    with native_messages(log, path):   # libpng and OpenEXR print on stderr
-        inp = oiio.ImageInput.open(path)
-        if inp is None:
-            problem = imageio.one_line(oiio.geterror()) or "unreadable"
-            raise EnvironmentMapError(path, f"cannot read image: {problem}")
-        try:
-            spec = inp.spec()
-            w, h, nch = spec.width, spec.height, spec.nchannels
-            step = band_rows or source.band_rows
-            tile = spec.tile_height if spec.tile_width else 0
-            half = spec.format == oiio.HALF and not list(spec.channelformats)
-            kind, dtype = (oiio.HALF, np.float16) if half else (oiio.FLOAT, np.float32)
-            if tile:
-                step = max(tile, step // tile * tile)
-            for y0 in range(0, h, step):
-                y1 = min(h, y0 + step)
-                if tile:
-                    px = inp.read_tiles(0, 0, spec.x, spec.x + w, spec.y + y0, spec.y + y1,
-                                        spec.z, spec.z + max(1, spec.depth), 0, nch, kind)
-                else:
-                    px = inp.read_scanlines(0, 0, spec.y + y0, spec.y + y1, spec.z, 0, nch, kind)
-                if px is None:
-                    problem = imageio.one_line(inp.geterror()) or "truncated file"
-                    raise EnvironmentMapError(path, f"cannot read pixels (rows {y0} to {y1}): "
-                                                    f"{problem}")
-                rgb = _rgb(np.asarray(px).reshape(y1 - y0, w, nch), source.info, path)
-                if source.pfm:   # OIIO returns PFM rows as stored: bottom to top
-                    yield h - y1, np.ascontiguousarray(rgb[::-1], dtype=dtype)
-                else:
-                    yield y0, np.ascontiguousarray(rgb, dtype=dtype)
-        finally:
-            inp.close()
+    h = source.height
+    for y0, px in imageio.read_bands(source.path, EnvironmentMapError,
+                                     band_rows or source.band_rows, dtype="auto"):
+        rgb = _rgb(px, source.info, source.path)
+        if source.pfm:   # OIIO returns PFM rows as stored: bottom to top
+            yield h - y0 - len(px), np.ascontiguousarray(rgb[::-1], dtype=px.dtype)
+        else:
+            yield y0, np.ascontiguousarray(rgb, dtype=px.dtype)
 
 
 def _prefetched(bands, depth: int = 2):
