@@ -50,7 +50,7 @@ from lightstage.field import ingest as ingesting
 from lightstage.field.store import ReflectanceField
 from lightstage.plan.options import INGEST, STAGES, PlanOptions
 from lightstage.plan.steps import (
-    ONCE, PLAN, Context, cameras, piece_size, pieces_folder, stage_steps,
+    ONCE, PLAN, Context, cameras, piece_size, pieces_folder, schedule, stage_steps,
 )
 
 from . import tasks
@@ -183,34 +183,34 @@ def _run_stage(client, steps, context: Context, counts: dict) -> dict:
     sizes: dict = {}                    # step -> camera -> [items per piece]
     before: dict = {}                   # camera -> the futures of its previous step
     everything: list = []
-    for step in steps:
-        names = [None] if step.unit == ONCE else cameras(context, step.stage)
-        for camera in names:
-            if step.needs is None:
-                inputs = None
-            elif step.unit == ONCE:
-                inputs = done.get(step.needs, {})
-            else:
-                inputs = done.get(step.needs, {}).get(camera, [])
-            after = everything if step.unit == ONCE else before.get(camera, [])
-            pieces = step.pieces_of(context, camera)
-            if client is None:
-                got = [tasks.task(step, context, camera, i, p, inputs)
-                       for i, p in enumerate(pieces)]
-            else:
-                got = [client.submit(tasks.task, step, context, camera, i, p, inputs, *after,
-                                     key=f"{step.name}-{camera}-{i}-{context.run_id}",
-                                     pure=False)
-                       for i, p in enumerate(pieces)]
-            done.setdefault(step.name, {})[camera] = got
-            sizes.setdefault(step.name, {})[camera] = [piece_size(p) for p in pieces]
-            everything = everything + got
-            if not got:
-                continue
-            if step.unit == ONCE:
-                before = {c: got for c in cameras(context, step.stage)}
-            else:
-                before[camera] = got
+    for step, camera, follows in schedule(steps, context):
+        if step.needs is None:
+            inputs = None
+        elif step.unit == ONCE:
+            inputs = done.get(step.needs, {})
+        else:
+            inputs = done.get(step.needs, {}).get(camera, [])
+        after = everything if step.unit == ONCE else before.get(camera, [])
+        if follows is not None:             # one camera at a time (steps.CAMERA_MAJOR)
+            after = after + before.get(follows, [])
+        pieces = step.pieces_of(context, camera)
+        if client is None:
+            got = [tasks.task(step, context, camera, i, p, inputs)
+                   for i, p in enumerate(pieces)]
+        else:
+            got = [client.submit(tasks.task, step, context, camera, i, p, inputs, *after,
+                                 key=f"{step.name}-{camera}-{i}-{context.run_id}",
+                                 pure=False)
+                   for i, p in enumerate(pieces)]
+        done.setdefault(step.name, {})[camera] = got
+        sizes.setdefault(step.name, {})[camera] = [piece_size(p) for p in pieces]
+        everything = everything + got
+        if not got:
+            continue
+        if step.unit == ONCE:
+            before = {c: got for c in cameras(context, step.stage)}
+        else:
+            before[camera] = got
     if client is not None:
         if os.environ.get("LIGHTSTAGE_PROGRESS", "1") not in ("0", ""):
             progress(everything)

@@ -7,7 +7,8 @@ worker and with any number of workers), idempotent (it writes the same bytes how
 runs, so a task rerun after a worker died is harmless), and resumable (its result is kept in
 the work store, so a rerun after a crash skips it).
 
-Each task also records its worker's memory: the resident size before it ran (``VmRSS`` read
+Each task also records when it ran (``start``, ``end``: wall-clock seconds) and its worker's
+memory: the resident size before it ran (``VmRSS`` read
 just after the reset) and the peak while it ran (Linux's ``VmHWM``, reset at the task's start
 through ``/proc/self/clear_refs``), in ``WORK/memory/<step>/<camera>/<piece>.json``; the memory
 test and the benchmark read them (:func:`memory_records`). The kernel resets ``VmHWM`` to the
@@ -43,10 +44,11 @@ def results(done):
 def task(step, context, camera, index, piece, inputs, *after):
     """One piece of ``step`` (see the module docstring); ``after``: tasks to wait for."""
     rest = _reset_peak()
-    t0 = time.perf_counter()
+    t0, start = time.perf_counter(), time.time()
     out = run_piece(step, context, camera, index, piece, results(inputs))
     record = {"step": step.name, "camera": camera, "index": index, "pid": os.getpid(),
               "ran": bool(out[1]), "seconds": time.perf_counter() - t0,
+              "start": start, "end": time.time(),
               "rest_kib": rest, "peak_kib": _peak_since(rest)}
     path = Path(context.work) / "memory" / step.name / (camera or "_") / f"{index}.json"
     with replace_piece(path) as tmp:

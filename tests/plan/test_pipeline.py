@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from lightstage.capture import manifest as capmod
 from lightstage.simulate.stage import SimulationOptions, simulate
 
 pytestmark = pytest.mark.slow
@@ -236,3 +237,12 @@ def test_each_task_peak_memory_is_bounded_by_the_tile_not_the_camera(tmp_path):
     over = [(r["step"], r["camera"], r["index"], (r["peak_kib"] - r["rest_kib"]) // 1024)
             for r in records if (r["peak_kib"] - r["rest_kib"]) * 1024 > margin]
     assert over == [], f"tasks over the margin of {margin / 2**20:.0f} MiB (MiB): {over}"
+    # ingest goes one camera at a time: the second camera's frames are decoded only once the
+    # first camera's scratch is released, so one camera's scratch is on disk at a time
+    first, second = [s.name for s in capmod.load(cap).cameras]
+    released = [r for r in records if r["step"] == "release" and r["camera"] == first]
+    assert len(released) == 1
+    decodes = [r for r in records if r["step"] == "decode" and r["camera"] == second]
+    assert decodes and min(r["start"] for r in decodes) >= released[0]["end"]
+    assert max(r["end"] for r in records if r["step"] == "assemble"
+               and r["camera"] == first) <= released[0]["start"]

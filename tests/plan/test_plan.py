@@ -84,6 +84,46 @@ def test_a_step_added_to_the_plan_runs_in_both_executors(tmp_path, monkeypatch):
     assert "test_step" not in ReflectanceField.open(field).camera_attrs("left")
 
 
+def _scratch_seen(context, camera, piece, inputs):
+    """The test's step: which cameras' scratch frames are on disk as this camera's decode
+    begins."""
+    here = sorted(p.name for p in (Path(context.work) / "scratch").glob(".*.frames.scratch")
+                  if p.stat().st_blocks)
+    context.open_field().set_camera_attrs(camera, scratch_seen=here)
+    return None
+
+
+def test_ingest_runs_one_camera_at_a_time_with_one_camera_s_scratch_on_disk(tmp_path):
+    """In the in-process executor (the Dask one: tests/plan/test_pipeline.py) each camera's
+    ingest steps run before the next camera's, the first camera's scratch removed by
+    ``release`` before the second's frames are decoded; the analysis stays step by step."""
+    from lightstage.capture import manifest as capmod
+    from lightstage.plan.local import Context, run_local
+    from lightstage.plan.options import INGEST
+    from lightstage.plan.steps import schedule, stage_steps
+    cap = small_capture(tmp_path)
+    at = [s.name for s in PLAN].index("decode")
+    plan = PLAN[:at] + (Step("seen", INGEST, CAMERA, reads="-", writes="-", decides="-",
+                             run=_scratch_seen),) + PLAN[at:]
+    field = ReflectanceField.create(tmp_path / "field", capmod.load(cap).basis, tile=16,
+                                    in_place=True)
+    context = Context(capture=str(cap), field=str(field.path), work=str(tmp_path / "work"),
+                      options=PlanOptions(**OPTIONS), executor="test")
+    order = [(s.name, c, f) for s, c, f in schedule(stage_steps(plan, INGEST), context)]
+    per_camera = ["seen", "decode", "unusable", "assemble", "release", "polarized"]
+    assert order == ([("cameras", None, None)]
+                     + [(n, "left", None) for n in per_camera]
+                     + [(n, "right", "left" if n == "seen" else None) for n in per_camera]
+                     + [("geometry", None, None)])
+    run_local(stage_steps(plan, INGEST), context)
+    seen = {c: context.open_field().camera_attrs(c)["scratch_seen"] for c in ("left", "right")}
+    assert seen == {"left": [], "right": []}      # left's scratch is gone before right's decode
+    assert not list((tmp_path / "work" / "scratch").glob(".*.frames.scratch"))
+    context.open_field().commit()
+    analysis = [(s.name, c) for s, c, _ in schedule(stage_steps(PLAN, ANALYZE), context)]
+    assert analysis[:2] == [("prepare", "left"), ("prepare", "right")]
+
+
 def test_readme_shows_the_plan():
     readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     assert plan_table() in readme, "README's table of the plan's steps is out of date"

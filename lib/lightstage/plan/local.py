@@ -1,7 +1,8 @@
 """The in-process executor: ``lightstage ingest``, ``analyze`` and ``publish``, each running
 its stage's slice of :data:`lightstage.plan.steps.PLAN` in this process.
 
-Steps run in plan order; a step's pieces run one after another, except those of a step marked
+Steps run in plan order (camera by camera in ingest: :func:`lightstage.plan.steps.schedule`);
+a step's pieces run one after another, except those of a step marked
 ``spread`` (the analysis' pixel tiles), which go to ``options.workers`` spawned worker
 processes (spawned, not forked: the parent holds zarr's and OpenImageIO's threads; a script
 calling these with ``workers > 1`` needs the ``if __name__ == "__main__":`` guard). Every piece
@@ -28,7 +29,7 @@ from lightstage.field import ingest as ingesting
 from lightstage.field.store import ReflectanceField
 from lightstage.plan.options import ANALYZE, INGEST, PUBLISH, PlanOptions
 from lightstage.plan.steps import (
-    ONCE, PLAN, Context, cameras, piece_size, run_piece, stage_steps,
+    ONCE, PLAN, Context, cameras, piece_size, run_piece, schedule, stage_steps,
 )
 
 log = get_logger(__name__)
@@ -46,35 +47,35 @@ def run_local(steps, context: Context) -> tuple[dict, dict]:
     results: dict = {}
     pool = None
     try:
-        for step in steps:
+        for step, camera, _ in schedule(steps, context):   # in order: nothing to wait for
             t0 = time.perf_counter()
-            names = [None] if step.unit == ONCE else cameras(context, step.stage)
             c = counts.setdefault(step.name, {"done": 0, "skipped": 0})
-            bar = progress(desc=step.name, unit="piece")
-            for camera in names:
-                if step.unit == ONCE:
-                    inputs = results.get(step.needs, {}) if step.needs else None
-                else:
-                    inputs = results.get(step.needs, {}).get(camera, []) if step.needs else None
-                pieces = step.pieces_of(context, camera)
-                jobs = [(step, context, camera, i, p, inputs) for i, p in enumerate(pieces)]
-                workers = context.options.workers
-                if step.spread and workers > 1 and len(pieces) >= 2 * workers:
-                    if pool is None:
-                        pool = ProcessPoolExecutor(
-                            max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
-                    running = pool.map(_run, jobs)
-                else:
-                    running = map(_run, jobs)
-                done = []
-                for result in running:
-                    done.append(result)
-                    bar.update(1)
-                results.setdefault(step.name, {})[camera] = [r for r, _ in done]
-                for (_, _, _, _, p, _), (_, ran) in zip(jobs, done):
-                    c["done" if ran else "skipped"] += piece_size(p)
+            bar = progress(desc=step.name if camera is None else f"{step.name} {camera}",
+                           unit="piece")
+            if step.unit == ONCE:
+                inputs = results.get(step.needs, {}) if step.needs else None
+            else:
+                inputs = results.get(step.needs, {}).get(camera, []) if step.needs else None
+            pieces = step.pieces_of(context, camera)
+            jobs = [(step, context, camera, i, p, inputs) for i, p in enumerate(pieces)]
+            workers = context.options.workers
+            if step.spread and workers > 1 and len(pieces) >= 2 * workers:
+                if pool is None:
+                    pool = ProcessPoolExecutor(
+                        max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+                running = pool.map(_run, jobs)
+            else:
+                running = map(_run, jobs)
+            done = []
+            for result in running:
+                done.append(result)
+                bar.update(1)
+            results.setdefault(step.name, {})[camera] = [r for r, _ in done]
+            for (_, _, _, _, p, _), (_, ran) in zip(jobs, done):
+                c["done" if ran else "skipped"] += piece_size(p)
             bar.close()
-            log.debug("step %s: %s in %.2f s", step.name, c, time.perf_counter() - t0)
+            log.debug("step %s %s: %s in %.2f s", step.name, camera or "", c,
+                      time.perf_counter() - t0)
     finally:
         if pool is not None:
             pool.shutdown()

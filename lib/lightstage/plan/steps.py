@@ -131,6 +131,39 @@ def _cached(key, make):
     return _CACHE[key]
 
 
+#: Stages whose per-camera steps run one camera at a time (a camera's first step waits for
+#: the last step of the camera before it), so that one camera's scratch frames are on disk at
+#: a time: ingest (a camera's scratch is as large as its float32 field; 8.5 GB at the paper's
+#: 720 x 480 x 2048 lights).
+CAMERA_MAJOR = (INGEST,)
+
+
+def schedule(steps, context: Context) -> list[tuple[Step, str | None, str | None]]:
+    """``steps`` (one stage's, in plan order) in the order the executors submit them:
+    ``(step, camera, follows)``, ``camera`` None for a ``once`` step. Each run of consecutive
+    per-camera steps goes step by step over the cameras, or, in a :data:`CAMERA_MAJOR` stage,
+    camera by camera; then ``follows`` names the camera whose run this camera's first step
+    waits for (None: nothing beyond its own previous step)."""
+    out: list = []
+    i = 0
+    while i < len(steps):
+        if steps[i].unit == ONCE:
+            out.append((steps[i], None, None))
+            i += 1
+            continue
+        j = i
+        while j < len(steps) and steps[j].unit != ONCE:
+            j += 1
+        run, names = steps[i:j], cameras(context, steps[i].stage)
+        if steps[i].stage in CAMERA_MAJOR:
+            out += [(s, c, names[k - 1] if k and m == 0 else None)
+                    for k, c in enumerate(names) for m, s in enumerate(run)]
+        else:
+            out += [(s, c, None) for s in run for c in names]
+        i = j
+    return out
+
+
 def cameras(context: Context, stage: str) -> list[str]:
     """The cameras the plan runs over in ``stage``: the capture's (ingest), the field's
     (analysis: ``options.cameras`` if given; publish)."""
@@ -250,6 +283,12 @@ def _assemble(context, camera, keys, unusable):
     return None
 
 
+def _release(context, camera, piece, inputs):
+    # every tile of the camera is in the field: its scratch frames are no longer read
+    Path(context.layout(camera).scratch).unlink(missing_ok=True)
+    return None
+
+
 def _polarized(context, camera, piece, inputs):
     cap = context.cap()
     polarized.ingest_polarized(cap, cap.camera(camera), context.open_field(),
@@ -350,6 +389,8 @@ PLAN: tuple[Step, ...] = (
     Step("assemble", INGEST, PIXEL_TILES, reads="the scratch file, the valid lights",
          writes="reflectance and mask tiles", decides="fills of the unusable lights",
          run=_assemble, pieces=_pixel_tiles, needs="unusable"),
+    Step("release", INGEST, CAMERA, reads="-", writes="removes the camera's scratch file "
+         "(before the next camera's frames are decoded)", decides="-", run=_release),
     Step("polarized", INGEST, CAMERA, reads="the cross- and parallel-polarised passes",
          writes="polarized_diffuse, polarized_specular maps", decides="that the field has "
          "polarisation-separated parts", run=_polarized, applies=_has_passes),

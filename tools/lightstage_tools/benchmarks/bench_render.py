@@ -3,8 +3,9 @@ frame (asset loaded, lighting projected, every visible texel resynthesised) and 
 move (the renderer's caches kept: only view-dependent work redone), and after turning the
 dome or changing the exposure at a kept view (through the view's reduced operators,
 :func:`lightstage.render.shading.reduce_operator`), with the memory those operators keep and
-the process's peak resident size. The asset is the compression benchmark's (64 x 32 grid,
-two cameras at 160 x 120).
+the process's peak resident size. The asset is published from the compression benchmark's
+capture at the paper's size (64 x 32 grid, two cameras at 720 x 480;
+``LIGHTSTAGE_BENCH_VIEW_SIZE=160x120`` for the small one, see ``bench_view``).
 
 And the render at the capture cameras against relighting the field (:func:`capture_camera`),
 of the asset published at the defaults from the benchmark capture at 160 x 120 and at the
@@ -22,8 +23,10 @@ RES = (720, 480)
 
 
 def run(work: Path, report):
-    from .bench_view import prepared_asset
-    new_view_figures(prepared_asset(work.parent / "compress"), report)
+    from .bench_view import asset_size, prepared_asset
+    size = asset_size()
+    report.add("asset", f"published from 2 cameras x {size[0]}x{size[1]} x 2048 lights", "")
+    new_view_figures(prepared_asset(work.parent / "compress", size), report)
     from .bench_compress import PAPER_SIZE
     capture_camera(work.parent / "compress", report)
     capture_camera(work.parent / "compress", report, size=PAPER_SIZE)

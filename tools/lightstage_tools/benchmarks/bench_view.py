@@ -1,9 +1,10 @@
 """``lightstage view`` (docs/view.md): time from an interaction to the updated image at
 720 x 480, in the browser and on the server, at a capture camera and at an orbit (new) view.
 
-Data: the asset the compression benchmark publishes (a simulated capture on the paper's
-64 x 32 grid, two cameras at 160 x 120, ingested, analysed, published at the defaults; made
-once under this benchmark's folder). Environment: the first shipped map, 1024 x 512.
+Data: the asset published at the defaults from the compression benchmark's capture at the
+paper's size (64 x 32 grid, two cameras at 720 x 480, ingested and analysed; made once and
+cached). ``LIGHTSTAGE_BENCH_VIEW_SIZE=160x120`` takes the small one instead (the figures are
+labelled with the size). Environment: the first shipped map, 1024 x 512.
 
 - **server**: :meth:`ViewSession.render` per step (authoring the stage, reading the changed
   lights or camera, rendering, the OCIO display transform to 8 bits), median of 20 steps of
@@ -33,15 +34,18 @@ RES = (720, 480)
 STEPS = 20
 
 
-def prepared_asset(work: Path) -> Path:
-    """The published asset of the benchmark capture (made once, reused)."""
+def prepared_asset(work: Path, size: tuple[int, int] = (160, 120)) -> Path:
+    """The asset published at the defaults from the benchmark capture at ``size`` (the
+    compression benchmark's analysed field; made once, reused): ``asset`` for 160 x 120,
+    ``asset<width>`` otherwise."""
     from lightstage.plan import publish_field
-    field = prepared_field(work)
-    root = work / "asset" / "head.usd"
-    stamp = work / "asset" / ".bench-published"
+    field = prepared_field(work, size)
+    folder = work / ("asset" if tuple(size) == (160, 120) else f"asset{size[0]}")
+    root = folder / "head.usd"
+    stamp = folder / ".bench-published"
     if not stamp.is_file() or stamp.stat().st_mtime < (field / ".bench-analysed").stat().st_mtime:
-        shutil.rmtree(work / "asset", ignore_errors=True)
-        publish_field(field, work / "asset" / "head.usd")
+        shutil.rmtree(folder, ignore_errors=True)
+        publish_field(field, root)
         stamp.touch()
     return root
 
@@ -177,9 +181,20 @@ def screenshot(page, path: Path) -> None:
         path, optimize=True)
 
 
+def asset_size() -> tuple[int, int]:
+    """The capture size of the view and render benchmarks' asset: the paper's, or
+    ``$LIGHTSTAGE_BENCH_VIEW_SIZE`` (``WxH``)."""
+    import os
+    from .bench_compress import PAPER_SIZE
+    size = os.environ.get("LIGHTSTAGE_BENCH_VIEW_SIZE")
+    return tuple(int(v) for v in size.split("x")) if size else PAPER_SIZE
+
+
 def run(work: Path, report) -> None:
     import os
-    asset = prepared_asset(work.parent / "compress")   # the compression bench's data
+    size = asset_size()
+    asset = prepared_asset(work.parent / "compress", size)   # the compression bench's data
+    report.add("asset", f"published from 2 cameras x {size[0]}x{size[1]} x 2048 lights", "")
     load = os.getloadavg()[0]
     server_figures(asset, report)
     browser_figures(asset, work, report)
