@@ -44,9 +44,7 @@ def test_family_is_found_with_its_reason_and_filled(stage, family):
         print(family, seed, {k: v for k, v in r.items() if k != "fp_lights"})
         assert r["fp"] <= 0.01                                       # <= 1% of the lights
         if r["unusable"]:
-            # the occluder family misses wide occluders (see docs/artifacts.md): its bound is
-            # lower than the 0.95
-            assert r["recall"] >= (0.5 if family == "occluder" else 0.95)
+            assert r["recall"] >= 0.95
             assert r["reasons_ok"] >= 0.8
         if np.isfinite(r["fill"]):
             assert r["fill"] <= 1.05 * r["nearest"] + 1e-9

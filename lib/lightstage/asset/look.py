@@ -344,7 +344,7 @@ def bake_previews(folder: Path, name: str, asset) -> dict[str, str]:
     texel = open_texel_asset(folder / layout.payload_name(name))
     lightings = [Lighting.load(p, texel.color_space) for p in envs.values()]
     maps = np.stack([l.light_map(texel.basis) for l in lightings])
-    images = texel.relight(eq4_weights(texel.basis, maps))
+    images = texel.relight(eq4_weights(texel.basis, maps), keep=False)   # a layer at a time
     out = {}
     for (variant, env), image in zip(envs.items(), images):
         rel = relit_file(variant)

@@ -22,7 +22,7 @@ import numpy as np
 from lightstage.asset import read
 from lightstage.asset.relight_kernel import CodedComponent, relight_layer
 from lightstage.texture.bake import WHITE, Baker, LayerTile
-from lightstage.texture.compress import Component, blend, unpack_shadow_bits
+from lightstage.texture.compress import Blend, Component, blend, unpack_shadow_bits
 from lightstage.core.errors import AssetError, LightstageError
 from lightstage.field.store import Tile, tile_grid
 from lightstage.relight.weighted_sum import relight_functions
@@ -136,6 +136,10 @@ class TexelLayer:
                              None if bases.shape[-1] == 3 else colour)
         self._cache[which] = comp
         return comp
+
+    def release(self) -> None:
+        """Drop what was read and made from the layer's files (read again when next used)."""
+        self._cache.clear()
 
     # -- decoding and relighting --------------------------------------------------------------------
     def decode_diffuse(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -273,17 +277,24 @@ class TexelAsset:
             self._geometry = texel_geometry(self.mesh(), W, H)
         return self._geometry
 
-    def relight(self, weights: np.ndarray) -> np.ndarray:
+    def relight(self, weights: np.ndarray, keep: bool = True) -> np.ndarray:
         """The lookdev texture ``float32 (L, H, W, 3)``: every layer relit by eq. 4 weights
-        ``(L, n, 3)`` and the layers blended by their weights (0 where none has data)."""
+        ``(L, n, 3)`` and the layers blended by their weights (0 where none has data).
+        ``keep=False`` drops each layer's data once it is relit (one layer's coefficients
+        and bases in memory at a time, for a single relight such as the publish's
+        previews)."""
         weights = np.asarray(weights)
         if weights.ndim == 2:
             weights = weights[None]
         if weights.shape[1] != len(self.basis):
             raise ValueError(f"weights for {weights.shape[1]} lights, the asset has "
                              f"{len(self.basis)}")
-        return blend([layer.relight(weights) for layer in self.layers],
-                     [layer.weight for layer in self.layers])
+        acc = Blend()
+        for layer in self.layers:
+            acc.add(layer.relight(weights), layer.weight)
+            if not keep:
+                layer.release()
+        return acc.result()
 
 
 def open_texel_asset(path) -> TexelAsset:

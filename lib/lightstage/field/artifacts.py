@@ -16,7 +16,12 @@ image at once, on thumbnails of the frames, against what its neighbours on the s
   a light whose ring around the subject stands above the per-pixel median of all lights has
   glare (this finds glare clusters, whose neighbours carry the glare too);
 * the phi bar's **notch**: much darker (< 1/2) than two usable lights on opposite sides of it
-  over a large share of the subject, for a curve of lights.
+  over a large share of the subject, for a curve of lights;
+* the **persistent deficit** of an occluder too thin or too faint for a notch: per pixel, the
+  median over a light's usable opposite pairs of ``max(0, min(V_a, V_c) - V_i)``, averaged over
+  the subject's pixels where it is deep (:data:`PERSISTENT_DEPTH`). A shadow's terminator
+  falls between two lights of some pairs and not of others, so its median deficit is near
+  zero; a band in front of the lens darkens the light against every pair.
 
 A light is flagged when its energy is at least :data:`DETECT_SHARE` of the median light's
 subject level and stands out from all lights' by :data:`DETECT_SIGMAS` robust sigmas. Rounds
@@ -57,6 +62,20 @@ RING_SHARE = 0.12
 #: A light darker than its neighbours predict is an occluder or dead only where at least this
 #: share of the subject reads under half of both lights of an opposite pair (a notch).
 MIN_NOTCH_SHARE = 0.05
+#: ... or where its persistent deficit (the module doc) is at least this share of the median
+#: light's subject level (clean lights' reach 0.33% at most, occluded ones' 0.8% to 30%, on
+#: development seeds 0-7 at 64 x 48 pixels under 2048 lights).
+PERSISTENT_SHARE = 0.008
+#: ... counting only pixels whose deficit is at least this share of what the pairs predict
+#: (a band in front of the lens takes most of the light; an LED a few percent dimmer than its
+#: neighbours, or brighter ones around it, takes a few percent everywhere).
+PERSISTENT_DEPTH = 0.25
+#: Opposite pairs over which the persistent deficit takes its median (the nearest usable
+#: ones; fewer than :data:`MIN_PERSISTENT_PAIRS` give none).
+PERSISTENT_PAIRS, MIN_PERSISTENT_PAIRS = 24, 4
+#: ... and a band is more than a stray pixel: at least this many lit subject pixels deep (a
+#: clean light's sharp shadow edge can leave one, at 48 x 32 pixels).
+MIN_PERSISTENT_PIXELS = 3
 #: Above this median light spacing (degrees) a light's frame is not predicted from its
 #: neighbours (the clean function changes too much between them).
 MAX_PREDICT_SPACING_DEG = 10.0
@@ -155,7 +174,11 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         cand = np.flatnonzero(new_take & ~taken)
         if len(cand):
             share, cover = _notch_share(Vs, wide, others, cand)
-            new_take[cand[share < MIN_NOTCH_SHARE]] = False
+            weak = share < MIN_NOTCH_SHARE
+            if weak.any():      # no notch: a thin or faint band still leaves a deficit
+                deficit = _persistent_deficit(Vs, wide, others, cand[weak])
+                weak[np.flatnonzero(weak)[deficit >= PERSISTENT_SHARE * level]] = False
+            new_take[cand[weak]] = False
         # a light grazing the head's rim is also brighter than its neighbours' mean; added
         # light makes a bump, brighter than both lights of a pair over part of the frame
         cand = np.flatnonzero(new_add & ~added & ~(bg - np.median(bref) > max(
@@ -256,6 +279,29 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
         out[k] = float(counts[best] / max(V.shape[1], 1))
         cover[k] = float(counts[best] / max(lit[best].sum(), 1))
     return out, cover
+
+
+def _persistent_deficit(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray,
+                        lights) -> np.ndarray:
+    """For each of ``lights``: the mean over the subject pixels ``V (n, S)`` of the median,
+    over its nearest :data:`PERSISTENT_PAIRS` usable opposite pairs (a, c), of
+    ``max(0, min(V_a, V_c) - V_i)``, where that is at least :data:`PERSISTENT_DEPTH` of the
+    pairs' median ``min(V_a, V_c)`` and that is lit (as in :func:`_notch_share`); 0 with
+    fewer than :data:`MIN_PERSISTENT_PAIRS` pairs or :data:`MIN_PERSISTENT_PIXELS` such
+    pixels."""
+    strong = 0.05 * np.percentile(V[np.flatnonzero(usable)[::7]], 99)
+    out = np.zeros(len(lights))
+    for k, i in enumerate(lights):
+        a, c = _usable_pairs(pairs, usable, i, PERSISTENT_PAIRS)
+        if len(a) < MIN_PERSISTENT_PAIRS:
+            continue
+        ref = np.minimum(V[a], V[c])                                        # (p, S)
+        below = np.median(np.maximum(ref - V[i], 0.0), axis=0)              # (S,)
+        lit = np.median(ref, axis=0)
+        deep = (below >= PERSISTENT_DEPTH * lit) & (lit > strong)
+        if deep.sum() >= MIN_PERSISTENT_PIXELS:
+            out[k] = float(np.where(deep, below, 0.0).mean())
+    return out
 
 
 def _usable_pairs(pairs: np.ndarray, usable: np.ndarray, i: int,

@@ -798,10 +798,29 @@ def compress_layer(baker, camera: str, method: str = DEFAULT_METHOD, k: int = DE
                            specular.finish(), views, bits)
 
 
-def blend(relit: list[np.ndarray], weights: list[np.ndarray]) -> np.ndarray:
+class Blend:
     """Layers' relit textures ``(L, H, W, 3)`` blended by their weights ``(H, W)`` (section
-    4.5: the cameras blended over their overlap); 0 where no layer has the texel."""
-    total = sum(np.asarray(w, np.float64) for w in weights)
-    out = sum(r * np.asarray(w, np.float32)[None, :, :, None] for r, w in zip(relit, weights))
-    scale = np.where(total > 0, 1.0 / np.maximum(total, 1e-30), 0.0).astype(np.float32)
-    return out * scale[None, :, :, None]
+    4.5: the cameras blended over their overlap), added one layer at a time (so a caller
+    need hold one layer's data at a time); :meth:`result` is 0 where no layer has the
+    texel."""
+
+    def __init__(self):
+        self.total = 0.0        # sum of the weights (float64)
+        self.out = 0.0          # sum of weight x relit (float32)
+
+    def add(self, relit: np.ndarray, weight: np.ndarray) -> None:
+        self.total = self.total + np.asarray(weight, np.float64)
+        self.out = self.out + relit * np.asarray(weight, np.float32)[None, :, :, None]
+
+    def result(self) -> np.ndarray:
+        total = np.asarray(self.total)
+        scale = np.where(total > 0, 1.0 / np.maximum(total, 1e-30), 0.0).astype(np.float32)
+        return self.out * scale[None, :, :, None]
+
+
+def blend(relit: list[np.ndarray], weights: list[np.ndarray]) -> np.ndarray:
+    """:class:`Blend` of the layers' relit textures ``relit`` by their ``weights``."""
+    acc = Blend()
+    for r, w in zip(relit, weights):
+        acc.add(r, w)
+    return acc.result()
