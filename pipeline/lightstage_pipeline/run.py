@@ -67,7 +67,7 @@ class PipelineOptions:
     work: Path | None = None            # default: ASSET.work/ beside the output
     scheduler: str | None = None        # address of a dask.distributed scheduler
     memory_limit: str | None = None     # per worker of the embedded cluster, e.g. "2GiB"
-    keep_work: bool = False             # keep the scratch frames
+    keep_work: bool = False             # keep the bake pieces and records (scratch goes per camera)
 
 
 @dataclass

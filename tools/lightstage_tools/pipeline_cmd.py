@@ -24,7 +24,9 @@ def add_arguments(p):
                                        "(e.g. tcp://10.0.0.5:8786); default: an embedded "
                                        "cluster of --workers processes (0: this process)")
     p.add_argument("--memory-limit", help="embedded cluster's memory per worker, e.g. 2GiB")
-    p.add_argument("--keep-work", action="store_true", help="keep the scratch frames")
+    p.add_argument("--keep-work", action="store_true",
+                   help="keep the work's bake pieces and records (each camera's scratch "
+                        "frames go once its tiles are assembled)")
     p.add_argument("--report", type=Path, help="also write the capture QA report folder "
                                                "(as 'lightstage qa')")
     add_plan_arguments(p, STAGES)

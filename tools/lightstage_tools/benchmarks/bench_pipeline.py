@@ -28,8 +28,43 @@ PAPER_SIZE, PAPER_GRID = "720x480", "64x32"
 
 
 def _disk_bytes(*paths: Path) -> int:
-    return sum(p.stat().st_size for root in paths if root.exists()
-               for p in root.rglob("*") if p.is_file())
+    """Bytes the files under ``paths`` take on disk (allocated blocks: a sparse scratch file
+    counts what was written into it)."""
+    total = 0
+    for root in paths:
+        for p in (root.rglob("*") if root.exists() else ()):
+            try:
+                if p.is_file():
+                    total += p.stat().st_blocks * 512
+            except OSError:             # removed while we looked
+                pass
+    return total
+
+
+class DiskPeak:
+    """The largest :func:`_disk_bytes` of ``paths`` while the ``with`` block runs, sampled
+    every ``interval`` seconds by a thread."""
+
+    def __init__(self, *paths: Path, interval: float = 5.0):
+        self.paths, self.interval, self.peak = paths, interval, 0
+
+    def __enter__(self):
+        import threading
+        self._stop = threading.Event()
+
+        def sample():
+            while True:
+                self.peak = max(self.peak, _disk_bytes(*self.paths))
+                if self._stop.wait(self.interval):
+                    return
+        self._thread = threading.Thread(target=sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _disk_bytes(*self.paths))
 
 
 def run(work: Path, report):
@@ -56,9 +91,10 @@ def run(work: Path, report):
                           host="127.0.0.1", dashboard_address=None,
                           memory_limit=limit) as cluster:
             t0 = time.perf_counter()
-            result = run_pipeline(cap, out, PipelineOptions(
-                plan=PlanOptions(workers=workers), scheduler=cluster.scheduler_address,
-                keep_work=True))
+            with DiskPeak(out.parent) as disk_peak:
+                result = run_pipeline(cap, out, PipelineOptions(
+                    plan=PlanOptions(workers=workers), scheduler=cluster.scheduler_address,
+                    keep_work=True))
             seconds[workers] = time.perf_counter() - t0
         records = memory_records(result.work)
         disk = _disk_bytes(result.work, out.with_suffix(".data"))
@@ -77,7 +113,14 @@ def run(work: Path, report):
         report.add("  largest rise of one task over its worker's resting size",
                    (increase["peak_kib"] - increase["rest_kib"]) / 1024, "MiB",
                    f"{increase['step']} {increase['camera'] or ''}")
-        report.add("  disk: work (field, scratch, pieces) and asset", disk / 2 ** 30, "GiB")
+        report.add("  disk: work (field, scratch, pieces) and asset", disk / 2 ** 30, "GiB",
+                   f"at the end; at peak {disk_peak.peak / 2 ** 30:.1f} GiB (sampled every "
+                   f"{disk_peak.interval:g} s; aim 20 GB)")
+        steps: dict = {}
+        for r in records:
+            steps[r["step"]] = steps.get(r["step"], 0.0) + r["seconds"]
+        report.add("  task seconds per step", ", ".join(f"{k} {v:.0f}" for k, v in
+                                                       steps.items()), "s")
         shutil.rmtree(result.work, ignore_errors=True)          # one run's disk at a time
     if 1 in seconds and 2 in seconds:
         report.add(f"throughput 2 workers / 1 worker at {label}", seconds[1] / seconds[2], "x",
