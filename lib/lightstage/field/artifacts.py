@@ -264,7 +264,7 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
     """For each of ``lights``: the largest share, over its nearest usable opposite pairs
     (a, c), of the lit subject pixels ``V (n, S)`` where the light reads under half of
     min(V_a, V_c), and the share of those lit pixels that are in the notch for that pair."""
-    strong = 0.05 * np.percentile(V[np.flatnonzero(usable)[::7]], 99)
+    strong = _lit_level(V, usable)
     out = np.zeros(len(lights))
     cover = np.zeros(len(lights))
     for k, i in enumerate(lights):
@@ -281,6 +281,12 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
     return out, cover
 
 
+def _lit_level(V: np.ndarray, usable: np.ndarray) -> float:
+    """The level above which a subject pixel of ``V (n, S)`` counts as lit by a pair: 5% of
+    the 99th percentile over a sample of the usable lights."""
+    return 0.05 * float(np.percentile(V[np.flatnonzero(usable)[::7]], 99))
+
+
 def _persistent_deficit(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray,
                         lights) -> np.ndarray:
     """For each of ``lights``: the mean over the subject pixels ``V (n, S)`` of the median,
@@ -289,7 +295,7 @@ def _persistent_deficit(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray,
     pairs' median ``min(V_a, V_c)`` and that is lit (as in :func:`_notch_share`); 0 with
     fewer than :data:`MIN_PERSISTENT_PAIRS` pairs or :data:`MIN_PERSISTENT_PIXELS` such
     pixels."""
-    strong = 0.05 * np.percentile(V[np.flatnonzero(usable)[::7]], 99)
+    strong = _lit_level(V, usable)
     out = np.zeros(len(lights))
     for k, i in enumerate(lights):
         a, c = _usable_pairs(pairs, usable, i, PERSISTENT_PAIRS)
