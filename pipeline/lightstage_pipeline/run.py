@@ -51,6 +51,7 @@ from lightstage.field.store import ReflectanceField
 from lightstage.plan.options import INGEST, STAGES, PlanOptions
 from lightstage.plan.steps import (
     ONCE, PLAN, Context, cameras, piece_size, pieces_folder, schedule, stage_steps,
+    step_inputs,
 )
 
 from . import tasks
@@ -184,12 +185,7 @@ def _run_stage(client, steps, context: Context, counts: dict) -> dict:
     before: dict = {}                   # camera -> the futures of its previous step
     everything: list = []
     for step, camera, follows in schedule(steps, context):
-        if step.needs is None:
-            inputs = None
-        elif step.unit == ONCE:
-            inputs = done.get(step.needs, {})
-        else:
-            inputs = done.get(step.needs, {}).get(camera, [])
+        inputs = step_inputs(step, camera, done)
         after = everything if step.unit == ONCE else before.get(camera, [])
         if follows is not None:             # one camera at a time (steps.CAMERA_MAJOR)
             after = after + before.get(follows, [])

@@ -29,7 +29,7 @@ from lightstage.field import ingest as ingesting
 from lightstage.field.store import ReflectanceField
 from lightstage.plan.options import ANALYZE, INGEST, PUBLISH, PlanOptions
 from lightstage.plan.steps import (
-    ONCE, PLAN, Context, cameras, piece_size, run_piece, schedule, stage_steps,
+    PLAN, Context, cameras, piece_size, run_piece, schedule, stage_steps, step_inputs,
 )
 
 log = get_logger(__name__)
@@ -52,10 +52,7 @@ def run_local(steps, context: Context) -> tuple[dict, dict]:
             c = counts.setdefault(step.name, {"done": 0, "skipped": 0})
             bar = progress(desc=step.name if camera is None else f"{step.name} {camera}",
                            unit="piece")
-            if step.unit == ONCE:
-                inputs = results.get(step.needs, {}) if step.needs else None
-            else:
-                inputs = results.get(step.needs, {}).get(camera, []) if step.needs else None
+            inputs = step_inputs(step, camera, results)
             pieces = step.pieces_of(context, camera)
             jobs = [(step, context, camera, i, p, inputs) for i, p in enumerate(pieces)]
             workers = context.options.workers

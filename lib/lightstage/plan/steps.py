@@ -164,6 +164,17 @@ def schedule(steps, context: Context) -> list[tuple[Step, str | None, str | None
     return out
 
 
+def step_inputs(step: Step, camera: str | None, done: dict):
+    """What ``step`` gets as ``inputs`` for ``camera`` from ``done`` (step name -> camera ->
+    results, as the executors keep them): the results of the step it ``needs`` (for a
+    ``once`` step all cameras', a dict), or None."""
+    if step.needs is None:
+        return None
+    if step.unit == ONCE:
+        return done.get(step.needs, {})
+    return done.get(step.needs, {}).get(camera, [])
+
+
 def cameras(context: Context, stage: str) -> list[str]:
     """The cameras the plan runs over in ``stage``: the capture's (ingest), the field's
     (analysis: ``options.cameras`` if given; publish)."""
