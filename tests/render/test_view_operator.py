@@ -1,6 +1,7 @@
-"""The reduced per-view operator (lightstage.render.shading.reduce_operator): what it keeps of
-an operator on the lighting, against the dense operator it stands for and the simulator's own
-shading at the new view."""
+"""The reduced operator on the lighting (lightstage.render.shading.reduce_operator, which the
+renderer keeps of each tile's chroma-shift slopes): what it keeps of an operator, against the
+dense operator it stands for and the simulator's own shading at the new view; and what the
+renderer keeps across frames (its operators, its views within their byte budget)."""
 
 from __future__ import annotations
 
@@ -200,8 +201,9 @@ def _render(renderer, stage):
 @pytest.mark.slow           # the shared published asset (tests/tools/test_view.py's)
 def test_kept_operators_give_a_fresh_renders_pixels(view_asset, tmp_path, monkeypatch):
     """One renderer through a new view, a camera move, a dome turn and an exposure change
-    (its reduced operators kept and reused) gives the pixels of a fresh renderer that renders
-    the last stage at once; and both are close to the render through the dense operator."""
+    (its specular and reduced slope operators kept and reused) gives the pixels of a fresh
+    renderer that renders the last stage at once; and both are close to the render through
+    the dense slope operators."""
     from lightstage.render import renderer as rmod
     kept = rmod.Renderer()
     _render(kept, _stage(view_asset, tmp_path, 10.0))
@@ -224,3 +226,23 @@ def test_kept_operators_give_a_fresh_renders_pixels(view_asset, tmp_path, monkey
     value = psnr(got.rgb, exact.rgb, exact.face)
     print(f"reduced against dense operators at a new view: {value:.1f} dB over the face")
     assert value >= 40
+
+
+@pytest.mark.slow           # the shared published asset (tests/tools/test_view.py's)
+def test_kept_views_stay_within_their_byte_budget(view_asset, tmp_path, monkeypatch):
+    """With room for none, a renderer keeps only its current view (and still gives a fresh
+    renderer's pixels); by default it keeps the last two, their specular operators' bytes
+    counted."""
+    from lightstage.render import renderer as rmod
+    default = rmod.Renderer()
+    for azimuth in (10.0, 14.0):
+        _render(default, _stage(view_asset, tmp_path, azimuth))
+    assert len(default._views) == 2
+    assert all(rmod._kept_bytes(v) > 0 for v in default._views.values())
+    monkeypatch.setattr(rmod, "VIEW_BYTES", 1)
+    tight = rmod.Renderer()
+    _render(tight, _stage(view_asset, tmp_path, 10.0))
+    got = _render(tight, _stage(view_asset, tmp_path, 14.0, rotation=20.0))
+    assert len(tight._views) == 1
+    want = _render(rmod.Renderer(), _stage(view_asset, tmp_path, 14.0, rotation=20.0))
+    np.testing.assert_array_equal(got.rgb, want.rgb)

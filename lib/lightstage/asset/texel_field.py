@@ -147,16 +147,19 @@ class TexelLayer:
         return self.component("diffuse").decode(np.asarray(rows), np.asarray(cols)).astype(
             np.float32, copy=False)
 
-    def decode_specular(self, rows: np.ndarray, cols: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray]:
+    def decode_specular(self, rows: np.ndarray, cols: np.ndarray, packed: bool = False
+                        ) -> tuple[np.ndarray, np.ndarray | None]:
         """The specular functions ``S (m, n)`` float32 and shadow maps ``(m, n)`` bool at
-        texels ``(rows, cols)`` (no specular: zeros; no shadow maps: all lit)."""
+        texels ``(rows, cols)`` (no specular: zeros; no shadow maps: all lit). ``packed``:
+        the shadow maps as stored, ``uint32 (m, ceil(n / 32))`` (None when all lit)."""
         rows, cols = np.asarray(rows), np.asarray(cols)
         n = len(self.asset.basis)
         spec = self.component("specular")
         S = (np.zeros((len(rows), n), np.float32) if spec is None
              else spec.decode(rows, cols)[..., 0].astype(np.float32, copy=False))
         bits = self.shadow_bits
+        if packed:
+            return S, None if bits is None else bits[rows, cols]
         shadow = np.ones((len(rows), n), bool) if bits is None else unpack_shadow_bits(
             bits[rows, cols], n)
         return S, shadow

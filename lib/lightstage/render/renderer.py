@@ -47,8 +47,8 @@ from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
-    CHUNK_BYTES, REDUCED_RANK, SLOPE_RANK, build_slope, build_specular, light_lookup,
-    reduce_operator, relight_reduced, shift_factor,
+    CHUNK_BYTES, SLOPE_RANK, build_slope, light_lookup, reduce_operator, relight_reduced,
+    relight_sparse, shift_factor, sparse_specular,
 )
 from lightstage.render.usdlights import LightRig
 from lightstage.texture.space import texel_taps
@@ -66,14 +66,16 @@ MIN_SHARE = 1e-4
 SAME_VIEW_COS = np.cos(1e-3)
 #: Lighting of the fallback-drawn meshes is evaluated on this grid.
 FALLBACK_GRID = (32, 16)
-#: Camera views whose lighting-independent work the renderer keeps (see the module doc).
+#: Camera views whose lighting-independent work the renderer keeps (see the module doc), and
+#: the most bytes their specular operators may hold together (older views are dropped first;
+#: the current one is always kept).
 VIEW_CACHE = 2
-#: A layer's operators on the lighting for a view (:mod:`.shading`: ``texels x lights`` and
-#: ``3 x texels x lights`` float32 when built) are built in chunks of whole groups (memory
-#: bounded by a chunk), each reduced as it is made (:func:`.shading.reduce_operator`: per
-#: group of texels of one compression tile a few light directions, per texel a few
-#: coefficients) and kept in that form for the next lighting: a dome turn costs the groups'
-#: directions lit once and a few multiply-adds a texel, whatever the asset's size.
+VIEW_BYTES = 1 << 30
+#: The chroma-shift slope operator of a layer's tile (:mod:`.shading`: ``3 x texels x
+#: lights`` float32 when built) is built in chunks (memory bounded by a chunk), reduced as it
+#: is made (:func:`.shading.reduce_operator`: per group of texels of one compression tile a
+#: few light directions, per texel a few coefficients) and kept in that form for every view
+#: and lighting.
 #: Texels per edge of a group where the asset has no compression tiles (one basis, or raw).
 GROUP_TILE = 64
 
@@ -238,9 +240,10 @@ class Renderer:
             origins, dirs = camera.rays()
             view = {"hits": tracer.intersect(origins, dirs), "dirs": dirs, "items": {}}
             self._views[key] = view
-            while len(self._views) > VIEW_CACHE:
-                self._views.popitem(last=False)
         self._views.move_to_end(key)
+        while len(self._views) > 1 and (len(self._views) > VIEW_CACHE
+                                        or sum(map(_kept_bytes, self._views.values())) > VIEW_BYTES):
+            self._views.popitem(last=False)
         return view
 
     # -- rendering -----------------------------------------------------------------------------
@@ -415,18 +418,25 @@ class Renderer:
         return out
 
     def _specular(self, fa: FaceAsset, entry: dict) -> np.ndarray:
-        """The specular part by the view's operator (:func:`.shading.specular_operator`),
-        built in chunks, reduced (:func:`.shading.reduce_operator`) and kept in ``entry``
-        for the next lighting (a dome turn then costs one pass over the reduced form)."""
-        ro, qo, v0o, vno, no = entry["other"]
-        layer, n = fa.asset.layers[entry["c"]], len(fa.basis)
-
-        def build(sl):
-            S, lit = layer.decode_specular(ro[sl], qo[sl])
-            return build_specular(S, lit, no[sl], v0o[sl], vno[sl], fa.basis, fa.eta, fa.lut)
-
-        return _through_operator(entry, "specular_op", _tile_of(fa, ro, qo), 8 * n, build,
-                                 lambda op: relight_reduced(op, fa.light_map), REDUCED_RANK)
+        """The specular part by the view's operator (:func:`.shading.sparse_specular`: the
+        moved lobes' entries on the light map), built from the decoded samples in chunks of
+        :data:`.shading.CHUNK_BYTES` and kept in ``entry`` for the next lighting (a dome
+        turn then costs one pass over the entries)."""
+        if "specular_op" not in entry:
+            ro, qo, v0o, vno, no = entry["other"]
+            layer = fa.asset.layers[entry["c"]]
+            ops = []
+            step = max(1, CHUNK_BYTES // (4 * len(fa.basis)))
+            for a in range(0, len(ro), step):
+                sl = slice(a, a + step)
+                S, bits = layer.decode_specular(ro[sl], qo[sl], packed=True)
+                ops.append((sl, sparse_specular(S, bits, no[sl], v0o[sl], vno[sl], fa.basis,
+                                                fa.eta, fa.lut)))
+            entry["specular_op"] = ops
+        out = np.empty((len(entry["other"][0]), 3))
+        for sl, op in entry["specular_op"]:
+            out[sl] = relight_sparse(op, fa.light_map)
+        return out
 
     def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The chroma-shift slopes of the entry's texels under the asset's lighting, from the
@@ -445,37 +455,17 @@ class Renderer:
         return cache[ro, qo]
 
 
+def _kept_bytes(view: dict) -> int:
+    """The bytes a kept view's specular operators hold."""
+    return sum(op.nbytes for cache in view["items"].values()
+               for entry in cache.get("texels", ([],))[0]
+               for _, op in entry.get("specular_op", ()))
+
+
 def _tile_of(fa: FaceAsset, rows, cols) -> np.ndarray:
     """The group (compression tile, or :data:`GROUP_TILE` block) of each texel."""
     tile = fa.tile or GROUP_TILE
     return (rows // tile) * (-(-fa.shape[1] // tile)) + cols // tile
-
-
-def _through_operator(entry: dict, name: str, tiles: np.ndarray, chunk_bytes: int,
-                      build, relight, rank: int, keep: bool = True) -> np.ndarray:
-    """``(m, 3)``: ``relight`` applied to the reduced operator on the lighting of ``m``
-    texels whose groups are ``tiles (m,)`` (runs of equal values). A kept one
-    (``entry[name]``: its chunks' slices and :class:`.shading.ReducedOperator`) is used as it
-    is; else ``build(slice)`` makes the dense operator for chunks of whole groups (a group
-    split where it alone is over the chunk) whose operator and inputs (``chunk_bytes`` a
-    texel) fit :data:`.shading.CHUNK_BYTES`, each reduced (at most ``rank`` directions a
-    group), relit and, when ``keep``, kept in ``entry`` (memory: one dense chunk while it is
-    built; the reduced forms after). Every frame goes through the reduced form, so a view's
-    pixels do not depend on what the renderer kept."""
-    m = len(tiles)
-    out = np.empty((m, 3))
-    if name in entry:
-        for sl, op in entry[name]:
-            out[sl] = relight(op)
-        return out
-    kept = []
-    for sl, groups in _grouped_chunks(tiles, max(1, CHUNK_BYTES // chunk_bytes)):
-        op = reduce_operator(build(sl), groups, rank)
-        out[sl] = relight(op)
-        kept.append((sl, op))
-    if keep:
-        entry[name] = kept
-    return out
 
 
 def _grouped_chunks(tiles: np.ndarray, step: int):

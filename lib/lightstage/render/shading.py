@@ -20,25 +20,32 @@ radiance per cell, eq. 4's weights ``W = Lbar dOmega``). For each texel seen fro
   ``H = normalize(v0 + l_q)`` found, and it adds ``S_q * ratio(eq. 9) * J * dOmega_q`` to
   the weight of ``Lbar(l_p)`` (times the light's colour), where ``J = dOmega_p / dOmega_q =
   (vn . H) / (v0 . H)`` and the cell of ``l_p`` comes from a lookup table; the shadow map at
-  ``l_p`` keeps the lobe out of shadowed directions (4.4) (:func:`specular_operator`: per
+  ``l_p`` keeps the lobe out of shadowed directions (4.4) (:func:`specular_entries`: per
   texel and view).
 
 Both are matrices on the light map, so the renderer builds them once (the specular one per
 view, the slope one per texel) and a dome turn or an exposure change costs a pass over them
-(:func:`relight_specular`, :func:`relight_slope`). At ``vn = v0`` everything reduces to
+(:func:`relight_sparse`, :func:`relight_reduced`). At ``vn = v0`` everything reduces to
 ``sum_l W[l] R(l)``: a source view is reproduced exactly.
 
-Kept for later lightings, an operator is held reduced (:class:`ReducedOperator`, made by
-:func:`reduce_operator`), so that its memory does not grow as texels x lights: its texels
-in groups (runs of one compression tile, at most a chunk), each group's rows ``X (m, n)``
-replaced by their leading right singular vectors ``V_g (r_g, n)`` (the group's lobes as a
-function of the light: neighbouring texels' lobes move together, so a few directions hold
-them) and per texel the coefficients ``U = X V_g^T (m, r_g)``. A lighting is then "lit" on
-each group's directions once (``V_g Lbar``: ``r_g x n`` multiply-adds a group) and a texel
-costs ``r_g`` multiply-adds per channel. The rank is the least that keeps the group's
-discarded energy (squared Frobenius norm) within :data:`REDUCED_ERROR` squared of its whole,
-at most :data:`REDUCED_RANK`; the reduction is the lighting-independent truncated SVD, so
-under any light map ``L`` the relit error of a group is at most ``||X - U V_g|| ||L||``
+The specular operator is kept as its entries (:class:`SparseOperator`, made by
+:func:`sparse_specular`): a texel's row is nonzero only on the lights its moved lobe lands
+on, each once, its weight a 16-bit code against the texel's largest (within 1/131070 of
+it). Its memory is 4 bytes an entry, about a sixth of ``texels x lights`` floats on skin
+(a lobe of some 330 of 2048 lights), and it is exact up to those codes. The kernel
+(:func:`specular_entries`) gathers a texel's lobe samples and moves them in a branch-free
+float32 loop (:func:`_moved_lobe`) that vectorises.
+
+The slope operator is smooth in the light and scaled by the small :func:`shift_factor`, so it
+is held reduced (:class:`ReducedOperator`, made by :func:`reduce_operator`): its texels in
+groups (runs of one compression tile, at most a chunk), each group's rows ``X (m, n)``
+replaced by their leading right singular vectors ``V_g (r_g, n)`` and per texel the
+coefficients ``U = X V_g^T (m, r_g)``. A lighting is then "lit" on each group's directions
+once (``V_g Lbar``: ``r_g x n`` multiply-adds a group) and a texel costs ``r_g``
+multiply-adds per channel. The rank is the least that keeps the group's discarded energy
+(squared Frobenius norm) within :data:`REDUCED_ERROR` squared of its whole, at most the rank
+asked for; the reduction is the lighting-independent truncated SVD, so under any light map
+``L`` the relit error of a group is at most ``||X - U V_g|| ||L||``
 (:attr:`ReducedOperator.error` holds the largest relative ``||X - U V_g|| / ||X||``).
 """
 
@@ -52,7 +59,7 @@ import numpy as np
 from lightstage.core.basis import LightBasis
 from lightstage.core.brdf_jit import fresnel, vgroove_g
 from lightstage.core.skin import WHITE
-from lightstage.texture.compress import principal_axes
+from lightstage.texture.compress import pack_shadow_bits, principal_axes
 
 #: Cells per side of the octahedral direction -> light table (about 1.2e-5 sr a cell).
 LUT_WIDTH = 1024
@@ -86,19 +93,29 @@ def light_lookup(basis: LightBasis, width: int = LUT_WIDTH) -> np.ndarray:
     return lut
 
 
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _cell(x, y, z, N):
+    """The flat index ``row * N + col`` of direction ``(x, y, z)`` (any length) in an
+    ``N x N`` octahedral map (:func:`octahedral_directions` inverts it), branch-free so
+    that a loop over directions vectorises."""
+    s = abs(x) + abs(y) + abs(z)
+    u, v = x / s, z / s
+    lower = y < 0.0                              # the lower half, folded over the diagonals
+    fu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
+    fv = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
+    u = fu if lower else u
+    v = fv if lower else v
+    col = min(max(np.int32((u + 1.0) * 0.5 * N), 0), N - 1)
+    row = min(max(np.int32((v + 1.0) * 0.5 * N), 0), N - 1)
+    return row * N + col
+
+
 @numba.njit(cache=True, inline="always")
 def _lookup(lut, x, y, z):
     """The table entry of direction ``(x, y, z)`` (any length): its octahedral map cell."""
     N = lut.shape[0]
-    s = abs(x) + abs(y) + abs(z)
-    u, v = x / s, z / s
-    if y < 0.0:                                  # the lower half, folded over the diagonals
-        su = 1.0 if u >= 0.0 else -1.0
-        sv = 1.0 if v >= 0.0 else -1.0
-        u, v = (1.0 - abs(v)) * su, (1.0 - abs(u)) * sv
-    col = min(max(int((u + 1.0) * 0.5 * N), 0), N - 1)
-    row = min(max(int((v + 1.0) * 0.5 * N), 0), N - 1)
-    return lut[row, col]
+    c = _cell(x, y, z, N)
+    return lut[c // N, c % N]
 
 
 @numba.njit(parallel=True, cache=True)
@@ -136,56 +153,237 @@ def chroma_slope_operator(D, normal, v0, alpha0, alpha1, L, solid, s_rgb, G):
             G[2, t, l] = g * (s2 - c2 * cs)
 
 
-@numba.njit(parallel=True, cache=True)
-def specular_operator(S, lit, normal, v0, vn, L, solid, lut, eta, Bs):
-    """``Bs (T, n)`` (float32): per texel the weight of each light's ``Lbar`` in the specular
-    part seen from ``vn`` (eq. 9 by the change of variables of the module docstring), for a
-    white light (the light's colour multiplies it in :func:`relight_specular`). ``S (T, n)``
-    the specular samples seen from ``v0``, ``lit (T, n)`` the shadow map."""
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def _moved_lobe(lx, ly, lz, w0, nx, ny, nz, ax, ay, az, bx, by, bz, eta, N, cell, weight, c):
+    """:func:`specular_entries`' inner loop over one texel's ``c`` lobe samples, their
+    directions ``l_q = (lx, ly, lz)[:c]`` and ``S_q dOmega_q = w0[:c]`` gathered: each
+    one's weight on the light map (eq. 9 x J x dOmega_q; 0 where it has none) into
+    ``weight[:c]`` (``w0`` may be ``weight``) and the octahedral map cell of its light
+    ``l_p`` into ``cell[:c]``. Contiguous, float32 and branch-free, so that it vectorises."""
+    nv0 = nx * ax + ny * ay + nz * az
+    nvn = nx * bx + ny * by + nz * bz
+    scale = nv0 / nvn
+    for j in range(c):
+        n_lq = nx * lx[j] + ny * ly[j] + nz * lz[j]
+        hx, hy, hz = ax + lx[j], ay + ly[j], az + lz[j]            # H = normalize(v0 + l_q)
+        inv = np.float32(1.0) / np.sqrt(hx * hx + hy * hy + hz * hz + np.float32(1e-30))
+        hx, hy, hz = hx * inv, hy * inv, hz * inv
+        h_v0 = hx * ax + hy * ay + hz * az
+        h_vn = hx * bx + hy * by + hz * bz
+        two = np.float32(2.0) * h_vn
+        px, py, pz = two * hx - bx, two * hy - by, two * hz - bz    # l_p = 2 (H . vn) H - vn
+        n_lp = nx * px + ny * py + nz * pz
+        nh = nx * hx + ny * hy + nz * hz
+        g_old = vgroove_g(nh, nv0, n_lq, h_v0)
+        g_new = vgroove_g(nh, nvn, n_lp, h_vn)
+        ok = (n_lq > 0.0) & (h_v0 > 0.0) & (h_vn > 0.0) & (n_lp > 0.0) & (g_old > 1e-6)
+        ratio = (g_new * fresnel(h_vn, eta)) / (max(g_old, 1e-6) * fresnel(h_v0, eta))
+        w = w0[j] * ratio * scale * h_vn / max(h_v0, 1e-9)         # eq. 9 x J x dOmega_q
+        weight[j] = w if ok else 0.0
+        cell[j] = _cell(px, py, pz, N)
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
+def specular_entries(S, bits, normal, v0, vn, L, solid, lut, eta, cell, weight, count, top):
+    """The specular part seen from ``vn`` as entries on the light map (eq. 9 by the change
+    of variables of the module docstring), for a white light: texel ``t``'s are the lights
+    ``cell[t, :count[t]]`` (each once) with weights ``weight[t, :count[t]]`` of their
+    ``Lbar``, ``top[t]`` the largest. ``S (T, n)`` float32: the specular samples seen from
+    ``v0``; ``bits (T, ceil(n / 32))`` uint32: the packed shadow maps (light ``p`` lit where
+    bit ``p % 32`` of word ``p // 32`` is set); ``cell``, ``weight`` ``(T, n)`` int32 /
+    float32, ``count (T,)`` int32 and ``top (T,)`` float32, written. Only the samples with
+    ``S > 0`` are visited: gathered, moved by :func:`_moved_lobe` (vectorised), their
+    lights looked up, the shadowed ones left out (4.4) and the weights of a light summed."""
     T, n = S.shape
+    N = lut.shape[0]
+    flat = lut.ravel()
     for t in numba.prange(T):
-        nx, ny, nz = normal[t, 0], normal[t, 1], normal[t, 2]
-        ax, ay, az = v0[t, 0], v0[t, 1], v0[t, 2]
-        bx, by, bz = vn[t, 0], vn[t, 1], vn[t, 2]
-        nv0 = nx * ax + ny * ay + nz * az
-        nvn = nx * bx + ny * by + nz * bz
-        if nv0 <= 0.0 or nvn <= 0.0:
+        count[t] = 0
+        top[t] = 0.0
+        nx, ny, nz = np.float32(normal[t, 0]), np.float32(normal[t, 1]), np.float32(normal[t, 2])
+        ax, ay, az = np.float32(v0[t, 0]), np.float32(v0[t, 1]), np.float32(v0[t, 2])
+        bx, by, bz = np.float32(vn[t, 0]), np.float32(vn[t, 1]), np.float32(vn[t, 2])
+        if nx * ax + ny * ay + nz * az <= 0.0 or nx * bx + ny * by + nz * bz <= 0.0:
             continue
-        same = abs(ax - bx) + abs(ay - by) + abs(az - bz) < 1e-12
+        same = (abs(v0[t, 0] - vn[t, 0]) + abs(v0[t, 1] - vn[t, 1])
+                + abs(v0[t, 2] - vn[t, 2])) < 1e-12
+        g = np.empty((4, n), np.float32)           # l_q and S_q dOmega_q, gathered
+        lights = np.empty(n, np.int32)
+        c = 0
         for l in range(n):
-            sq = S[t, l]
-            if sq <= 0.0:
-                continue
-            if same:                  # the source view: the sample itself (eq. 4)
-                Bs[t, l] += sq * solid[l]
-                continue
-            lx, ly, lz = L[l, 0], L[l, 1], L[l, 2]
-            n_lq = nx * lx + ny * ly + nz * lz
-            if n_lq <= 0.0:
-                continue
-            hx, hy, hz = ax + lx, ay + ly, az + lz
-            hn = np.sqrt(hx * hx + hy * hy + hz * hz)
-            if hn < 1e-9:
-                continue
-            hx, hy, hz = hx / hn, hy / hn, hz / hn
-            h_v0 = hx * ax + hy * ay + hz * az
-            h_vn = hx * bx + hy * by + hz * bz
-            if h_v0 <= 0.0 or h_vn <= 0.0:
-                continue
-            px, py, pz = 2 * h_vn * hx - bx, 2 * h_vn * hy - by, 2 * h_vn * hz - bz
-            n_lp = nx * px + ny * py + nz * pz
-            if n_lp <= 0.0:
-                continue
-            p = _lookup(lut, px, py, pz)
-            if not lit[t, p]:
-                continue
-            nh = nx * hx + ny * hy + nz * hz
-            g_old = vgroove_g(nh, nv0, n_lq, h_v0)
-            if g_old <= 1e-6:
-                continue
-            g_new = vgroove_g(nh, nvn, n_lp, h_vn)
-            ratio = (g_new * fresnel(h_vn, eta) * nv0) / (g_old * fresnel(h_v0, eta) * nvn)
-            Bs[t, p] += sq * ratio * (h_vn / h_v0) * solid[l]       # eq. 9 x J x dOmega_q
+            if S[t, l] > 0.0:
+                lights[c] = l
+                g[0, c] = L[l, 0]
+                g[1, c] = L[l, 1]
+                g[2, c] = L[l, 2]
+                g[3, c] = S[t, l] * solid[l]
+                c += 1
+        if same:                                   # the source view: the samples (eq. 4)
+            best = np.float32(0.0)
+            for j in range(c):
+                cell[t, j] = lights[j]
+                weight[t, j] = g[3, j]
+                best = max(best, g[3, j])
+            count[t] = c
+            top[t] = best
+            continue
+        w = np.empty(n, np.float32)                # distinct from g: so that it vectorises
+        _moved_lobe(g[0], g[1], g[2], g[3], nx, ny, nz, ax, ay, az, bx, by, bz, eta, N,
+                    lights, w, c)
+        acc = np.zeros(n, np.float32)
+        k = 0
+        for j in range(c):                         # the light of l_p, if lit (4.4)
+            if w[j] > 0.0:
+                p = flat[lights[j]]
+                if (bits[t, p >> 5] >> (p & 31)) & 1:
+                    if acc[p] == 0.0:
+                        cell[t, k] = p
+                        k += 1
+                    acc[p] += w[j]
+        best = np.float32(0.0)
+        for j in range(k):
+            weight[t, j] = acc[cell[t, j]]
+            best = max(best, weight[t, j])
+        count[t] = k
+        top[t] = best
+
+
+@numba.njit(parallel=True, cache=True, error_model="numpy")
+def _pack(cell, weight, start, scale, index, code):
+    """The merged entries into the operator's arrays: 16-bit codes of ``weight / scale``."""
+    for t in numba.prange(len(scale)):
+        a = start[t]
+        inv = 1.0 / scale[t] if scale[t] > 0.0 else 0.0
+        for k in range(start[t + 1] - a):
+            index[a + k] = cell[t, k]
+            code[a + k] = min(int(weight[t, k] * inv + 0.5), CODE_MAX)
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
+def _relight_entries(start, index, code, scale, lm, out):
+    """``out[t, c] = scale[t] sum_k code[k] lm[index[k], c]`` over texel ``t``'s entries
+    (``lm (n, 3)`` float32), two entries a step on two sets of sums, so that the adds of one
+    do not wait on the other's (written out: numba does not unroll this loop by itself)."""
+    for t in numba.prange(len(scale)):
+        r0 = g0 = b0 = r1 = g1 = b1 = np.float32(0.0)
+        k, stop = start[t], start[t + 1]
+        while k + 1 < stop:
+            p, w = index[k], np.float32(code[k])
+            q, v = index[k + 1], np.float32(code[k + 1])
+            r0 += w * lm[p, 0]
+            g0 += w * lm[p, 1]
+            b0 += w * lm[p, 2]
+            r1 += v * lm[q, 0]
+            g1 += v * lm[q, 1]
+            b1 += v * lm[q, 2]
+            k += 2
+        if k < stop:
+            p, w = index[k], np.float32(code[k])
+            r0 += w * lm[p, 0]
+            g0 += w * lm[p, 1]
+            b0 += w * lm[p, 2]
+        out[t, 0] = (r0 + r1) * scale[t]
+        out[t, 1] = (g0 + g1) * scale[t]
+        out[t, 2] = (b0 + b1) * scale[t]
+
+
+#: The largest 16-bit code of a :class:`SparseOperator`'s weights.
+CODE_MAX = 65535
+
+
+@dataclass
+class SparseOperator:
+    """An operator on the lighting (``T x n``, lighting-independent) kept as its nonzero
+    entries: texel ``t``'s are the lights ``index[start[t]:start[t + 1]]`` with weights
+    ``code * scale[t]`` (16-bit codes of each weight against the texel's largest, so within
+    ``scale[t] / 2``, 1/131070 of the largest, of the weight itself). Its memory is 4 bytes an
+    entry: the specular lobes' samples (what eq. 9 moves), not texels x lights.
+
+    start:  ``(T + 1,)`` int64 offsets
+    index:  ``(E,)`` uint16 lights
+    code:   ``(E,)`` uint16 weights' codes
+    scale:  ``(T,)`` float32 weight of code 1 per texel
+    n:      the lights of the light map it applies to
+    """
+
+    start: np.ndarray
+    index: np.ndarray
+    code: np.ndarray
+    scale: np.ndarray
+    n: int
+
+    def __len__(self) -> int:
+        return len(self.scale)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.start.nbytes + self.index.nbytes + self.code.nbytes + self.scale.nbytes)
+
+    def dense(self) -> np.ndarray:
+        """The operator it stands for, ``(T, n)`` float32 (for checks and the dense path)."""
+        out = np.zeros((len(self), self.n), np.float32)
+        rows = np.repeat(np.arange(len(self)), np.diff(self.start))
+        out[rows, self.index] = self.code * self.scale[rows]
+        return out
+
+
+#: Texels a :func:`sparse_specular` call moves at once (its scratch, ``2 x BLOCK x n`` words,
+#: stays in the caches and is reused).
+BLOCK = 256
+
+
+def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
+                    lut: np.ndarray | None = None) -> SparseOperator:
+    """The :class:`SparseOperator` of the specular part of texels seen from ``vn``
+    (:func:`specular_entries`, then coded): ``S (T, n)`` the specular samples seen from
+    ``v0``, ``bits (T, ceil(n / 32))`` their packed shadow maps
+    (:func:`lightstage.texture.compress.pack_shadow_bits`; None: all lit)."""
+    T, n = len(S), len(basis)
+    if n > CODE_MAX + 1:
+        raise ValueError(f"a sparse operator indexes at most {CODE_MAX + 1} lights, not {n}")
+    lut = light_lookup(basis) if lut is None else lut
+    rows = min(T, BLOCK)
+    all_lit = np.full((rows, -(-n // 32)), 0xFFFFFFFF, np.uint32)
+    cell = np.empty((rows, n), np.int32)
+    weight = np.empty((rows, n), np.float32)
+    counts, scales, indices, codes = [], [], [], []
+    for a in range(0, T, BLOCK):
+        sl = slice(a, min(a + BLOCK, T))
+        m = sl.stop - sl.start
+        count, top = np.zeros(m, np.int32), np.zeros(m, np.float32)
+        specular_entries(np.ascontiguousarray(S[sl], np.float32),
+                         all_lit[:m] if bits is None else np.ascontiguousarray(bits[sl], np.uint32),
+                         _f64(normal[sl]), _f64(v0[sl]), _f64(vn[sl]), basis.directions,
+                         basis.solid_angles, lut, float(eta), cell, weight, count, top)
+        start = np.zeros(m + 1, np.int64)
+        np.cumsum(count, out=start[1:])
+        scale = (top / CODE_MAX).astype(np.float32)
+        index = np.empty(start[-1], np.uint16)
+        code = np.empty(start[-1], np.uint16)
+        _pack(cell, weight, start, scale, index, code)
+        counts.append(count)
+        scales.append(scale)
+        indices.append(index)
+        codes.append(code)
+    start = np.zeros(T + 1, np.int64)
+    if T:
+        np.cumsum(np.concatenate(counts), out=start[1:])
+
+    def joined(parts, dtype):
+        return np.concatenate(parts) if parts else np.zeros(0, dtype)
+
+    return SparseOperator(start, joined(indices, np.uint16), joined(codes, np.uint16),
+                          joined(scales, np.float32), n)
+
+
+def relight_sparse(op: SparseOperator, light_map: np.ndarray, s_rgb=None) -> np.ndarray:
+    """``(T, 3)`` float64: ``s_c sum_p op[t, p] Lbar[p, c]`` under one light map
+    ``Lbar (n, 3)`` (a pass over the entries, both cores)."""
+    lm = np.ascontiguousarray(np.asarray(light_map, np.float32).reshape(op.n, 3))
+    out = np.empty((len(op), 3), np.float32)
+    if len(op):
+        _relight_entries(op.start, op.index, op.code, op.scale, lm, out)
+    return out.astype(np.float64) * np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
 
 
 def shift_factor(normal, v0, vn, alpha0, alpha1) -> np.ndarray:
@@ -218,15 +416,11 @@ def build_slope(D, normal, v0, alpha0, alpha1, basis: LightBasis, s_rgb=None) ->
 
 def build_specular(S, lit, normal, v0, vn, basis: LightBasis, eta: float,
                    lut: np.ndarray | None = None) -> np.ndarray:
-    """``Bs (T, n)`` float32 of :func:`specular_operator` for specular samples ``S (T, n)``
-    seen from ``v0``, moved to ``vn``."""
-    Bs = np.zeros((len(S), len(basis)), np.float32)
-    if len(S):
-        specular_operator(np.ascontiguousarray(S, np.float32), np.ascontiguousarray(lit, np.bool_),
-                          _f64(normal), _f64(v0), _f64(vn), basis.directions,
-                          basis.solid_angles, light_lookup(basis) if lut is None else lut,
-                          float(eta), Bs)
-    return Bs
+    """``Bs (T, n)`` float32: the specular operator of samples ``S (T, n)`` seen from ``v0``,
+    moved to ``vn``, with shadow maps ``lit (T, n)`` bool, dense (:func:`sparse_specular`'s
+    operator, whose weights it is)."""
+    bits = pack_shadow_bits(np.asarray(lit, bool)).astype(np.uint32) if len(S) else None
+    return sparse_specular(S, bits, normal, v0, vn, basis, eta, lut).dense()
 
 
 def _maps(light_maps, n) -> np.ndarray:
@@ -285,9 +479,9 @@ def relight_resynthesized(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: Ligh
 
 
 # -- reduced operators (lighting-independent, memory texels x rank + groups x rank x lights) ------
-#: The most singular directions a group of a reduced operator keeps (:func:`reduce_operator`):
-#: the specular lobes, and the chroma-shift slopes (smooth in the light, and scaled by the
-#: small :func:`shift_factor`, so that few directions are plenty).
+#: The most singular directions a group of a reduced operator keeps (:func:`reduce_operator`)
+#: unless told, and the renderer's for the chroma-shift slopes (smooth in the light, and
+#: scaled by the small :func:`shift_factor`, so that few directions are plenty).
 REDUCED_RANK = 48
 SLOPE_RANK = 16
 #: A group keeps the fewest directions whose discarded part of its operator is at most this

@@ -1,8 +1,9 @@
 """New viewpoints: seconds per 720 x 480 frame of `lightstage render`'s renderer, the first
 frame (asset loaded, lighting projected, every visible texel resynthesised) and after a camera
 move (the renderer's caches kept: only view-dependent work redone), and after turning the
-dome or changing the exposure at a kept view (through the view's reduced operators,
-:func:`lightstage.render.shading.reduce_operator`), with the memory those operators keep and
+dome or changing the exposure at a kept view (through the view's operators on the lighting:
+:func:`lightstage.render.shading.sparse_specular`, the slopes' reduced ones), with the memory
+those operators keep and
 the process's peak resident size. The asset is published from the compression benchmark's
 capture at the paper's size (64 x 32 grid, two cameras at 720 x 480;
 ``LIGHTSTAGE_BENCH_VIEW_SIZE=160x120`` for the small one, see ``bench_view``).
@@ -79,21 +80,26 @@ def new_view_figures(asset: Path, report, azimuth: float = 0.0) -> None:
     after(lambda k: rot.Set(15.0 * k), "turning the dome (15 degrees)", "aim <= 0.05 s")
     after(lambda k: dome.CreateExposureAttr(0.1 * k), "an exposure change (0.1 stop)",
           "aim <= 0.05 s")
-    ops = kept_operators(renderer)
-    report.add("reduced operators kept for the last views", sum(op.nbytes for op in ops) / 2**20,
-               "MiB", f"{len(ops)} chunks; largest stated group error "
-               f"{max([op.error for op in ops] + [0.0]):.3f} (relative Frobenius)")
+    specular, slope = kept_operators(renderer)
+    entries = sum(int(op.start[-1]) for op in specular)
+    report.add("specular operators kept for the last views", sum(op.nbytes for op in specular)
+               / 2**20, "MiB", f"{entries / max(sum(len(op) for op in specular), 1):.0f} "
+               f"entries a texel of {specular[0].n if specular else 0} lights")
+    report.add("slope operators kept (per tile)", sum(op.nbytes for op in slope) / 2**20, "MiB",
+               f"largest stated group error {max([op.error for op in slope] + [0.0]):.3f} "
+               "(relative Frobenius)")
     report.add("peak resident size of the process", peak_rss_mib(), "MiB", "aim <= 4096")
 
 
-def kept_operators(renderer) -> list:
-    """The reduced operators (:class:`lightstage.render.shading.ReducedOperator`) the
-    renderer keeps: the specular ones of its cached views, the faces' slope ones."""
-    return ([op for v in renderer._views.values() for c in v["items"].values()
-             for e in c.get("texels", ([],))[0] if "specular_op" in e
-             for _, op in e["specular_op"]]
-            + [op for fa in renderer._faces.values() for _, _, ops in fa._slope_ops.values()
-               for _, op in ops])
+def kept_operators(renderer) -> tuple[list, list]:
+    """What the renderer keeps on the lighting: the specular operators of its cached views
+    (:class:`lightstage.render.shading.SparseOperator`) and the faces' reduced slope
+    operators (:class:`lightstage.render.shading.ReducedOperator`)."""
+    specular = [op for v in renderer._views.values() for c in v["items"].values()
+                for e in c.get("texels", ([],))[0] for _, op in e.get("specular_op", ())]
+    slope = [op for fa in renderer._faces.values() for _, _, ops in fa._slope_ops.values()
+             for _, op in ops]
+    return specular, slope
 
 
 def peak_rss_mib() -> float:

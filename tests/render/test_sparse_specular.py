@@ -1,0 +1,199 @@
+"""The per-view specular operator kept as its entries (lightstage.render.shading.sparse_specular):
+held equal to a numpy reference of eq. 9's change of variables written here, relit as its
+dense form is, its 16-bit codes within half a step, and as close to the simulator's own
+specular at the new view as that reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lightstage.core import skin
+from lightstage.core.basis import LightBasis
+from lightstage.render import shading
+from lightstage.simulate.render import sample_camera, shade, visibility
+from lightstage.simulate.scene import HEAD, Scene, SceneDescription
+from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
+from lightstage.texture.compress import pack_shadow_bits
+
+ETA = 1.4
+
+
+@pytest.fixture(scope="module")
+def texels():
+    """The head seen from azimuth -30 (its pixels as texels), its specular samples and
+    shadow maps on the 64 x 32 grid, the new view from azimuth 15 (5 up), and the
+    simulator's own specular part seen from there."""
+    scene = Scene(SceneDescription())
+    opts = SimulationOptions(out=None, size=(48, 36))
+    left = make_camera(CameraPlacement("left", -30), opts)
+    new = make_camera(CameraPlacement("new", 15, 5), opts)
+    s = sample_camera(scene, left)
+    s = s.subset(np.flatnonzero((s.part == HEAD) & (s.normals[:, 2] > 0.3)))
+    basis = LightBasis.from_grid(64, 32)
+    vn = new.view_directions(s.points)
+    sp, truth = [], []
+    moved = s.subset(np.arange(len(s)))
+    moved.views = vn
+    for a in range(0, len(basis), 512):
+        sp.append(shade(scene, s, basis.directions[a:a + 512])[1])
+        truth.append(shade(scene, moved, basis.directions[a:a + 512])[1])
+    S = np.concatenate(sp, 1)[..., 0] * np.sqrt(3)
+    truth = np.concatenate(truth, 1)[..., 0] * np.sqrt(3)
+    lit = visibility(scene, s, basis.directions) > 0
+    return s, basis, S, lit, vn, truth * lit
+
+
+def light_maps(basis, seed=0):
+    """Three light maps: smooth sky, random cells, and one very bright cell (a sun)."""
+    rng = np.random.default_rng(seed)
+    L = basis.directions
+    sky = 0.5 + 0.5 * np.abs(L @ [0.3, 0.8, 0.5])[:, None] * [1.0, 0.9, 0.8]
+    noise = rng.uniform(0.0, 1.0, (len(basis), 3))
+    sun = np.full((len(basis), 3), 0.02)
+    sun[basis.nearest(np.array([[0.2, 0.5, 0.85]]))[0]] = [400.0, 380.0, 350.0]
+    return [("sky", sky), ("random", noise), ("sun", sun)]
+
+
+def _fresnel(c, eta):
+    c = np.clip(c, 1e-9, 1.0)
+    g = np.sqrt(eta * eta - 1.0 + c * c)
+    a = (g - c) / (g + c)
+    b = (c * (g + c) - 1.0) / (c * (g - c) + 1.0)
+    return 0.5 * a * a * (1.0 + b * b)
+
+
+def _vgroove(nh, nv, nl, vh):
+    inv = 2.0 * nh / np.maximum(vh, 1e-9)
+    return np.clip(np.minimum(inv * nv, inv * nl), 0.0, 1.0)
+
+
+def octahedral_cell(d, N):
+    """The cell ``(row, col)`` of directions ``d (m, 3)`` in an ``N x N`` octahedral map (the
+    inverse of shading.octahedral_directions)."""
+    d = d / np.abs(d).sum(1, keepdims=True)
+    u, v = d[:, 0], d[:, 2]
+    lower = d[:, 1] < 0
+    u, v = (np.where(lower, (1 - np.abs(v)) * np.where(u >= 0, 1, -1), u),
+            np.where(lower, (1 - np.abs(u)) * np.where(v >= 0, 1, -1), v))
+    col = np.clip(((u + 1) * 0.5 * N).astype(int), 0, N - 1)
+    row = np.clip(((v + 1) * 0.5 * N).astype(int), 0, N - 1)
+    return row, col
+
+
+def reference_operator(S, lit, normal, v0, vn, basis, eta):
+    """Eq. 9 by the change of variables l_q -> l_p in float64 numpy, the new light that of
+    l_p's cell in the renderer's table (shading.light_lookup, checked on its own in
+    test_render_shading.py): ``(T, n)``."""
+    T, n = S.shape
+    L = basis.directions
+    lut = shading.light_lookup(basis)
+    out = np.zeros((T, n))
+    nv0 = np.sum(normal * v0, -1)
+    nvn = np.sum(normal * vn, -1)
+    for t in range(T):
+        if nv0[t] <= 0 or nvn[t] <= 0:
+            continue
+        q = np.flatnonzero(S[t] > 0)
+        lq = L[q]
+        H = v0[t] + lq
+        H /= np.linalg.norm(H, axis=1, keepdims=True)
+        h_v0, h_vn = H @ v0[t], H @ vn[t]
+        lp = 2 * h_vn[:, None] * H - vn[t]
+        n_lq, n_lp, nh = lq @ normal[t], lp @ normal[t], H @ normal[t]
+        g_old = _vgroove(nh, nv0[t], n_lq, h_v0)
+        g_new = _vgroove(nh, nvn[t], n_lp, h_vn)
+        p = lut[octahedral_cell(lp, len(lut))]
+        ok = (n_lq > 0) & (h_v0 > 0) & (h_vn > 0) & (n_lp > 0) & (g_old > 1e-6) & lit[t, p]
+        ratio = (g_new * _fresnel(h_vn, eta) * nv0[t]) / (
+            np.maximum(g_old, 1e-6) * _fresnel(h_v0, eta) * nvn[t])
+        w = S[t, q] * basis.solid_angles[q] * ratio * h_vn / np.maximum(h_v0, 1e-9)
+        np.add.at(out[t], p[ok], w[ok])
+    return out
+
+
+def _op(texels, vn=None):
+    s, basis, S, lit, vn0, _ = texels
+    return shading.sparse_specular(S, pack_shadow_bits(lit), s.normals, s.views,
+                                   vn0 if vn is None else vn, basis, ETA)
+
+
+def _psnr(x, ref):
+    return 20 * np.log10(np.abs(ref).max() / np.sqrt(np.mean((x - ref) ** 2)))
+
+
+def test_sparse_operator_is_the_reference_change_of_variables(texels):
+    """Relit under a sky, random cells and a sun, the kernel's operator (float32 geometry,
+    the light table, 16-bit codes) is the numpy reference's to within 1e-3 (relative L1)
+    and 50 dB; the entries are a fraction of the lights."""
+    s, basis, S, lit, vn, _ = texels
+    op = _op(texels)
+    ref = reference_operator(S, lit, s.normals, s.views, vn, basis, ETA)
+    assert op.start[-1] == pytest.approx(np.count_nonzero(ref), rel=0.02)
+    assert op.start[-1] < 0.5 * S.size
+    for name, lm in light_maps(basis):
+        got = shading.relight_sparse(op, lm)
+        want = (ref @ lm) * skin.WHITE
+        rel = np.abs(got - want).sum() / np.abs(want).sum()
+        print(f"sparse vs numpy reference, {name}: L1 {rel:.2e}, {_psnr(got, want):.1f} dB")
+        assert rel < 1e-4 and _psnr(got, want) > 90
+
+
+def test_relight_sparse_is_the_dense_relight(texels):
+    """relight_sparse equals the dense form's matrix product (relight_specular) for every
+    light map, and build_specular is that dense form."""
+    s, basis, S, lit, vn, _ = texels
+    op = _op(texels)
+    dense = op.dense()
+    np.testing.assert_array_equal(dense, shading.build_specular(S, lit, s.normals, s.views, vn,
+                                                                basis, ETA))
+    for _, lm in light_maps(basis):
+        want = shading.relight_specular(dense, lm[None])[0]
+        np.testing.assert_allclose(shading.relight_sparse(op, lm), want, rtol=1e-5,
+                                   atol=1e-6 * np.abs(want).max())
+
+
+def test_codes_are_within_half_a_step_of_the_weights(texels):
+    """Each coded weight is within half its texel's step (1/131070 of the largest) of the
+    float weight specular_entries computed; and a texel's lights are each listed once."""
+    s, basis, S, lit, vn, _ = texels
+    T, n = S.shape
+    cell, weight = np.empty((T, n), np.int32), np.empty((T, n), np.float32)
+    count, top = np.zeros(T, np.int32), np.zeros(T, np.float32)
+    shading.specular_entries(S.astype(np.float32), pack_shadow_bits(lit), s.normals, s.views,
+                             vn, basis.directions, basis.solid_angles,
+                             shading.light_lookup(basis), ETA, cell, weight, count, top)
+    op = _op(texels)
+    np.testing.assert_array_equal(np.diff(op.start), count)
+    for t in range(0, T, 7):
+        a, b = op.start[t], op.start[t + 1]
+        np.testing.assert_array_equal(op.index[a:b], cell[t, :count[t]])
+        assert len(set(op.index[a:b])) == b - a
+        got = op.code[a:b].astype(np.float64) * np.float64(op.scale[t])
+        assert np.all(np.abs(got - weight[t, :count[t]]) <= 0.5 * op.scale[t] * (1 + 1e-6))
+        if count[t]:
+            assert top[t] == weight[t, :count[t]].max()
+
+
+def test_source_view_gives_the_samples(texels):
+    """At the samples' own view the operator is ``S dOmega`` (eq. 4), shadows and all."""
+    s, basis, S, lit, vn, _ = texels
+    op = _op(texels, vn=s.views)
+    want = np.where(S > 0, S, 0) * basis.solid_angles
+    want[np.sum(s.normals * s.views, -1) <= 0] = 0
+    np.testing.assert_allclose(op.dense(), want, atol=0.5 * op.scale.max() * (1 + 1e-3))
+
+
+def test_as_close_to_the_truth_as_the_reference(texels):
+    """Against the simulator's own specular part seen from the new view, the operator's
+    relit specular is within 0.05 dB of the numpy reference's under a sky, random cells and
+    a sun."""
+    s, basis, S, lit, vn, truth = texels
+    ref = reference_operator(S, lit, s.normals, s.views, vn, basis, ETA)
+    op = _op(texels)
+    for name, lm in light_maps(basis):
+        want = (truth * basis.solid_angles) @ lm * skin.WHITE
+        db = [_psnr(x, want) for x in (shading.relight_sparse(op, lm), (ref @ lm) * skin.WHITE)]
+        print(f"specular at the new view vs the simulator's, {name}: sparse operator "
+              f"{db[0]:.2f} dB, numpy reference {db[1]:.2f} dB")
+        assert db[0] >= db[1] - 0.05
