@@ -13,17 +13,18 @@ bilinearly at each hit.
 
 Caches (what "moving the camera does not reload the asset" means): the asset's data and texel
 geometry per asset; per layer and lighting, the lighting projected onto the compressed
-bases and the chroma-shift slopes of the texels computed so far; per layer and tile, the slope operator of its texels
-(it depends on neither the view nor the lighting), made once and kept reduced
-(:func:`.shading.reduce_operator`: per group of texels a few light directions, per texel a
-few coefficients); per camera view (the last :data:`VIEW_CACHE` views), the rays' hits,
-each hit's texel footprint, the layers' blend shares and the specular operator on the
-lighting of the texels a layer fills in from another camera's view
-(:mod:`lightstage.render.shading`), built in chunks and kept reduced in the same way. No
-kept operator grows as texels x lights. A camera move then costs the rays and the specular
-operator of the visible texels; a dome turn or an exposure change at an unchanged view costs
-the relighting alone: ``k`` multiply-adds per texel from the coefficients, each group's
-light directions lit once and a few multiply-adds per texel.
+bases and the chroma-shift slopes of the texels computed so far; per layer and tile, the
+slope operator of its texels (it depends on neither the view nor the lighting), made once
+and kept reduced (:func:`.shading.reduce_operator`: per group of texels a few light
+directions, per texel a few coefficients); per camera view (the last :data:`VIEW_CACHE`
+views, within :data:`VIEW_BYTES`), the rays' hits, each hit's texel footprint, the layers'
+blend shares and the specular operator on the lighting of the texels a layer fills in from
+another camera's view (:func:`.shading.sparse_specular`: the lights each moved lobe lands on,
+4 bytes an entry). A camera move then costs the rays and the specular operator of the
+visible texels; a dome turn or an exposure change at an unchanged view costs the
+relighting alone: ``k`` multiply-adds per texel from the coefficients, a pass over the
+specular entries, each slope group's light directions lit once and a few multiply-adds per
+texel.
 """
 
 from __future__ import annotations
