@@ -108,6 +108,27 @@ def test_relight_reduced_is_the_dense_relight_of_what_it_keeps(texels):
                                    atol=1e-5 * np.abs(want).max())
 
 
+def test_slope_bank_relights_as_its_parts(texels):
+    """A SlopeBank of several reduced slope operators relights each texel as relight_reduced
+    of its own part does, and places every texel at its row."""
+    s, block, basis, S, lit, vn, truth, D = texels
+    G = build_slope(D, s.normals, s.views, s.material.alpha0, s.material.alpha1, basis)
+    groups = groups_of(block)
+    half = groups[len(groups) // 2][0]
+    rows, cols = np.divmod(np.arange(len(S)), 1000)
+    parts = [(rows[:half], cols[:half], reduce_operator(G[:, :half], groups_of(block[:half]),
+                                                        rank=8)),
+             (rows[half:], cols[half:], reduce_operator(G[:, half:], groups_of(block[half:]),
+                                                        rank=16))]
+    bank = shading.SlopeBank.of(parts, (rows.max() + 1, 1000), version=2)
+    assert bank.version == 2 and len(bank.rows) == len(S)
+    np.testing.assert_array_equal(bank.position[rows, cols], np.arange(len(S)))
+    for lm in light_maps(basis):
+        want = np.concatenate([relight_reduced(op, lm) for _, _, op in parts])
+        np.testing.assert_allclose(bank.relight(lm), want, rtol=1e-4,
+                                   atol=1e-5 * np.abs(want).max())
+
+
 def test_stated_error_bounds_the_discarded_part(texels):
     """The error a reduction states is its groups' largest relative discarded norm, measured
     here from the dense operator; each group is within the tolerance or at the rank cap; and

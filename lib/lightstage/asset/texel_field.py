@@ -44,7 +44,9 @@ class RawComponent:
         self.functions = coefficients.reshape(H, W, n, K // n)
         self.colour = colour
 
-    def decode(self, rows, cols) -> np.ndarray:
+    def decode(self, rows, cols, out=None) -> np.ndarray:
+        """The stored functions of texels ``(rows, cols)`` (``out`` is not needed: they are
+        read, not reconstructed)."""
         return self.functions[rows, cols]
 
     def relight(self, weights: np.ndarray) -> np.ndarray:
@@ -147,16 +149,17 @@ class TexelLayer:
         return self.component("diffuse").decode(np.asarray(rows), np.asarray(cols)).astype(
             np.float32, copy=False)
 
-    def decode_specular(self, rows: np.ndarray, cols: np.ndarray, packed: bool = False
-                        ) -> tuple[np.ndarray, np.ndarray | None]:
+    def decode_specular(self, rows: np.ndarray, cols: np.ndarray, packed: bool = False,
+                        out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """The specular functions ``S (m, n)`` float32 and shadow maps ``(m, n)`` bool at
         texels ``(rows, cols)`` (no specular: zeros; no shadow maps: all lit). ``packed``:
-        the shadow maps as stored, ``uint32 (m, ceil(n / 32))`` (None when all lit)."""
+        the shadow maps as stored, ``uint32 (m, ceil(n / 32))`` (None when all lit);
+        ``out``: a float32 buffer for ``S`` (:meth:`.compress.Component.decode`)."""
         rows, cols = np.asarray(rows), np.asarray(cols)
         n = len(self.asset.basis)
         spec = self.component("specular")
         S = (np.zeros((len(rows), n), np.float32) if spec is None
-             else spec.decode(rows, cols)[..., 0].astype(np.float32, copy=False))
+             else spec.decode(rows, cols, out)[..., 0].astype(np.float32, copy=False))
         bits = self.shadow_bits
         if packed:
             return S, None if bits is None else bits[rows, cols]

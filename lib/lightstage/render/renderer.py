@@ -48,7 +48,7 @@ from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
-    CHUNK_BYTES, SLOPE_RANK, build_slope, light_lookup, reduce_operator, relight_reduced,
+    CHUNK_BYTES, SLOPE_RANK, SlopeBank, build_slope, light_lookup, reduce_operator,
     relight_sparse, shift_factor, sparse_specular,
 )
 from lightstage.render.usdlights import LightRig
@@ -115,8 +115,9 @@ class FaceAsset:
                          for layer in self.asset.layers] + [0])
         self._lighting_key = None
         self._projected: dict = {}
-        self._slopes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._slopes: dict[int, tuple[int, np.ndarray]] = {}
         self._slope_ops: dict = {}
+        self._slope_banks: dict[int, SlopeBank] = {}
 
     def set_lighting(self, key, light_map: np.ndarray) -> None:
         """Invalidate the lighting caches when the light map changes."""
@@ -128,13 +129,17 @@ class FaceAsset:
         self._projected: dict = {}
         self._slopes.clear()
 
-    def slopes(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+    def slopes(self, c: int) -> np.ndarray:
         """Layer ``c``'s chroma-shift slopes under this lighting (:mod:`.shading`: they do
-        not depend on the view, so a camera move reuses them): ``(H, W, 3)`` and the mask of
-        the texels computed so far."""
-        if c not in self._slopes:
-            self._slopes[c] = (np.zeros(self.shape + (3,)), np.zeros(self.shape, bool))
-        return self._slopes[c]
+        not depend on the view, so a camera move reuses them) at the texels of its
+        :meth:`slope_bank`, in the bank's order: ``(T, 3)``, one pass over the bank per
+        lighting and bank."""
+        bank = self.slope_bank(c)
+        known = self._slopes.get(c)
+        if known is None or known[0] != bank.version:
+            known = (bank.version, bank.relight(self.light_map))
+            self._slopes[c] = known
+        return known[1]
 
     def slope_operator(self, c: int, tile: int):
         """Layer ``c``'s chroma-shift slope operator (:func:`.shading.chroma_slope_operator`:
@@ -161,6 +166,21 @@ class FaceAsset:
                 ops.append((sl, reduce_operator(G, groups, SLOPE_RANK)))
             self._slope_ops[key] = (rows, cols, ops)
         return self._slope_ops[key]
+
+    def slope_bank(self, c: int) -> SlopeBank:
+        """Every slope operator of layer ``c`` made so far, gathered into one
+        :class:`.shading.SlopeBank` (remade when a tile's is added; its ``version`` counts
+        them), so that a lighting relights them all in one pass."""
+        keys = sorted(k for k in self._slope_ops if k[0] == c)
+        bank = self._slope_banks.get(c)
+        if bank is None or bank.version != len(keys):
+            parts = []
+            for key in keys:
+                rows, cols, ops = self._slope_ops[key]
+                parts.extend((rows[sl], cols[sl], op) for sl, op in ops)
+            bank = SlopeBank.of(parts, self.shape, version=len(keys))
+            self._slope_banks[c] = bank
+        return bank
 
     def relit_source(self, c: int, which: str, rows, cols) -> np.ndarray:
         """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
@@ -393,16 +413,20 @@ class Renderer:
         total = np.zeros((len(rows), 3))
         for entry in plan:
             c, same = entry["c"], entry["same"]
-            value = np.zeros((len(same), 3))
-            if np.any(same):
-                for which in components:
-                    value[same] += fa.relit_source(c, which, entry["rs"], entry["qs"])
+            own = other = None
+            if len(entry["rs"]):                     # seen from its own camera
+                own = sum(fa.relit_source(c, which, entry["rs"], entry["qs"])
+                          for which in components)
             if entry["other"] is not None:
                 ro, qo = entry["other"][:2]
-                other = ~same
-                value[other] += self._resynthesized(fa, entry, components)
+                other = self._resynthesized(fa, entry, components)
                 if "diffuse" in components:          # the base, from the coefficients
-                    value[other] += fa.relit_source(c, "diffuse", ro, qo)
+                    other += fa.relit_source(c, "diffuse", ro, qo)
+            if own is None or other is None:         # one kind only: no masks
+                value = own if other is None else other
+            else:
+                value = np.empty((len(same), 3))
+                value[same], value[~same] = own, other
             total[entry["has"]] += entry["share"] * value
         return total, has_any
 
@@ -411,9 +435,8 @@ class Renderer:
         """A layer's texels seen from a view other than its camera's, relit under the
         asset's lighting without the diffuse base (which comes from the coefficients): the
         moved specular lobe (eq. 9) and the chroma shift (eqs. 6-7), ``(m, 3)`` float64."""
-        out = np.zeros((len(entry["other"][0]), 3))
-        if "specular" in components:
-            out += self._specular(fa, entry)
+        out = (self._specular(fa, entry) if "specular" in components
+               else np.zeros((len(entry["other"][0]), 3)))
         if "diffuse" in components:
             out += entry["shift"] * self._slope(fa, entry)
         return out
@@ -428,9 +451,10 @@ class Renderer:
             layer = fa.asset.layers[entry["c"]]
             ops = []
             step = max(1, CHUNK_BYTES // (4 * len(fa.basis)))
+            buffer = np.empty(min(step, len(ro)) * len(fa.basis), np.float32)
             for a in range(0, len(ro), step):
                 sl = slice(a, a + step)
-                S, bits = layer.decode_specular(ro[sl], qo[sl], packed=True)
+                S, bits = layer.decode_specular(ro[sl], qo[sl], packed=True, out=buffer)
                 ops.append((sl, sparse_specular(S, bits, no[sl], v0o[sl], vno[sl], fa.basis,
                                                 fa.eta, fa.lut)))
             entry["specular_op"] = ops
@@ -441,19 +465,22 @@ class Renderer:
 
     def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The chroma-shift slopes of the entry's texels under the asset's lighting, from the
-        layer's per-lighting cache (they do not depend on the view); where none is known,
-        the slopes of every texel of the tiles they lie in, through each tile's reduced
-        operator (:meth:`FaceAsset.slope_operator`, made once: a camera move or a new
-        lighting costs the tiles' directions lit once and a few multiply-adds a texel)."""
-        ro, qo = entry["other"][:2]
-        cache, done = fa.slopes(entry["c"])
-        todo = np.flatnonzero(~done[ro, qo])
-        for tile in np.unique(_tile_of(fa, ro[todo], qo[todo])):
-            rows, cols, ops = fa.slope_operator(entry["c"], int(tile))
-            for sl, op in ops:
-                cache[rows[sl], cols[sl]] = relight_reduced(op, fa.light_map)
-            done[rows, cols] = True
-        return cache[ro, qo]
+        layer's slope bank relit once per lighting (:meth:`FaceAsset.slopes`: they do not
+        depend on the view); the slope operators of tiles not in the bank yet are made
+        first (once: :meth:`FaceAsset.slope_operator`). The texels' places in the bank are
+        kept in ``entry`` while the bank stands."""
+        c, (ro, qo) = entry["c"], entry["other"][:2]
+        bank = fa.slope_bank(c)
+        if entry.get("slope_at", (None,))[0] != bank.version:
+            at = bank.position[ro, qo]
+            missing = at < 0
+            if np.any(missing):
+                for tile in np.unique(_tile_of(fa, ro[missing], qo[missing])):
+                    fa.slope_operator(c, int(tile))
+                bank = fa.slope_bank(c)
+                at = bank.position[ro, qo]
+            entry["slope_at"] = (bank.version, at)
+        return fa.slopes(c)[entry["slope_at"][1]]
 
 
 def _kept_bytes(view: dict) -> int:

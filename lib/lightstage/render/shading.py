@@ -572,3 +572,81 @@ def relight_reduced(op: ReducedOperator, light_map: np.ndarray, s_rgb=None) -> n
     if P == 1:
         out *= np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
     return out
+
+
+@numba.njit(parallel=True, cache=True, error_model="numpy")
+def _relight_bank(U, lit, bounds, out):
+    """``out[t, c] = sum_r U[c, t, r] lit[g, r, c]`` for the texels ``t`` of each group
+    ``g`` (``bounds[g]``: its texels' start and stop)."""
+    R = U.shape[2]
+    for g in numba.prange(len(bounds)):
+        for t in range(bounds[g, 0], bounds[g, 1]):
+            for c in range(3):
+                acc = 0.0
+                for r in range(R):
+                    acc += U[c, t, r] * lit[g, r, c]
+                out[t, c] = acc
+
+
+@dataclass
+class SlopeBank:
+    """Three-plane reduced operators (:class:`ReducedOperator`) of many texels gathered into
+    one, relit in one pass (:meth:`relight`): what the renderer keeps of a layer's
+    chroma-shift slope operators.
+
+    rows, cols:  ``(T,)`` the texels
+    U:           ``(3, T, R)`` float32 coefficients (zero past a group's rank)
+    V:           ``(G, R, n)`` float32 each group's light directions (zero rows past its rank)
+    bounds:      ``(G, 2)`` int64 each group's texels ``start:stop``
+    position:    ``(H, W)`` int32 each texel's row in the bank (-1: not in it)
+    version:     what the bank's maker counts it as (the renderer: the tiles in it)
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    U: np.ndarray
+    V: np.ndarray
+    bounds: np.ndarray
+    position: np.ndarray
+    version: int = 0
+
+    @classmethod
+    def of(cls, parts, shape: tuple[int, int], version: int = 0) -> "SlopeBank":
+        """The bank of ``parts`` (``(rows, cols, ReducedOperator)`` each, texels of a
+        ``shape (H, W)`` map, each in one part)."""
+        parts = [(r, q, op) for r, q, op in parts if len(r)]
+        R = max([op.U.shape[2] for _, _, op in parts] + [1])
+        n = next((Vg.shape[1] for _, _, op in parts for _, _, Vg in op.groups), 0)
+        T = sum(len(r) for r, _, _ in parts)
+        U = np.zeros((3, T, R), np.float32)
+        V, bounds, at = [], [], 0
+        for r, _, op in parts:
+            U[:, at:at + len(r), :op.U.shape[2]] = op.U
+            for a, b, Vg in op.groups:
+                if len(Vg):
+                    padded = np.zeros((R, n), np.float32)
+                    padded[:len(Vg)] = Vg
+                    V.append(padded)
+                    bounds.append((at + a, at + b))
+            at += len(r)
+        rows = np.concatenate([r for r, _, _ in parts]) if parts else np.zeros(0, np.int64)
+        cols = np.concatenate([q for _, q, _ in parts]) if parts else np.zeros(0, np.int64)
+        position = np.full(shape, -1, np.int32)
+        position[rows, cols] = np.arange(len(rows), dtype=np.int32)
+        return cls(rows, cols, U, np.stack(V) if V else np.zeros((0, R, n), np.float32),
+                   np.array(bounds, np.int64).reshape(-1, 2), position, version)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.U.nbytes + self.V.nbytes)
+
+    def relight(self, light_map: np.ndarray) -> np.ndarray:
+        """``(T, 3)`` float64 slopes under one light map ``Lbar (n, 3)``: each group's
+        directions lit once (``V Lbar``), then ``R`` multiply-adds a texel and channel, as
+        :func:`relight_reduced` of each part."""
+        out = np.zeros((len(self.rows), 3))
+        if len(self.bounds):
+            G, R, n = self.V.shape
+            lit = self.V.reshape(G * R, n) @ np.asarray(light_map, np.float32).reshape(n, 3)
+            _relight_bank(self.U, lit.reshape(G, R, 3).astype(np.float64), self.bounds, out)
+        return out

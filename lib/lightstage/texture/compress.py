@@ -384,9 +384,12 @@ class Component:
         W = self.shape[1]
         return (np.asarray(rows) // self.tile) * (-(-W // self.tile)) + np.asarray(cols) // self.tile
 
-    def decode(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    def decode(self, rows: np.ndarray, cols: np.ndarray, out: np.ndarray | None = None
+               ) -> np.ndarray:
         """The functions ``(m, n, C)`` of texels ``(rows, cols)``, reconstructed: per tile one
-        ``(s, K) x (K, n C)`` product written in place (texels grouped by tile, any order)."""
+        ``(s, K) x (K, n C)`` product written in place (texels grouped by tile, any order).
+        ``out``: a float32 buffer of at least ``m n C`` values to write them into (reused
+        across calls, it spares the pages of a fresh array)."""
         t = self.tile_index(rows, cols)
         order = np.argsort(t, kind="stable")
         grouped = not np.any(np.diff(t) < 0)            # already in tile order: no shuffle
@@ -394,7 +397,8 @@ class Component:
                                                                              cols[order]]
         ts = t if grouped else t[order]
         K, n, C = self.bases.shape[1:]
-        out = np.empty((len(a), n * C), np.float32)
+        out = (np.empty((len(a), n * C), np.float32) if out is None
+               else out.reshape(-1)[:len(a) * n * C].reshape(len(a), n * C))
         starts = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]]) if len(ts) else []
         for i, a0 in enumerate(starts):
             a1 = starts[i + 1] if i + 1 < len(starts) else len(ts)
