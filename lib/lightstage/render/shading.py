@@ -34,7 +34,7 @@ on, each once, its weight a 16-bit code against the texel's largest (within 1/13
 it). Its memory is 4 bytes an entry, about a sixth of ``texels x lights`` floats on skin
 (a lobe of some 330 of 2048 lights), and it is exact up to those codes. The kernel
 (:func:`specular_entries`) gathers a texel's lobe samples and moves them in a branch-free
-float32 loop (:func:`_moved_lobe`) that vectorises.
+loop (:func:`_moved_lobe`) that vectorises.
 
 The slope operator is smooth in the light and scaled by the small :func:`shift_factor`, so it
 is held reduced (:class:`ReducedOperator`, made by :func:`reduce_operator`): its texels in
@@ -158,8 +158,11 @@ def _moved_lobe(lx, ly, lz, w0, nx, ny, nz, ax, ay, az, bx, by, bz, eta, N, cell
     """:func:`specular_entries`' inner loop over one texel's ``c`` lobe samples, their
     directions ``l_q = (lx, ly, lz)[:c]`` and ``S_q dOmega_q = w0[:c]`` gathered: each
     one's weight on the light map (eq. 9 x J x dOmega_q; 0 where it has none) into
-    ``weight[:c]`` (``w0`` may be ``weight``) and the octahedral map cell of its light
-    ``l_p`` into ``cell[:c]``. Contiguous, float32 and branch-free, so that it vectorises."""
+    ``weight[:c]`` and the octahedral map cell of its light ``l_p`` into ``cell[:c]``.
+    Contiguous and branch-free (the geometry in float32, the shared Fresnel and V-groove
+    terms in float64), so that it vectorises; ``weight`` must not be ``w0``: an array that
+    may alias another keeps LLVM from vectorising the loop (it then runs 3 to 4 times
+    slower)."""
     nv0 = nx * ax + ny * ay + nz * az
     nvn = nx * bx + ny * by + nz * bz
     scale = nv0 / nvn
