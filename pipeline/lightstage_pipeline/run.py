@@ -149,8 +149,6 @@ def run_pipeline(capture_path, out, opts: PipelineOptions | None = None,
                       options=opts.plan, executor=EXECUTOR, epoch=epoch, out=str(out),
                       resumable=True)
     client, cluster = connect(opts) if opts.scheduler or opts.plan.workers else (None, None)
-    if client is not None:
-        context.task_threads = 1          # a task holds one worker thread (Context's doc)
     dashboard = None
     if client is not None:
         dashboard = client.dashboard_link

@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from lightstage.asset import integrity, plugin_path
-from lightstage.core.errors import LightstageError
 from lightstage.field.store import ReflectanceField
 from lightstage.plan import PLAN, PlanOptions, Step, analyze_field, ingest, publish_field
 from lightstage.plan.options import ANALYZE
@@ -47,12 +45,10 @@ def in_process(cap: Path, root: Path, options: PlanOptions, plan=PLAN) -> Path:
 # --- a step added to the plan runs in both executors -----------------------------------------
 
 def _count_valid(context, camera, piece, inputs):
-    """The test's step: record the camera's valid lights, who ran it and on how many threads
-    a task reads frames there."""
+    """The test's step: record the camera's valid lights and who ran it."""
     field = context.open_field()
     n = int(field.valid(camera).sum())
-    field.set_camera_attrs(camera, test_step={"valid": n, "executor": context.executor,
-                                              "threads": context.threads()})
+    field.set_camera_attrs(camera, test_step={"valid": n, "executor": context.executor})
     return n
 
 
@@ -78,14 +74,10 @@ def test_a_step_added_to_the_plan_runs_in_both_executors(tmp_path, monkeypatch):
                                               scheduler=cluster.scheduler_address), plan=plan)
     assert report.counts["count valid"] == {"done": 2, "skipped": 0}
     n = 16 * 8                             # a clean capture: every light usable
-    # a Dask task holds one worker thread; in-process, a task has the machine's cores
-    machine = max(1, min(4, os.cpu_count() or 1))
-    for field, executor, threads in ((tmp_path / "field", "in-process", machine),
-                                     (tmp_path / "w" / "field", "dask", 1)):
+    for field, executor in ((tmp_path / "field", "in-process"), (tmp_path / "w" / "field", "dask")):
         f = ReflectanceField.open(field)
         for camera in f.cameras:
-            assert f.camera_attrs(camera)["test_step"] == {"valid": n, "executor": executor,
-                                                           "threads": threads}
+            assert f.camera_attrs(camera)["test_step"] == {"valid": n, "executor": executor}
     # and the real plan does not have it
     field = ingest(cap, tmp_path / "plain", PlanOptions(**OPTIONS))
     analyze_field(field, PlanOptions(**OPTIONS))
@@ -351,18 +343,3 @@ def test_streamed_layer_files_equal_the_whole_layer(tmp_path, monkeypatch):
                 np.testing.assert_array_equal(z["bases"].astype(np.float32), component.bases)
                 np.testing.assert_array_equal(z["mean"].astype(np.float32), component.mean)
         assert np.abs(layer.diffuse.coefficients).max() > 0      # not an empty layer
-
-
-def test_frame_threads_follow_the_option_then_the_executor(tmp_path):
-    """A task's frame-reading threads: --threads when given, else what the executor gives a
-    task, else min(4, cores)."""
-    from lightstage.plan.steps import Context
-    context = Context(capture=None, field=str(tmp_path), work=str(tmp_path),
-                      options=PlanOptions(), executor="test")
-    assert context.threads() == max(1, min(4, os.cpu_count() or 1))
-    context.task_threads = 1
-    assert context.threads() == 1
-    context.options = PlanOptions(threads=3)
-    assert context.threads() == 3
-    with pytest.raises(LightstageError, match="--threads"):
-        PlanOptions(threads=0).check()

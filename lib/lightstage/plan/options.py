@@ -9,6 +9,7 @@ and the Dask pipeline cannot take different options.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -41,9 +42,8 @@ class PlanOptions:
     lights_file: Path | None = _option(None, (INGEST,), "JSON of lights the operator marks "
                                        "unusable or usable per camera; their choice wins "
                                        "(see docs/artifacts.md)", type=Path)
-    threads: int | None = _option(None, (INGEST,), "frame-decoding threads per task "
-                                  "(default: min(4, cores) in-process; 1 on Dask workers, "
-                                  "where a task holds one worker thread)", type=int)
+    threads: int = _option(max(1, min(4, os.cpu_count() or 1)), (INGEST,),
+                           "frame-decoding threads per task", type=int)
     batch: int = _option(64, (INGEST,), "lights decoded per task", type=int)
     # analysis
     eta: float = _option(brdf.SKIN_ETA, (ANALYZE,), "index of refraction of the specular "
@@ -97,7 +97,7 @@ class PlanOptions:
         for flag, value in (("--batch", self.batch), ("--threads", self.threads),
                             ("--tiles-per-task", self.tiles_per_task),
                             ("--texel-tiles-per-task", self.texel_tiles_per_task)):
-            if value is not None and value < 1:
+            if value < 1:
                 bad(flag, value, "at least 1")
         if self.workers < 0:
             bad("--workers", self.workers, "not negative")

@@ -85,9 +85,6 @@ class Context:
     executor: which executor runs the plan (recorded in the asset's provenance)
     epoch:    ``SOURCE_DATE_EPOCH`` where the run started, set again around every piece (the
               dates in its files; workers started elsewhere do not have it), or None
-    task_threads: the threads the executor gives a task (the Dask executor: 1, a task holds
-              one worker thread, as Dask's own ``OMP_NUM_THREADS=1`` for its workers has it),
-              or None (the machine's: :meth:`threads`)
     """
 
     capture: str | None
@@ -99,17 +96,9 @@ class Context:
     resumable: bool = False
     epoch: str | None = None
     run_id: str = ""
-    task_threads: int | None = None
 
     def __post_init__(self):
         self.run_id = self.run_id or secrets.token_hex(8)
-
-    def threads(self) -> int:
-        """The threads a task reads frames on: ``--threads`` when given, else the executor's
-        ``task_threads``, else min(4, cores)."""
-        if self.options.threads is not None:
-            return self.options.threads
-        return self.task_threads or max(1, min(4, os.cpu_count() or 1))
 
     def cap(self) -> Capture:
         return _cached(("capture", self.run_id), lambda: capmod.load(self.capture))
@@ -274,7 +263,7 @@ def _add_cameras(context, camera, piece, inputs):
 
 def _decode(context, camera, lights, inputs):
     thumbs, clipped = ingest.decode_lights(context.layout(camera), lights, context.cap(),
-                                           context.threads())
+                                           context.options.threads)
     return {"thumbs": thumbs, "clipped": clipped}
 
 
@@ -314,7 +303,7 @@ def _release(context, camera, piece, inputs):
 def _polarized(context, camera, piece, inputs):
     cap = context.cap()
     polarized.ingest_polarized(cap, cap.camera(camera), context.open_field(),
-                               Path(context.work) / "scratch", context.threads())
+                               Path(context.work) / "scratch", context.options.threads)
     return None
 
 
