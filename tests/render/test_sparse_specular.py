@@ -15,6 +15,7 @@ from lightstage.simulate.render import sample_camera, shade, visibility
 from lightstage.simulate.scene import HEAD, Scene, SceneDescription
 from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
 from lightstage.texture.compress import pack_shadow_bits
+from tests.render.test_view_operator import light_maps as view_light_maps
 
 ETA = 1.4
 
@@ -44,15 +45,9 @@ def texels():
     return s, basis, S, lit, vn, truth * lit
 
 
-def light_maps(basis, seed=0):
-    """Three light maps: smooth sky, random cells, and one very bright cell (a sun)."""
-    rng = np.random.default_rng(seed)
-    L = basis.directions
-    sky = 0.5 + 0.5 * np.abs(L @ [0.3, 0.8, 0.5])[:, None] * [1.0, 0.9, 0.8]
-    noise = rng.uniform(0.0, 1.0, (len(basis), 3))
-    sun = np.full((len(basis), 3), 0.02)
-    sun[basis.nearest(np.array([[0.2, 0.5, 0.85]]))[0]] = [400.0, 380.0, 350.0]
-    return [("sky", sky), ("random", noise), ("sun", sun)]
+def light_maps(basis):
+    """A sky, random cells and a sun (test_view_operator's), named."""
+    return list(zip(("sky", "random", "sun"), view_light_maps(basis)))
 
 
 def _fresnel(c, eta):
