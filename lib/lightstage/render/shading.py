@@ -334,16 +334,15 @@ def _accumulate(acc, at, share, cell, weight, count):
             acc[row, cell[i, k]] += s * weight[i, k]
 
 
-@numba.njit(parallel=True, cache=True, error_model="numpy")
+@numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def _row_counts(acc, count, top):
-    """Each row's nonzero entries and largest value."""
+    """Each row's nonzero entries and largest value (a vectorised scan)."""
     for t in numba.prange(acc.shape[0]):
         k = 0
         best = np.float32(0.0)
         for p in range(acc.shape[1]):
-            if acc[t, p] > 0.0:
-                k += 1
-                best = max(best, acc[t, p])
+            k += acc[t, p] > 0.0
+            best = max(best, acc[t, p])
         count[t] = k
         top[t] = best
 
