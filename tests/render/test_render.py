@@ -181,9 +181,9 @@ def test_stage_in_centimetres_with_z_up(chain):
 
 
 def test_turning_the_dome_at_a_kept_view(chain):
-    """A dome rotation at an unchanged new view relights through the view's kept specular
-    operator (lightstage.render.shading.blended_specular) and the layers' slope banks, and
-    gives the pixels a fresh renderer, which builds its own, renders of the rotated stage."""
+    """A dome rotation at an unchanged new view relights through the view's kept reduced
+    operators (lightstage.render.shading.reduce_operator) and gives the pixels a fresh
+    renderer, which builds and reduces its own, renders of the rotated stage."""
     root, cap = chain
     cam = make_camera(CameraPlacement("new", 15.0, 5.0), SimulationOptions(out=None, size=SIZE))
     stage = Usd.Stage.Open(str(shot(root, cam, "turn.usda")))
@@ -191,10 +191,9 @@ def test_turning_the_dome_at_a_kept_view(chain):
     before = kept.render(reader.items(), reader.camera("/World/cam", resolution=SIZE)).rgb
 
     def reduced(renderer):
-        return ([c["specular_op"] for v in renderer._views.values()
-                 for c in v["items"].values() if "specular_op" in c]
-                + [bank for fa in renderer._faces.values()
-                   for bank in fa._slope_banks.values()])
+        return [op for v in renderer._views.values() for c in v["items"].values()
+                for e in c.get("texels", ([],))[0] for name in ("specular_op", "slope_op")
+                if name in e for _, op in e[name]]
 
     ops = reduced(kept)
     assert ops, "no operator was kept for the view"

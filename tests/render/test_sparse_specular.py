@@ -150,8 +150,7 @@ def test_relight_sparse_is_the_dense_relight(texels):
 
 def test_codes_are_within_half_a_step_of_the_weights(texels):
     """Each coded weight is within half its texel's step (1/131070 of the largest) of the
-    float weight specular_entries computed; and a texel's lights are each listed once, in
-    ascending order."""
+    float weight specular_entries computed; and a texel's lights are each listed once."""
     s, basis, S, lit, vn, _ = texels
     T, n = S.shape
     cell, weight = np.empty((T, n), np.int32), np.empty((T, n), np.float32)
@@ -163,11 +162,10 @@ def test_codes_are_within_half_a_step_of_the_weights(texels):
     np.testing.assert_array_equal(np.diff(op.start), count)
     for t in range(0, T, 7):
         a, b = op.start[t], op.start[t + 1]
-        order = np.argsort(cell[t, :count[t]])                 # the operator's: ascending
-        np.testing.assert_array_equal(op.index[a:b], cell[t, order])
-        assert np.all(np.diff(op.index[a:b].astype(int)) > 0)
+        np.testing.assert_array_equal(op.index[a:b], cell[t, :count[t]])
+        assert len(set(op.index[a:b])) == b - a
         got = op.code[a:b].astype(np.float64) * np.float64(op.scale[t])
-        assert np.all(np.abs(got - weight[t, order]) <= 0.5 * op.scale[t] * (1 + 1e-6))
+        assert np.all(np.abs(got - weight[t, :count[t]]) <= 0.5 * op.scale[t] * (1 + 1e-6))
         if count[t]:
             assert top[t] == weight[t, :count[t]].max()
 
@@ -194,34 +192,3 @@ def test_as_close_to_the_truth_as_the_reference(texels):
         print(f"specular at the new view vs the simulator's, {name}: sparse operator "
               f"{db[0]:.2f} dB, numpy reference {db[1]:.2f} dB")
         assert db[0] >= db[1] - 0.05
-
-
-def test_blended_operator_is_the_share_weighted_sum(texels):
-    """Two sources over overlapping texel sets, blended with their shares, relight as the
-    shares times each source's own operator (a light's weights summed into one entry)."""
-    s, basis, S, lit, vn, _ = texels
-    T = len(S)
-    bits = pack_shadow_bits(lit)
-    rng = np.random.default_rng(5)
-    first, second = np.arange(0, 2 * T // 3), np.arange(T // 3, T)
-    shares = [rng.uniform(0.1, 0.9, len(first)), rng.uniform(0.1, 0.9, len(second))]
-    other_v0 = (s.views + 0.3 * vn)                      # a second source view
-    other_v0 = other_v0 / np.linalg.norm(s.views + 0.3 * vn, axis=1, keepdims=True)
-
-    def part(at, share, v0):
-        return (at, share, s.normals[at], v0[at], vn[at],
-                lambda sl: (S[at[sl]], bits[at[sl]]))
-
-    op = shading.blended_specular([part(first, shares[0], s.views),
-                                   part(second, shares[1], other_v0)], T, basis, ETA)
-    for _, lm in light_maps(basis):
-        want = np.zeros((T, 3))
-        for at, share, v0 in ((first, shares[0], s.views), (second, shares[1], other_v0)):
-            one = shading.sparse_specular(S[at], bits[at], s.normals[at], v0[at], vn[at],
-                                          basis, ETA)
-            want[at] += share[:, None] * shading.relight_sparse(one, lm)
-        # each side's codes are against its own texel's largest: within 1e-4 of the peak
-        np.testing.assert_allclose(shading.relight_sparse(op, lm), want, rtol=1e-3,
-                                   atol=1e-4 * np.abs(want).max())
-    both = np.intersect1d(first, second)
-    assert np.diff(op.start)[both].mean() < 2 * np.diff(op.start)[first[:len(both)]].mean()

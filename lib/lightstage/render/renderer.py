@@ -48,8 +48,8 @@ from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
-    BLOCK, CHUNK_BYTES, SLOPE_RANK, SlopeBank, blended_specular, build_slope, light_lookup,
-    reduce_operator, relight_sparse, shift_factor,
+    CHUNK_BYTES, SLOPE_RANK, SlopeBank, build_slope, light_lookup, reduce_operator,
+    relight_sparse, shift_factor, sparse_specular,
 )
 from lightstage.render.usdlights import LightRig
 from lightstage.texture.space import texel_taps
@@ -411,8 +411,6 @@ class Renderer:
             cache["texels"] = self._texel_view(fa, M, camera, rows, cols)
         plan, has_any = cache["texels"]
         total = np.zeros((len(rows), 3))
-        if "specular" in components:                 # the layers' moved lobes, blended
-            total += self._specular(fa, plan, len(rows), cache)
         for entry in plan:
             c, same = entry["c"], entry["same"]
             own = other = None
@@ -421,9 +419,8 @@ class Renderer:
                           for which in components)
             if entry["other"] is not None:
                 ro, qo = entry["other"][:2]
-                other = np.zeros((len(ro), 3))
-                if "diffuse" in components:          # the chroma shift and the base
-                    other += entry["shift"] * self._slope(fa, entry)
+                other = self._resynthesized(fa, entry, components)
+                if "diffuse" in components:          # the base, from the coefficients
                     other += fa.relit_source(c, "diffuse", ro, qo)
             if own is None or other is None:         # one kind only: no masks
                 value = own if other is None else other
@@ -434,30 +431,37 @@ class Renderer:
         return total, has_any
 
 
-    def _specular(self, fa: FaceAsset, plan: list, m: int, cache: dict) -> np.ndarray:
-        """The specular part of the ``m`` texels, blended over the layers that see them from
-        another camera's view (their own camera's comes from the coefficients), by the view's
-        operator (:func:`.shading.blended_specular`: each layer's lobe moved by eq. 9, times
-        its blend share, a light's weights summed into one entry), built from the decoded
-        samples and kept in ``cache`` for the next lighting (a dome turn then costs one pass
-        over the entries)."""
-        if "specular_op" not in cache:
-            parts = []
-            buffer = np.empty(BLOCK * len(fa.basis), np.float32)
-            for entry in plan:
-                if entry["other"] is None:
-                    continue
-                ro, qo, v0o, vno, no = entry["other"]
-                other = ~entry["same"]
-                layer = fa.asset.layers[entry["c"]]
+    def _resynthesized(self, fa: FaceAsset, entry: dict, components) -> np.ndarray:
+        """A layer's texels seen from a view other than its camera's, relit under the
+        asset's lighting without the diffuse base (which comes from the coefficients): the
+        moved specular lobe (eq. 9) and the chroma shift (eqs. 6-7), ``(m, 3)`` float64."""
+        out = (self._specular(fa, entry) if "specular" in components
+               else np.zeros((len(entry["other"][0]), 3)))
+        if "diffuse" in components:
+            out += entry["shift"] * self._slope(fa, entry)
+        return out
 
-                def samples(sl, layer=layer, ro=ro, qo=qo):
-                    return layer.decode_specular(ro[sl], qo[sl], packed=True, out=buffer)
-
-                parts.append((entry["has"][other], entry["share"][other, 0], no, v0o, vno,
-                              samples))
-            cache["specular_op"] = blended_specular(parts, m, fa.basis, fa.eta, fa.lut)
-        return relight_sparse(cache["specular_op"], fa.light_map)
+    def _specular(self, fa: FaceAsset, entry: dict) -> np.ndarray:
+        """The specular part by the view's operator (:func:`.shading.sparse_specular`: the
+        moved lobes' entries on the light map), built from the decoded samples in chunks of
+        :data:`.shading.CHUNK_BYTES` and kept in ``entry`` for the next lighting (a dome
+        turn then costs one pass over the entries)."""
+        if "specular_op" not in entry:
+            ro, qo, v0o, vno, no = entry["other"]
+            layer = fa.asset.layers[entry["c"]]
+            ops = []
+            step = max(1, CHUNK_BYTES // (4 * len(fa.basis)))
+            buffer = np.empty(min(step, len(ro)) * len(fa.basis), np.float32)
+            for a in range(0, len(ro), step):
+                sl = slice(a, a + step)
+                S, bits = layer.decode_specular(ro[sl], qo[sl], packed=True, out=buffer)
+                ops.append((sl, sparse_specular(S, bits, no[sl], v0o[sl], vno[sl], fa.basis,
+                                                fa.eta, fa.lut)))
+            entry["specular_op"] = ops
+        out = np.empty((len(entry["other"][0]), 3))
+        for sl, op in entry["specular_op"]:
+            out[sl] = relight_sparse(op, fa.light_map)
+        return out
 
     def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The chroma-shift slopes of the entry's texels under the asset's lighting, from the
@@ -481,8 +485,9 @@ class Renderer:
 
 def _kept_bytes(view: dict) -> int:
     """The bytes a kept view's specular operators hold."""
-    return sum(cache["specular_op"].nbytes for cache in view["items"].values()
-               if "specular_op" in cache)
+    return sum(op.nbytes for cache in view["items"].values()
+               for entry in cache.get("texels", ([],))[0]
+               for _, op in entry.get("specular_op", ()))
 
 
 def _tile_of(fa: FaceAsset, rows, cols) -> np.ndarray:

@@ -251,6 +251,17 @@ def specular_entries(S, bits, normal, v0, vn, L, solid, lut, eta, cell, weight, 
         top[t] = best
 
 
+@numba.njit(parallel=True, cache=True, error_model="numpy")
+def _pack(cell, weight, start, scale, index, code):
+    """The merged entries into the operator's arrays: 16-bit codes of ``weight / scale``."""
+    for t in numba.prange(len(scale)):
+        a = start[t]
+        inv = 1.0 / scale[t] if scale[t] > 0.0 else 0.0
+        for k in range(start[t + 1] - a):
+            index[a + k] = cell[t, k]
+            code[a + k] = min(int(weight[t, k] * inv + 0.5), CODE_MAX)
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def _relight_entries(start, index, code, scale, lm, out):
     """``out[t, c] = scale[t] sum_k code[k] lm[index[k], c]`` over texel ``t``'s entries
@@ -319,97 +330,40 @@ class SparseOperator:
         return out
 
 
-#: Texels a :func:`blended_specular` call moves at once (its scratch, ``3 x BLOCK x n`` words,
+#: Texels a :func:`sparse_specular` call moves at once (its scratch, ``2 x BLOCK x n`` words,
 #: stays in the caches and is reused).
 BLOCK = 256
 
 
-@numba.njit(parallel=True, cache=True, error_model="numpy")
-def _accumulate(acc, at, share, cell, weight, count):
-    """``acc[at[i], cell[i, k]] += share[i] weight[i, k]`` for ``k < count[i]`` (``at``
-    distinct)."""
-    for i in numba.prange(len(at)):
-        row, s = at[i], np.float32(share[i])
-        for k in range(count[i]):
-            acc[row, cell[i, k]] += s * weight[i, k]
-
-
-@numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
-def _row_counts(acc, count, top):
-    """Each row's nonzero entries and largest value (a vectorised scan)."""
-    for t in numba.prange(acc.shape[0]):
-        k = 0
-        best = np.float32(0.0)
-        for p in range(acc.shape[1]):
-            k += acc[t, p] > 0.0
-            best = max(best, acc[t, p])
-        count[t] = k
-        top[t] = best
-
-
-@numba.njit(parallel=True, cache=True, error_model="numpy")
-def _pack(acc, start, scale, index, code):
-    """Each row's nonzero entries into the operator's arrays (lights ascending, 16-bit codes
-    of ``acc / scale``), and the row zeroed for the next block."""
-    for t in numba.prange(len(scale)):
-        k = start[t]
-        inv = 1.0 / scale[t] if scale[t] > 0.0 else 0.0
-        for p in range(acc.shape[1]):
-            w = acc[t, p]
-            if w > 0.0:
-                index[k] = p
-                code[k] = min(int(w * inv + 0.5), CODE_MAX)
-                k += 1
-            acc[t, p] = 0.0
-
-
-def blended_specular(parts, T: int, basis: LightBasis, eta: float,
-                     lut: np.ndarray | None = None) -> SparseOperator:
-    """The :class:`SparseOperator` of ``T`` texels' specular part seen from a new view as
-    the share-weighted sum of the moved lobes of several source views (the renderer's blend
-    of its layers, section 4.5): each light's weights from every part summed into one entry
-    (:func:`specular_entries`, then coded). ``parts``: per source ``(at, share, normal, v0,
-    vn, samples)``, ``at (k,)`` ascending texels of ``range(T)`` it has, ``share (k,)`` their
-    blend weights, ``normal``, ``v0``, ``vn (k, 3)``, and ``samples(slice)`` giving the
-    slice's specular samples seen from ``v0`` ``S (s, n)`` and their packed shadow maps
-    (:func:`lightstage.texture.compress.pack_shadow_bits`; None: all lit), decoded a block
-    of :data:`BLOCK` texels at a time."""
-    n = len(basis)
+def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
+                    lut: np.ndarray | None = None) -> SparseOperator:
+    """The :class:`SparseOperator` of the specular part of texels seen from ``vn``
+    (:func:`specular_entries`, then coded): ``S (T, n)`` the specular samples seen from
+    ``v0``, ``bits (T, ceil(n / 32))`` their packed shadow maps
+    (:func:`lightstage.texture.compress.pack_shadow_bits`; None: all lit)."""
+    T, n = len(S), len(basis)
     if n > CODE_MAX + 1:
         raise ValueError(f"a sparse operator indexes at most {CODE_MAX + 1} lights, not {n}")
     lut = light_lookup(basis) if lut is None else lut
-    rows = min(max(T, 1), BLOCK)
+    rows = min(T, BLOCK)
     all_lit = np.full((rows, -(-n // 32)), 0xFFFFFFFF, np.uint32)
     cell = np.empty((rows, n), np.int32)
     weight = np.empty((rows, n), np.float32)
-    acc = np.zeros((rows, n), np.float32)
     counts, scales, indices, codes = [], [], [], []
     for a in range(0, T, BLOCK):
-        b = min(a + BLOCK, T)
-        for at, share, normal, v0, vn, samples in parts:
-            lo, hi = np.searchsorted(at, [a, b])
-            for c in range(lo, hi, BLOCK):                 # at most two: at is ascending
-                sl = slice(c, min(c + BLOCK, hi))
-                m = sl.stop - sl.start
-                S, bits = samples(sl)
-                count, top = np.zeros(m, np.int32), np.zeros(m, np.float32)
-                specular_entries(np.ascontiguousarray(S, np.float32),
-                                 all_lit[:m] if bits is None else
-                                 np.ascontiguousarray(bits, np.uint32),
-                                 _f64(normal[sl]), _f64(v0[sl]), _f64(vn[sl]),
-                                 basis.directions, basis.solid_angles, lut, float(eta), cell,
-                                 weight, count, top)
-                _accumulate(acc, np.asarray(at[sl] - a, np.int64), _f64(share[sl]), cell,
-                            weight, count)
-        block = acc[:b - a]
-        count, top = np.zeros(b - a, np.int64), np.zeros(b - a, np.float32)
-        _row_counts(block, count, top)
-        start = np.zeros(b - a + 1, np.int64)
+        sl = slice(a, min(a + BLOCK, T))
+        m = sl.stop - sl.start
+        count, top = np.zeros(m, np.int32), np.zeros(m, np.float32)
+        specular_entries(np.ascontiguousarray(S[sl], np.float32),
+                         all_lit[:m] if bits is None else np.ascontiguousarray(bits[sl], np.uint32),
+                         _f64(normal[sl]), _f64(v0[sl]), _f64(vn[sl]), basis.directions,
+                         basis.solid_angles, lut, float(eta), cell, weight, count, top)
+        start = np.zeros(m + 1, np.int64)
         np.cumsum(count, out=start[1:])
         scale = (top / CODE_MAX).astype(np.float32)
         index = np.empty(start[-1], np.uint16)
         code = np.empty(start[-1], np.uint16)
-        _pack(block, start, scale, index, code)
+        _pack(cell, weight, start, scale, index, code)
         counts.append(count)
         scales.append(scale)
         indices.append(index)
@@ -423,21 +377,6 @@ def blended_specular(parts, T: int, basis: LightBasis, eta: float,
 
     return SparseOperator(start, joined(indices, np.uint16), joined(codes, np.uint16),
                           joined(scales, np.float32), n)
-
-
-def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
-                    lut: np.ndarray | None = None) -> SparseOperator:
-    """The :class:`SparseOperator` of the specular part of texels seen from ``vn``: one
-    source of :func:`blended_specular`. ``S (T, n)`` the specular samples seen from ``v0``,
-    ``bits (T, ceil(n / 32))`` their packed shadow maps
-    (:func:`lightstage.texture.compress.pack_shadow_bits`; None: all lit)."""
-    T = len(S)
-
-    def samples(sl):
-        return S[sl], None if bits is None else bits[sl]
-
-    return blended_specular([(np.arange(T), np.ones(T), normal, v0, vn, samples)], T, basis,
-                            eta, lut)
 
 
 def relight_sparse(op: SparseOperator, light_map: np.ndarray, s_rgb=None) -> np.ndarray:

@@ -85,18 +85,20 @@ def new_view_figures(asset: Path, report, azimuth: float = 0.0) -> None:
     report.add("specular operators kept for the last views", sum(op.nbytes for op in specular)
                / 2**20, "MiB", f"{entries / max(sum(len(op) for op in specular), 1):.0f} "
                f"entries a texel of {specular[0].n if specular else 0} lights")
-    report.add("slope banks kept", sum(bank.nbytes for bank in slope) / 2**20, "MiB",
-               f"{sum(len(bank.rows) for bank in slope)} texels")
+    report.add("slope operators kept (per tile)", sum(op.nbytes for op in slope) / 2**20, "MiB",
+               f"largest stated group error {max([op.error for op in slope] + [0.0]):.3f} "
+               "(relative Frobenius)")
     report.add("peak resident size of the process", peak_rss_mib(), "MiB", "aim <= 4096")
 
 
 def kept_operators(renderer) -> tuple[list, list]:
     """What the renderer keeps on the lighting: the specular operators of its cached views
-    (:class:`lightstage.render.shading.SparseOperator`) and the faces' slope banks
-    (:class:`lightstage.render.shading.SlopeBank`, each gathering reduced operators)."""
-    specular = [c["specular_op"] for v in renderer._views.values()
-                for c in v["items"].values() if "specular_op" in c]
-    slope = [bank for fa in renderer._faces.values() for bank in fa._slope_banks.values()]
+    (:class:`lightstage.render.shading.SparseOperator`) and the faces' reduced slope
+    operators (:class:`lightstage.render.shading.ReducedOperator`)."""
+    specular = [op for v in renderer._views.values() for c in v["items"].values()
+                for e in c.get("texels", ([],))[0] for _, op in e.get("specular_op", ())]
+    slope = [op for fa in renderer._faces.values() for _, _, ops in fa._slope_ops.values()
+             for _, op in ops]
     return specular, slope
 
 
