@@ -25,8 +25,9 @@ radiance per cell, eq. 4's weights ``W = Lbar dOmega``). For each texel seen fro
 
 Both are matrices on the light map, so the renderer builds them once (the specular one per
 view, the slope one per texel) and a dome turn or an exposure change costs a pass over them
-(:func:`relight_sparse`, :func:`relight_reduced`). At ``vn = v0`` everything reduces to
-``sum_l W[l] R(l)``: a source view is reproduced exactly.
+(:func:`relight_sparse`; the slopes by :meth:`SlopeBank.relight`, :func:`relight_reduced` of
+many reduced operators at once). At ``vn = v0`` everything reduces to ``sum_l W[l] R(l)``: a
+source view is reproduced exactly.
 
 The specular operator is kept as its entries (:class:`SparseOperator`, made by
 :func:`sparse_specular`): a texel's row is nonzero only on the lights its moved lobe lands
