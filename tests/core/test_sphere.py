@@ -81,3 +81,23 @@ def test_basis_image_layout():
     img = b.as_image(np.arange(32))
     assert img.shape == (4, 8)
     assert img[1, 3] == 1 * 8 + 3
+
+
+def test_merged_grid_cells_are_the_coarser_grid():
+    """Merging 2 x 2 blocks of the 64 x 32 grid gives the 32 x 16 grid: each merged cell's
+    solid angle is the sum of its lights', and each light lies inside its merged cell (its
+    theta and phi within the coarser cell's bounds)."""
+    b = LightBasis.from_grid(64, 32)
+    coarse, cell = b.merged(2)
+    assert coarse.grid == (32, 16) and len(cell) == len(b)
+    np.testing.assert_allclose(np.bincount(cell, b.solid_angles, len(coarse)),
+                               coarse.solid_angles, rtol=1e-12)
+    theta, phi = sphere.grid_angles(64, 32)
+    k, j = cell // 32, cell % 32
+    assert np.all((theta >= j * 2 * np.pi / 32) & (theta < (j + 1) * 2 * np.pi / 32))
+    assert np.all((phi >= k * np.pi / 16) & (phi < (k + 1) * np.pi / 16))
+    assert np.all(np.bincount(cell) == 4)
+    same, ident = b.merged(1)
+    assert same is b and np.array_equal(ident, np.arange(len(b)))
+    with pytest.raises(ValueError):
+        LightBasis.from_grid(6, 4).merged(4)

@@ -157,7 +157,8 @@ def test_codes_are_within_half_a_step_of_the_weights(texels):
     count, top = np.zeros(T, np.int32), np.zeros(T, np.float32)
     shading.specular_entries(S.astype(np.float32), pack_shadow_bits(lit), s.normals, s.views,
                              vn, basis.directions, basis.solid_angles,
-                             shading.light_lookup(basis), ETA, cell, weight, count, top)
+                             shading.light_lookup(basis), ETA, np.arange(n, dtype=np.int32), n,
+                             cell, weight, count, top)
     op = _op(texels)
     np.testing.assert_array_equal(np.diff(op.start), count)
     for t in range(0, T, 7):
@@ -192,3 +193,76 @@ def test_as_close_to_the_truth_as_the_reference(texels):
         print(f"specular at the new view vs the simulator's, {name}: sparse operator "
               f"{db[0]:.2f} dB, numpy reference {db[1]:.2f} dB")
         assert db[0] >= db[1] - 0.05
+
+
+def _float_entries(texels, cells, n_cells):
+    """specular_entries' float weights ``(T, n_cells)`` (dense) onto ``cells``."""
+    s, basis, S, lit, vn, _ = texels
+    T, n = S.shape
+    cell, weight = np.empty((T, n), np.int32), np.empty((T, n), np.float32)
+    count, top = np.zeros(T, np.int32), np.zeros(T, np.float32)
+    shading.specular_entries(S.astype(np.float32), pack_shadow_bits(lit), s.normals, s.views,
+                             vn, basis.directions, basis.solid_angles,
+                             shading.light_lookup(basis), ETA, cells, n_cells, cell, weight,
+                             count, top)
+    out = np.zeros((T, n_cells))
+    for t in range(T):
+        out[t, cell[t, :count[t]]] = weight[t, :count[t]]
+    return out
+
+
+def test_lobe_cells_of_the_paper_grid():
+    """The paper's 64 x 32 grid is kept on 2 x 2 blocks (11.25 degrees), a 32 x 16 grid on
+    its lights; the cells' light map is each cell's mean radiance, so ``sum Lbar dOmega``
+    is kept."""
+    cells = shading.LobeCells.of(LightBasis.from_grid(64, 32))
+    assert cells.basis.grid == (32, 16)
+    assert shading.LobeCells.of(LightBasis.from_grid(32, 16)).basis.grid == (32, 16)
+    basis = LightBasis.from_grid(64, 32)
+    for _, lm in light_maps(basis):
+        pooled = cells.light_map(lm)
+        np.testing.assert_allclose(pooled.T @ cells.basis.solid_angles,
+                                   lm.T @ basis.solid_angles, rtol=1e-12)
+        block = np.flatnonzero(cells.cell == cells.cell[0])
+        assert pooled[cells.cell[0]] == pytest.approx(
+            (lm[block] * basis.solid_angles[block, None]).sum(0)
+            / basis.solid_angles[block].sum(), rel=1e-12)
+
+
+def test_merged_operator_sums_its_lights_weights(texels):
+    """On merged cells, a texel's entry for a cell is the sum of the weights its lights get
+    on their own (moved, shadowed at the light), within half the texel's code step."""
+    s, basis, S, lit, vn, _ = texels
+    cells = shading.LobeCells.of(basis)
+    fine = _float_entries(texels, np.arange(len(basis), dtype=np.int32), len(basis))
+    want = np.stack([np.bincount(cells.cell, f, len(cells)) for f in fine])
+    np.testing.assert_allclose(_float_entries(texels, cells.cell, len(cells)), want,
+                               rtol=1e-5, atol=1e-9)
+    op = shading.sparse_specular(S, pack_shadow_bits(lit), s.normals, s.views, vn, basis,
+                                 ETA, cells=cells)
+    assert op.n == len(cells)
+    got = op.dense()
+    assert np.all(np.abs(got - want) <= 0.5 * op.scale[:, None] * (1 + 1e-3) + 1e-6 * want)
+    per_texel = np.diff(op.start).mean()
+    print(f"entries a texel: {np.count_nonzero(fine, 1).mean():.0f} on the lights, "
+          f"{per_texel:.0f} on the merged cells")
+    assert per_texel < 0.5 * np.count_nonzero(fine, 1).mean()
+
+
+def test_merged_cells_as_close_to_the_truth(texels):
+    """Against the simulator's own specular part seen from the new view, the operator on
+    merged cells (relit by the cells' mean radiance) is within 0.1 dB of the lights' own
+    under a sky and random cells, and closer under a sun (its samples land unevenly on the
+    lights; a cell averages that out)."""
+    s, basis, S, lit, vn, truth = texels
+    cells = shading.LobeCells.of(basis)
+    fine = _op(texels)
+    merged = shading.sparse_specular(S, pack_shadow_bits(lit), s.normals, s.views, vn, basis,
+                                     ETA, cells=cells)
+    for name, lm in light_maps(basis):
+        want = (truth * basis.solid_angles) @ lm * skin.WHITE
+        db = [_psnr(shading.relight_sparse(fine, lm), want),
+              _psnr(shading.relight_sparse(merged, cells.light_map(lm)), want)]
+        print(f"specular at the new view vs the simulator's, {name}: lights {db[0]:.2f} dB, "
+              f"merged cells {db[1]:.2f} dB")
+        assert db[1] >= db[0] - (0.0 if name == "sun" else 0.1)

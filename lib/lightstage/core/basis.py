@@ -85,6 +85,21 @@ class LightBasis:
         ang = 2.0 * np.arcsin(np.clip(chord[:, 1:] / 2.0, 0.0, 1.0))
         return idx[:, 1:], ang
 
+    def merged(self, factor: int) -> tuple["LightBasis", np.ndarray]:
+        """The grid with each ``factor x factor`` block of cells merged into one, and the
+        merged cell of each light ``(n,)`` int32: the cells of the paper's grid are uniform in
+        ``theta`` and ``phi``, so the merged cells are exactly those of the coarser grid
+        (:meth:`from_grid`). A factor of 1, or a scattered set, is the basis itself."""
+        if factor == 1 or not self.grid:
+            return self, np.arange(len(self), dtype=np.int32)
+        n_theta, n_phi = self.grid
+        if factor < 1 or n_theta % factor or n_phi % factor:
+            raise ValueError(f"a {n_theta}x{n_phi} grid has no {factor}x{factor} blocks")
+        i = np.arange(len(self))
+        k, j = i // n_theta, i % n_theta                  # phi row, theta column (i = k n_theta + j)
+        cell = (k // factor) * (n_theta // factor) + j // factor
+        return LightBasis.from_grid(n_theta // factor, n_phi // factor), cell.astype(np.int32)
+
     def cell_radius(self) -> float:
         """Angular radius bounding a scattered cell (spec); half a cell diagonal for a grid."""
         if self.grid:

@@ -48,8 +48,8 @@ from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
-    CHUNK_BYTES, SLOPE_RANK, SlopeBank, build_slope, light_lookup, reduce_operator,
-    relight_sparse, shift_factor, sparse_specular,
+    CHUNK_BYTES, SLOPE_RANK, LobeCells, SlopeBank, build_slope, light_lookup,
+    reduce_operator, relight_sparse, shift_factor, sparse_specular,
 )
 from lightstage.render.usdlights import LightRig
 from lightstage.texture.space import texel_taps
@@ -110,6 +110,8 @@ class FaceAsset:
         self.alpha1 = self.asset.image("alpha1")[..., 0].astype(np.float64)
         self.eta = float(self.asset.view.eta)       # lightStage:eta, as the analysis chose it
         self.lut = light_lookup(self.basis)
+        #: the cells the views' specular operators are kept on (merged lights)
+        self.lobe_cells = LobeCells.of(self.basis)
         #: the compression tile edge of the layers' diffuse parts (0: one basis, or raw)
         self.tile = max([getattr(layer.component("diffuse"), "tile", 0) or 0
                          for layer in self.asset.layers] + [0])
@@ -126,6 +128,7 @@ class FaceAsset:
         self._lighting_key = key
         self.light_map = np.asarray(light_map, np.float64)
         self.weights = self.light_map * self.basis.solid_angles[:, None]
+        self.lobe_light_map = self.lobe_cells.light_map(self.light_map)
         self._projected: dict = {}
         self._slopes.clear()
 
@@ -443,7 +446,8 @@ class Renderer:
 
     def _specular(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The specular part by the view's operator (:func:`.shading.sparse_specular`: the
-        moved lobes' entries on the light map), built from the decoded samples in chunks of
+        moved lobes' entries on the merged cells of :class:`.shading.LobeCells`, relit by the
+        cells' mean radiance), built from the decoded samples in chunks of
         :data:`.shading.CHUNK_BYTES` and kept in ``entry`` for the next lighting (a dome
         turn then costs one pass over the entries)."""
         if "specular_op" not in entry:
@@ -456,11 +460,11 @@ class Renderer:
                 sl = slice(a, a + step)
                 S, bits = layer.decode_specular(ro[sl], qo[sl], packed=True, out=buffer)
                 ops.append((sl, sparse_specular(S, bits, no[sl], v0o[sl], vno[sl], fa.basis,
-                                                fa.eta, fa.lut)))
+                                                fa.eta, fa.lut, fa.lobe_cells)))
             entry["specular_op"] = ops
         out = np.empty((len(entry["other"][0]), 3))
         for sl, op in entry["specular_op"]:
-            out[sl] = relight_sparse(op, fa.light_map)
+            out[sl] = relight_sparse(op, fa.lobe_light_map)
         return out
 
     def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:

@@ -188,16 +188,19 @@ def _moved_lobe(lx, ly, lz, w0, nx, ny, nz, ax, ay, az, bx, by, bz, eta, N, cell
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
-def specular_entries(S, bits, normal, v0, vn, L, solid, lut, eta, cell, weight, count, top):
+def specular_entries(S, bits, normal, v0, vn, L, solid, lut, eta, cells, n_cells, cell, weight,
+                     count, top):
     """The specular part seen from ``vn`` as entries on the light map (eq. 9 by the change
-    of variables of the module docstring), for a white light: texel ``t``'s are the lights
+    of variables of the module docstring), for a white light: texel ``t``'s are the cells
     ``cell[t, :count[t]]`` (each once) with weights ``weight[t, :count[t]]`` of their
     ``Lbar``, ``top[t]`` the largest. ``S (T, n)`` float32: the specular samples seen from
     ``v0``; ``bits (T, ceil(n / 32))`` uint32: the packed shadow maps (light ``p`` lit where
-    bit ``p % 32`` of word ``p // 32`` is set); ``cell``, ``weight`` ``(T, n)`` int32 /
-    float32, ``count (T,)`` int32 and ``top (T,)`` float32, written. Only the samples with
-    ``S > 0`` are visited: gathered, moved by :func:`_moved_lobe` (vectorised), their
-    lights looked up, the shadowed ones left out (4.4) and the weights of a light summed."""
+    bit ``p % 32`` of word ``p // 32`` is set); ``cells (n,)`` int32: the cell (of
+    ``n_cells``) each light's weight goes to (:class:`LobeCells`; ``arange(n)``: the lights
+    themselves); ``cell``, ``weight`` ``(T, n)`` int32 / float32, ``count (T,)`` int32 and
+    ``top (T,)`` float32, written. Only the samples with ``S > 0`` are visited: gathered,
+    moved by :func:`_moved_lobe` (vectorised), their lights looked up, the shadowed ones
+    left out (4.4; at the light, before any merging) and the weights of a cell summed."""
     T, n = S.shape
     N = lut.shape[0]
     flat = lut.ravel()
@@ -222,28 +225,24 @@ def specular_entries(S, bits, normal, v0, vn, L, solid, lut, eta, cell, weight, 
                 g[2, c] = L[l, 2]
                 g[3, c] = S[t, l] * solid[l]
                 c += 1
-        if same:                                   # the source view: the samples (eq. 4)
-            best = np.float32(0.0)
-            for j in range(c):
-                cell[t, j] = lights[j]
-                weight[t, j] = g[3, j]
-                best = max(best, g[3, j])
-            count[t] = c
-            top[t] = best
-            continue
         w = np.empty(n, np.float32)                # distinct from g: so that it vectorises
-        _moved_lobe(g[0], g[1], g[2], g[3], nx, ny, nz, ax, ay, az, bx, by, bz, eta, N,
-                    lights, w, c)
-        acc = np.zeros(n, np.float32)
+        if same:                                   # the source view: the samples (eq. 4)
+            for j in range(c):
+                w[j] = g[3, j]
+        else:                                      # lights[j] becomes l_p's table cell
+            _moved_lobe(g[0], g[1], g[2], g[3], nx, ny, nz, ax, ay, az, bx, by, bz, eta, N,
+                        lights, w, c)
+        acc = np.zeros(n_cells, np.float32)
         k = 0
-        for j in range(c):                         # the light of l_p, if lit (4.4)
+        for j in range(c):                         # the light of l_p, if lit (4.4), its cell
             if w[j] > 0.0:
-                p = flat[lights[j]]
-                if (bits[t, p >> 5] >> (p & 31)) & 1:
-                    if acc[p] == 0.0:
-                        cell[t, k] = p
+                p = lights[j] if same else flat[lights[j]]
+                if same or (bits[t, p >> 5] >> (p & 31)) & 1:
+                    q = cells[p]
+                    if acc[q] == 0.0:
+                        cell[t, k] = q
                         k += 1
-                    acc[p] += w[j]
+                    acc[q] += w[j]
         best = np.float32(0.0)
         for j in range(k):
             weight[t, j] = acc[cell[t, j]]
@@ -336,15 +335,74 @@ class SparseOperator:
 BLOCK = 256
 
 
+#: The widest a cell of the lights a moved specular lobe is kept on may be (degrees of
+#: ``theta``; :class:`LobeCells`): the paper's 64 x 32 grid is kept with its cells merged
+#: 2 x 2 (11.25 degrees), a 32 x 16 grid as it is.
+LOBE_CELL_DEGREES = 12.0
+
+
+@dataclass(frozen=True)
+class LobeCells:
+    """The cells a view's specular operator is kept on: the light basis's grid with blocks
+    of ``factor x factor`` lights merged (:meth:`.LightBasis.merged`) while a merged cell
+    stays within :data:`LOBE_CELL_DEGREES` (the lights themselves for a scattered set).
+
+    Skin's lobe spans some 330 of the paper's 2048 lights, so a merged cell holds only a
+    part of it, and the lobe's weights, moved light by light (the shadow maps read at each
+    light), are summed per cell: a quarter of the entries to relight and keep. Against the
+    simulator's own specular at a new view (tests/render/test_sparse_specular.py) the merged
+    operator is as close as the lights' under a sky and closer under a sun: the change of
+    variables lands the samples of a texel unevenly on the lights (some get two, some
+    none), which a merged cell averages out. Blocks of 4 x 4 (22.5 degrees) let a sun leak
+    past shadow edges.
+
+    cell:    ``(n,)`` int32 the cell of each light
+    weight:  ``(n,)`` each light's share of its cell's solid angle
+    basis:   the cells as a light basis (directions, solid angles)
+    """
+
+    cell: np.ndarray
+    weight: np.ndarray
+    basis: LightBasis
+
+    @classmethod
+    def of(cls, basis: LightBasis, max_degrees: float = LOBE_CELL_DEGREES) -> "LobeCells":
+        """The merged grid of ``basis`` (the largest power-of-two block within
+        ``max_degrees``)."""
+        factor = 1
+        if basis.grid:
+            n_theta, n_phi = basis.grid
+            while (n_theta % (2 * factor) == 0 and n_phi % (2 * factor) == 0
+                   and 360.0 * 2 * factor / n_theta <= max_degrees):
+                factor *= 2
+        merged, cell = basis.merged(factor)
+        weight = basis.solid_angles / merged.solid_angles[cell]
+        return cls(cell, weight, merged)
+
+    def __len__(self) -> int:
+        return len(self.basis)
+
+    def light_map(self, light_map: np.ndarray) -> np.ndarray:
+        """``(cells, 3)`` float64: the mean radiance ``Lbar (n, 3)`` over each cell."""
+        lm = np.asarray(light_map, np.float64).reshape(len(self.cell), -1)
+        return np.stack([np.bincount(self.cell, lm[:, c] * self.weight, len(self))
+                         for c in range(lm.shape[1])], 1)
+
+
 def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
-                    lut: np.ndarray | None = None) -> SparseOperator:
+                    lut: np.ndarray | None = None, cells: LobeCells | None = None
+                    ) -> SparseOperator:
     """The :class:`SparseOperator` of the specular part of texels seen from ``vn``
     (:func:`specular_entries`, then coded): ``S (T, n)`` the specular samples seen from
     ``v0``, ``bits (T, ceil(n / 32))`` their packed shadow maps
-    (:func:`lightstage.texture.compress.pack_shadow_bits`; None: all lit)."""
+    (:func:`lightstage.texture.compress.pack_shadow_bits`; None: all lit); ``cells``: the
+    cells it is kept on (:class:`LobeCells`, relit by its :meth:`LobeCells.light_map`;
+    None: the lights themselves)."""
     T, n = len(S), len(basis)
-    if n > CODE_MAX + 1:
-        raise ValueError(f"a sparse operator indexes at most {CODE_MAX + 1} lights, not {n}")
+    cell_of = np.arange(n, dtype=np.int32) if cells is None else cells.cell
+    n_cells = n if cells is None else len(cells)
+    if n_cells > CODE_MAX + 1:
+        raise ValueError(f"a sparse operator indexes at most {CODE_MAX + 1} lights, not {n_cells}")
     lut = light_lookup(basis) if lut is None else lut
     rows = min(T, BLOCK)
     all_lit = np.full((rows, -(-n // 32)), 0xFFFFFFFF, np.uint32)
@@ -358,7 +416,8 @@ def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
         specular_entries(np.ascontiguousarray(S[sl], np.float32),
                          all_lit[:m] if bits is None else np.ascontiguousarray(bits[sl], np.uint32),
                          _f64(normal[sl]), _f64(v0[sl]), _f64(vn[sl]), basis.directions,
-                         basis.solid_angles, lut, float(eta), cell, weight, count, top)
+                         basis.solid_angles, lut, float(eta), cell_of, n_cells, cell, weight,
+                         count, top)
         start = np.zeros(m + 1, np.int64)
         np.cumsum(count, out=start[1:])
         scale = (top / CODE_MAX).astype(np.float32)
@@ -377,7 +436,7 @@ def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
         return np.concatenate(parts) if parts else np.zeros(0, dtype)
 
     return SparseOperator(start, joined(indices, np.uint16), joined(codes, np.uint16),
-                          joined(scales, np.float32), n)
+                          joined(scales, np.float32), n_cells)
 
 
 def relight_sparse(op: SparseOperator, light_map: np.ndarray, s_rgb=None) -> np.ndarray:
