@@ -267,3 +267,39 @@ def test_kept_views_stay_within_their_byte_budget(view_asset, tmp_path, monkeypa
     assert len(tight._views) == 1
     want = _render(rmod.Renderer(), _stage(view_asset, tmp_path, 14.0, rotation=20.0))
     np.testing.assert_array_equal(got.rgb, want.rgb)
+
+
+def test_channel_scale_finds_only_multiples():
+    """_channel_scale finds ``k`` where a light map is another times a colour, and nothing
+    for a turned map, a zero channel that becomes lit, or another shape."""
+    from lightstage.render.renderer import _channel_scale
+    rng = np.random.default_rng(3)
+    base = rng.random((512, 3))
+    k = np.array([2.0 ** 0.5, 0.25, 3.0])
+    np.testing.assert_allclose(_channel_scale(base, base * k), k, rtol=1e-12)
+    assert _channel_scale(base, np.roll(base, 1, axis=0)) is None
+    dark = base.copy()
+    dark[:, 1] = 0.0
+    assert _channel_scale(dark, base) is None
+    np.testing.assert_allclose(_channel_scale(dark, dark * k), [k[0], 0.0, k[2]])
+    assert _channel_scale(base, base[:256]) is None
+
+
+@pytest.mark.slow           # the shared published asset (tests/tools/test_view.py's)
+def test_exposure_change_scales_the_kept_texels(view_asset, tmp_path, monkeypatch):
+    """At a kept view an exposure change relights nothing (the kept texels scaled: the
+    render is linear in the light map) and gives a fresh renderer's pixels; a dome turn
+    after it relights."""
+    from lightstage.render import renderer as rmod
+    relit = []
+    texels = rmod.Renderer._texels
+    monkeypatch.setattr(rmod.Renderer, "_texels",
+                        lambda self, *a, **k: relit.append(1) or texels(self, *a, **k))
+    kept = rmod.Renderer()
+    _render(kept, _stage(view_asset, tmp_path, 12.0))
+    got = _render(kept, _stage(view_asset, tmp_path, 12.0, exposure=-0.7))
+    assert len(relit) == 1
+    want = _render(rmod.Renderer(), _stage(view_asset, tmp_path, 12.0, exposure=-0.7))
+    np.testing.assert_allclose(got.rgb, want.rgb, rtol=1e-5, atol=1e-6 * want.rgb.max())
+    _render(kept, _stage(view_asset, tmp_path, 12.0, rotation=30.0, exposure=-0.7))
+    assert len(relit) == 3

@@ -21,10 +21,12 @@ views, within :data:`VIEW_BYTES`), the rays' hits, each hit's texel footprint, t
 blend shares and the specular operator on the lighting of the texels a layer fills in from
 another camera's view (:func:`.shading.sparse_specular`: the lights each moved lobe lands on,
 4 bytes an entry). A camera move then costs the rays and the specular operator of the
-visible texels; a dome turn or an exposure change at an unchanged view costs the
-relighting alone: ``k`` multiply-adds per texel from the coefficients, a pass over the
-specular entries, each slope group's light directions lit once and a few multiply-adds per
-texel.
+visible texels; a dome turn at an unchanged view costs the relighting alone: ``k``
+multiply-adds per texel from the coefficients, a pass over the specular entries, each slope
+group's light directions lit once and a few multiply-adds per texel. An exposure, intensity
+or colour change of the whole lighting (a light map that is the last one times a colour)
+costs a scale of the view's kept relit texels: relighting is linear in the light map,
+channel by channel.
 """
 
 from __future__ import annotations
@@ -338,7 +340,7 @@ class Renderer:
             inverse = np.argsort(order)[inverse]
             cache["footprint"] = (taps_w, inverse.reshape(flat.shape), rows, cols)
         taps_w, inverse, rows, cols = cache["footprint"]
-        relit, weight = self._texels(fa, M, camera, rows, cols, components, cache)
+        relit, weight = self._relit(fa, M, camera, rows, cols, components, cache, light_map)
         stats["texels"] += len(rows)
         if "splat" not in cache:
             # hits <- texels: the taps' weights over the texels that have data, normalised
@@ -404,6 +406,21 @@ class Renderer:
                                               fa.alpha1[ro, qo])[:, None]
             plan.append(entry)
         return plan, (wsum > 0).astype(np.float64)
+
+    def _relit(self, fa: FaceAsset, M, camera: Camera, rows, cols, components, cache: dict,
+               light_map: np.ndarray):
+        """:meth:`_texels` under ``light_map``, kept in ``cache`` with the light map they were
+        relit under: relighting is linear in the light map channel by channel, so under a
+        light map that is that one times a colour (an exposure, intensity or colour change of
+        the whole lighting) the kept values are scaled (:func:`_channel_scale`)."""
+        kept = cache.get("relit")
+        if kept is not None and kept[0] == components:
+            scale = _channel_scale(kept[1], light_map)
+            if scale is not None:
+                return kept[2] * scale, kept[3]
+        relit, weight = self._texels(fa, M, camera, rows, cols, components, cache)
+        cache["relit"] = (components, light_map, relit, weight)
+        return relit, weight
 
     def _texels(self, fa: FaceAsset, M, camera: Camera, rows, cols, components,
                 cache: dict | None = None):
@@ -520,6 +537,27 @@ def _grouped_chunks(tiles: np.ndarray, step: int):
         chunks.append(current)
     return [(slice(c[0][0], c[-1][1]), [(a - c[0][0], b - c[0][0]) for a, b in c])
             for c in chunks]
+
+
+#: How far (relative to a channel's largest value) a light map may be from a multiple of
+#: another for :func:`_channel_scale` to call it one: the rounding of a float64 light map.
+SCALE_TOLERANCE = 1e-9
+
+
+def _channel_scale(base: np.ndarray, light_map: np.ndarray) -> np.ndarray | None:
+    """``k (3,)`` such that ``light_map = base * k`` channel by channel (within
+    :data:`SCALE_TOLERANCE`), or None if it is not such a multiple (or ``base`` has a
+    channel that is 0 where ``light_map``'s is not)."""
+    base = np.asarray(base, np.float64)
+    lm = np.asarray(light_map, np.float64)
+    if base.shape != lm.shape:
+        return None
+    norm = np.einsum("lc,lc->c", base, base)
+    k = np.einsum("lc,lc->c", base, lm) / np.where(norm > 0, norm, 1.0)
+    top = np.abs(lm).max(0)
+    if np.any(np.abs(lm - base * k).max(0) > SCALE_TOLERANCE * np.maximum(top, 1e-300)):
+        return None
+    return k
 
 
 def _key(light_map: np.ndarray) -> str:
