@@ -215,9 +215,11 @@ def test_lobe_cells_of_the_paper_grid():
     """The paper's 64 x 32 grid is kept on 2 x 2 blocks (11.25 degrees), a 32 x 16 grid on
     its lights; the cells' light map is each cell's mean radiance, so ``sum Lbar dOmega``
     is kept."""
-    cells = shading.LobeCells.of(LightBasis.from_grid(64, 32))
+    cells = shading.LightCells.of(LightBasis.from_grid(64, 32), shading.LOBE_CELL_DEGREES)
     assert cells.basis.grid == (32, 16)
-    assert shading.LobeCells.of(LightBasis.from_grid(32, 16)).basis.grid == (32, 16)
+    small = LightBasis.from_grid(32, 16)
+    assert shading.LightCells.of(small, shading.LOBE_CELL_DEGREES).basis.grid == (32, 16)
+    assert shading.LightCells.of(small, shading.SLOPE_CELL_DEGREES).basis.grid == (16, 8)
     basis = LightBasis.from_grid(64, 32)
     for _, lm in light_maps(basis):
         pooled = cells.light_map(lm)
@@ -233,7 +235,7 @@ def test_merged_operator_sums_its_lights_weights(texels):
     """On merged cells, a texel's entry for a cell is the sum of the weights its lights get
     on their own (moved, shadowed at the light), within half the texel's code step."""
     s, basis, S, lit, vn, _ = texels
-    cells = shading.LobeCells.of(basis)
+    cells = shading.LightCells.of(basis, shading.LOBE_CELL_DEGREES)
     fine = _float_entries(texels, np.arange(len(basis), dtype=np.int32), len(basis))
     want = np.stack([np.bincount(cells.cell, f, len(cells)) for f in fine])
     np.testing.assert_allclose(_float_entries(texels, cells.cell, len(cells)), want,
@@ -255,7 +257,7 @@ def test_merged_cells_as_close_to_the_truth(texels):
     under a sky and random cells, and closer under a sun (its samples land unevenly on the
     lights; a cell averages that out)."""
     s, basis, S, lit, vn, truth = texels
-    cells = shading.LobeCells.of(basis)
+    cells = shading.LightCells.of(basis, shading.LOBE_CELL_DEGREES)
     fine = _op(texels)
     merged = shading.sparse_specular(S, pack_shadow_bits(lit), s.normals, s.views, vn, basis,
                                      ETA, cells=cells)

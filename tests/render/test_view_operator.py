@@ -303,3 +303,43 @@ def test_exposure_change_scales_the_kept_texels(view_asset, tmp_path, monkeypatc
     np.testing.assert_allclose(got.rgb, want.rgb, rtol=1e-5, atol=1e-6 * want.rgb.max())
     _render(kept, _stage(view_asset, tmp_path, 12.0, rotation=30.0, exposure=-0.7))
     assert len(relit) == 3
+
+
+def test_slopes_on_pooled_cells_are_close_to_the_lights_own(texels):
+    """The renderer's chroma-shift slopes: from the diffuse samples pooled onto its slope
+    cells (each cell's mean, 4 x 4 lights), reduced, relit by the cells' mean radiance.
+    Against the dense slopes on the lights themselves under a sky and a sun, their error
+    (L2, and of the relit diffuse at the 99th percentile for a 30-degree move) is of the
+    order of that of the reduction on the lights (the renderer's form before the cells):
+    within twice its L2 and 1.25 times its pixel error. Under the sun both are large at
+    the 99th percentile: in the sun's shadow the diffuse is the faint sky's alone."""
+    s, block, basis, S, lit, vn, truth, D = texels
+    cells = shading.LightCells.of(basis, shading.SLOPE_CELL_DEGREES)
+    assert cells.basis.grid == (16, 8)
+    pooled = np.zeros((len(D), len(cells), 3))
+    for i in range(len(basis)):                  # the cells' means, summed here light by light
+        pooled[:, cells.cell[i]] += D[:, i] * basis.solid_angles[i]
+    pooled /= cells.basis.solid_angles[None, :, None]
+    a0, a1 = s.material.alpha0, s.material.alpha1
+    G = build_slope(D, s.normals, s.views, a0, a1, basis)
+    Gc = build_slope(pooled.astype(np.float32), s.normals, s.views, a0, a1, cells.basis)
+    on_cells = reduce_operator(Gc, groups_of(block), shading.SLOPE_RANK)
+    on_lights = reduce_operator(G, groups_of(block), shading.SLOPE_RANK)
+    turn = np.radians(30.0)
+    R = np.array([[np.cos(turn), 0, np.sin(turn)], [0, 1, 0], [-np.sin(turn), 0, np.cos(turn)]])
+    shift = shading.shift_factor(s.normals, s.views, s.views @ R.T, a0, a1)[:, None]
+    for name, lm in zip(("sky", "sun"), light_maps(basis)[::2]):
+        want = relight_slope(G, lm[None])[0]
+        diffuse = np.einsum("tlc,lc->tc", D, lm * basis.solid_angles[:, None]).sum(1)
+
+        def errors(got):
+            pixel = np.abs(shift * (got - want)).sum(1) / np.maximum(diffuse, 1e-12)
+            return np.linalg.norm(got - want) / np.linalg.norm(want), np.percentile(pixel, 99)
+
+        cells_err = errors(relight_reduced(on_cells, cells.light_map(lm)))
+        lights_err = errors(relight_reduced(on_lights, lm))
+        print(f"slopes vs the dense ones on the lights, {name}: on pooled cells L2 "
+              f"{cells_err[0]:.3f}, pixel p99 {cells_err[1]:.1e}; reduced on the lights L2 "
+              f"{lights_err[0]:.3f}, pixel p99 {lights_err[1]:.1e}")
+        assert cells_err[0] <= 2 * lights_err[0] + 0.005
+        assert cells_err[1] <= 1.25 * lights_err[1] + 1e-4

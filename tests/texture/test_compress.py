@@ -213,3 +213,26 @@ def test_blend_weights_the_layers():
     wb = np.array([[1.0, 2.0], [0.75, 0.0]])
     out = compress.blend([a, b], [wa, wb])
     assert np.allclose(out[0, ..., 0], [[2.0, 3.0], [2.5, 0.0]])
+
+
+def test_pooled_component_decodes_each_cells_weighted_sum(rng=np.random.default_rng(11)):
+    """Component.pooled: decoding the pooled component gives, per cell, the weighted sum of
+    the decoded functions over its lights (summed here light by light), for a colour and a
+    one-channel component; a cell without a light is an error."""
+    basis = LightBasis.from_grid(16, 8)
+    coarse, cell = basis.merged(2)
+    weight = basis.solid_angles / coarse.solid_angles[cell]
+    n = len(basis)
+    for C in (3, 1):
+        enc = compress.ComponentEncoder(compress.make_codec("pca", basis, 5), (100, 70), C)
+        rows, cols = np.nonzero(rng.random((70, 100)) < 0.5)
+        enc.add(rows, cols, rng.uniform(0, 0.2, (len(rows), n, C)).astype(np.float32))
+        comp = enc.finish()
+        F = comp.decode(rows, cols).astype(np.float64)
+        want = np.zeros((len(rows), len(coarse), C))
+        for i in range(n):
+            want[:, cell[i]] += F[:, i] * weight[i]
+        got = comp.pooled(cell, weight, len(coarse)).decode(rows, cols)
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError):
+        comp.pooled(cell, weight, len(coarse) + 1)

@@ -49,6 +49,15 @@ class RawComponent:
         read, not reconstructed)."""
         return self.functions[rows, cols]
 
+    def pooled(self, cell: np.ndarray, weight: np.ndarray, n_cells: int) -> "RawComponent":
+        """The functions summed over cells of the lights with weights (as
+        :meth:`lightstage.texture.compress.Component.pooled`)."""
+        H, W, n, C = self.functions.shape
+        out = np.zeros((H, W, n_cells, C), np.float32)
+        for i in range(n):
+            out[:, :, cell[i]] += self.functions[:, :, i] * np.float32(weight[i])
+        return RawComponent(out.reshape(H, W, n_cells * C), n_cells, self.colour)
+
     def relight(self, weights: np.ndarray) -> np.ndarray:
         f = self.functions
         if f.shape[-1] == 1:

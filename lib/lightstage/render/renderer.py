@@ -50,7 +50,8 @@ from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
-    CHUNK_BYTES, SLOPE_RANK, LobeCells, SlopeBank, build_slope, light_lookup,
+    CHUNK_BYTES, LOBE_CELL_DEGREES, SLOPE_CELL_DEGREES, SLOPE_RANK, LightCells, SlopeBank,
+    build_slope, light_lookup,
     reduce_operator, relight_sparse, shift_factor, sparse_specular,
 )
 from lightstage.render.usdlights import LightRig
@@ -112,8 +113,9 @@ class FaceAsset:
         self.alpha1 = self.asset.image("alpha1")[..., 0].astype(np.float64)
         self.eta = float(self.asset.view.eta)       # lightStage:eta, as the analysis chose it
         self.lut = light_lookup(self.basis)
-        #: the cells the views' specular operators are kept on (merged lights)
-        self.lobe_cells = LobeCells.of(self.basis)
+        #: the cells the views' specular operators and the slope operators are kept on
+        self.lobe_cells = LightCells.of(self.basis, LOBE_CELL_DEGREES)
+        self.slope_cells = LightCells.of(self.basis, SLOPE_CELL_DEGREES)
         #: the compression tile edge of the layers' diffuse parts (0: one basis, or raw)
         self.tile = max([getattr(layer.component("diffuse"), "tile", 0) or 0
                          for layer in self.asset.layers] + [0])
@@ -122,6 +124,7 @@ class FaceAsset:
         self._slopes: dict[int, tuple[int, np.ndarray]] = {}
         self._slope_ops: dict = {}
         self._slope_banks: dict[int, SlopeBank] = {}
+        self._pooled: dict[int, object] = {}
 
     def set_lighting(self, key, light_map: np.ndarray) -> None:
         """Invalidate the lighting caches when the light map changes."""
@@ -131,6 +134,7 @@ class FaceAsset:
         self.light_map = np.asarray(light_map, np.float64)
         self.weights = self.light_map * self.basis.solid_angles[:, None]
         self.lobe_light_map = self.lobe_cells.light_map(self.light_map)
+        self.slope_light_map = self.slope_cells.light_map(self.light_map)
         self._projected: dict = {}
         self._slopes.clear()
 
@@ -142,16 +146,18 @@ class FaceAsset:
         bank = self.slope_bank(c)
         known = self._slopes.get(c)
         if known is None or known[0] != bank.version:
-            known = (bank.version, bank.relight(self.light_map))
+            known = (bank.version, bank.relight(self.slope_light_map))
             self._slopes[c] = known
         return known[1]
 
     def slope_operator(self, c: int, tile: int):
         """Layer ``c``'s chroma-shift slope operator (:func:`.shading.chroma_slope_operator`:
         independent of the view and the lighting) on the texels it has in ``tile`` (the
-        compression tile, or :data:`GROUP_TILE` block), made once in chunks and kept
-        reduced (:func:`.shading.reduce_operator`, at most :data:`.shading.SLOPE_RANK`
-        directions a group): ``(rows, cols, [(slice, ReducedOperator)])``."""
+        compression tile, or :data:`GROUP_TILE` block), on the cells of :attr:`slope_cells`
+        from the diffuse samples pooled onto them (:meth:`pooled_diffuse`), made once in
+        chunks and kept reduced (:func:`.shading.reduce_operator`, at most
+        :data:`.shading.SLOPE_RANK` directions a group):
+        ``(rows, cols, [(slice, ReducedOperator)])``."""
         key = (c, tile)
         if key not in self._slope_ops:
             layer = self.asset.layers[c]
@@ -161,16 +167,26 @@ class FaceAsset:
             rr, cc = np.nonzero(layer.weight[r0:r0 + edge, c0:c0 + edge] > 0)
             rows, cols = rr + r0, cc + c0
             v0 = layer.view_directions[rows, cols].astype(np.float64)
-            n = len(self.basis)
+            pooled = self.pooled_diffuse(c)
+            step = max(1, CHUNK_BYTES // (24 * len(self.slope_cells)))
             ops = []
-            for sl, groups in _grouped_chunks(np.zeros(len(rows), np.int64),
-                                              max(1, CHUNK_BYTES // (24 * n))):
+            for sl, groups in _grouped_chunks(np.zeros(len(rows), np.int64), step):
                 r, q = rows[sl], cols[sl]
-                G = build_slope(layer.decode_diffuse(r, q), self.normals[r, q], v0[sl],
-                                self.alpha0[r, q], self.alpha1[r, q], self.basis, WHITE)
+                D = np.asarray(pooled.decode(r, q), np.float32)
+                G = build_slope(D, self.normals[r, q], v0[sl], self.alpha0[r, q],
+                                self.alpha1[r, q], self.slope_cells.basis, WHITE)
                 ops.append((sl, reduce_operator(G, groups, SLOPE_RANK)))
             self._slope_ops[key] = (rows, cols, ops)
         return self._slope_ops[key]
+
+    def pooled_diffuse(self, c: int):
+        """Layer ``c``'s diffuse component pooled onto :attr:`slope_cells` (each cell's mean
+        over its lights: :meth:`.compress.Component.pooled`), made once."""
+        if c not in self._pooled:
+            cells = self.slope_cells
+            self._pooled[c] = self.asset.layers[c].component("diffuse").pooled(
+                cells.cell, cells.weight, len(cells))
+        return self._pooled[c]
 
     def slope_bank(self, c: int) -> SlopeBank:
         """Every slope operator of layer ``c`` made so far, gathered into one
@@ -463,7 +479,7 @@ class Renderer:
 
     def _specular(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The specular part by the view's operator (:func:`.shading.sparse_specular`: the
-        moved lobes' entries on the merged cells of :class:`.shading.LobeCells`, relit by the
+        moved lobes' entries on the merged cells of :class:`.shading.LightCells`, relit by the
         cells' mean radiance), built from the decoded samples in chunks of
         :data:`.shading.CHUNK_BYTES` and kept in ``entry`` for the next lighting (a dome
         turn then costs one pass over the entries)."""

@@ -196,7 +196,7 @@ def specular_entries(S, bits, normal, v0, vn, L, solid, lut, eta, cells, n_cells
     ``Lbar``, ``top[t]`` the largest. ``S (T, n)`` float32: the specular samples seen from
     ``v0``; ``bits (T, ceil(n / 32))`` uint32: the packed shadow maps (light ``p`` lit where
     bit ``p % 32`` of word ``p // 32`` is set); ``cells (n,)`` int32: the cell (of
-    ``n_cells``) each light's weight goes to (:class:`LobeCells`; ``arange(n)``: the lights
+    ``n_cells``) each light's weight goes to (:class:`LightCells`; ``arange(n)``: the lights
     themselves); ``cell``, ``weight`` ``(T, n)`` int32 / float32, ``count (T,)`` int32 and
     ``top (T,)`` float32, written. Only the samples with ``S > 0`` are visited: gathered,
     moved by :func:`_moved_lobe` (vectorised), their lights looked up, the shadowed ones
@@ -335,26 +335,36 @@ class SparseOperator:
 BLOCK = 256
 
 
-#: The widest a cell of the lights a moved specular lobe is kept on may be (degrees of
-#: ``theta``; :class:`LobeCells`): the paper's 64 x 32 grid is kept with its cells merged
-#: 2 x 2 (11.25 degrees), a 32 x 16 grid as it is.
+#: The widest (degrees of ``theta``) a cell of the lights may be that a view's specular
+#: operator is kept on (:class:`LightCells`): the paper's 64 x 32 grid with its cells merged
+#: 2 x 2 (11.25 degrees), a 32 x 16 grid as it is. Skin's lobe spans some 330 of the paper's
+#: 2048 lights, so a cell holds a part of it; the lobe's weights, moved light by light (the
+#: shadow maps read at each light), are summed per cell: a third of the entries to relight
+#: and keep. Against the simulator's own specular at a new view
+#: (tests/render/test_sparse_specular.py) the merged operator is as close as the lights' own
+#: under a sky and closer under a sun: the change of variables lands a texel's samples
+#: unevenly on the lights (some get two, some none), which a cell averages out. Cells of
+#: 4 x 4 lights (22.5 degrees) let a sun leak past shadow edges.
 LOBE_CELL_DEGREES = 12.0
+#: The same for the chroma-shift slope operators (:func:`chroma_slope_operator`), made from
+#: the diffuse samples pooled onto the cells (:meth:`lightstage.texture.compress.Component.pooled`:
+#: ``G`` is of degree 1 in ``D``, so the pooled samples give each cell's slope but for the
+#: change of chromaticity and ``cos theta_i`` within it): the paper's grid merged 4 x 4
+#: (22.5 degrees, 128 cells), a sixteenth of the decoding and of the operator to reduce.
+#: The slopes are smooth in the light and scaled by the small :func:`shift_factor`; reduced,
+#: their error against the dense slopes on the lights is of the order of the reduction on
+#: the lights' own (tests/render/test_view_operator.py), and the renders against the
+#: simulator's direct integration are as close or closer (README, "New views").
+SLOPE_CELL_DEGREES = 24.0
 
 
 @dataclass(frozen=True)
-class LobeCells:
-    """The cells a view's specular operator is kept on: the light basis's grid with blocks
-    of ``factor x factor`` lights merged (:meth:`.LightBasis.merged`) while a merged cell
-    stays within :data:`LOBE_CELL_DEGREES` (the lights themselves for a scattered set).
-
-    Skin's lobe spans some 330 of the paper's 2048 lights, so a merged cell holds only a
-    part of it, and the lobe's weights, moved light by light (the shadow maps read at each
-    light), are summed per cell: a quarter of the entries to relight and keep. Against the
-    simulator's own specular at a new view (tests/render/test_sparse_specular.py) the merged
-    operator is as close as the lights' under a sky and closer under a sun: the change of
-    variables lands the samples of a texel unevenly on the lights (some get two, some
-    none), which a merged cell averages out. Blocks of 4 x 4 (22.5 degrees) let a sun leak
-    past shadow edges.
+class LightCells:
+    """Cells of the light basis that an operator on the lighting is kept on: the grid with
+    blocks of ``factor x factor`` lights merged (:meth:`.LightBasis.merged`, the largest
+    power of two whose cells stay within the degrees asked for; the lights themselves for a
+    scattered set). An operator on the cells is relit by the cells' mean radiance
+    (:meth:`light_map`).
 
     cell:    ``(n,)`` int32 the cell of each light
     weight:  ``(n,)`` each light's share of its cell's solid angle
@@ -366,9 +376,9 @@ class LobeCells:
     basis: LightBasis
 
     @classmethod
-    def of(cls, basis: LightBasis, max_degrees: float = LOBE_CELL_DEGREES) -> "LobeCells":
-        """The merged grid of ``basis`` (the largest power-of-two block within
-        ``max_degrees``)."""
+    def of(cls, basis: LightBasis, max_degrees: float) -> "LightCells":
+        """The merged grid of ``basis`` whose cells span at most ``max_degrees`` of
+        ``theta`` (e.g. :data:`LOBE_CELL_DEGREES`, :data:`SLOPE_CELL_DEGREES`)."""
         factor = 1
         if basis.grid:
             n_theta, n_phi = basis.grid
@@ -390,13 +400,13 @@ class LobeCells:
 
 
 def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
-                    lut: np.ndarray | None = None, cells: LobeCells | None = None
+                    lut: np.ndarray | None = None, cells: LightCells | None = None
                     ) -> SparseOperator:
     """The :class:`SparseOperator` of the specular part of texels seen from ``vn``
     (:func:`specular_entries`, then coded): ``S (T, n)`` the specular samples seen from
     ``v0``, ``bits (T, ceil(n / 32))`` their packed shadow maps
     (:func:`lightstage.texture.compress.pack_shadow_bits`; None: all lit); ``cells``: the
-    cells it is kept on (:class:`LobeCells`, relit by its :meth:`LobeCells.light_map`;
+    cells it is kept on (:class:`LightCells`, relit by its :meth:`LightCells.light_map`;
     None: the lights themselves)."""
     T, n = len(S), len(basis)
     cell_of = np.arange(n, dtype=np.int32) if cells is None else cells.cell

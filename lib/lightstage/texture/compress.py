@@ -413,6 +413,29 @@ class Component:
         result[order] = out
         return result
 
+    def pooled(self, cell: np.ndarray, weight: np.ndarray, n_cells: int) -> "Component":
+        """The component over cells of the lights, light ``i`` in cell ``cell[i]`` (every
+        cell holding one at least) with weight ``weight[i]``: each tile's bases and mean
+        summed over a cell's lights with their weights, so that :meth:`decode` gives
+        ``sum_i weight_i f_i`` per cell (a cell's mean where the weights are the lights'
+        shares of its solid angle) for a ``K x n_cells`` product a texel. The coefficients
+        are shared, not copied."""
+        cell = np.asarray(cell)
+        order = np.argsort(cell, kind="stable")
+        starts = np.flatnonzero(np.r_[True, np.diff(cell[order]) != 0])
+        if len(starts) != n_cells or (len(cell) and cell[order[-1]] != n_cells - 1):
+            raise ValueError(f"{n_cells} cells, but the lights fill {len(starts)}")
+        w = np.asarray(weight, np.float32)[order, None]
+
+        def pool(values: np.ndarray) -> np.ndarray:          # (..., n, C) -> (..., cells, C)
+            out = np.zeros(values.shape[:-2] + (n_cells, values.shape[-1]), np.float32)
+            for t in self.used_tiles():                      # tile by tile: small temporaries
+                out[t] = np.add.reduceat(values[t][..., order, :] * w, starts, axis=-2)
+            return out
+
+        return Component(self.coefficients, pool(self.bases),
+                         None if self.mean is None else pool(self.mean), self.tile, self.colour)
+
     def project(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The eq. 4 weights ``(L, n, 3)`` projected onto every tile's bases and mean:
         ``P (T, K, L, 3)`` with ``P[t, j, l, c] = B_t,j(., c) . w_l(., c)`` (for a one-channel
