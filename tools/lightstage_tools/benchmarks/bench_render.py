@@ -194,6 +194,61 @@ def capture_camera_psnr(field_path, asset_path, work: Path, cameras=None) -> dic
     return out
 
 
+def new_view_truth_psnr(asset: Path, capture: Path, size=(160, 120), azimuths=(0.0, 50.0),
+                        samples: int = 8192, report=None) -> dict:
+    """New views of ``asset`` (published from the simulated ``capture``, whose ``truth/``
+    holds the scene) against the simulator's direct integration of the environment at that
+    view (:func:`lightstage.simulate.truth.render_environment`, ``samples`` directions a
+    pixel), in dB over the head without its 1-pixel rim, under the two shipped maps, at
+    each of ``azimuths`` (the simulator's cameras sit at -30 and 30: 0 is between them, 50
+    outside): ``{(environment, azimuth): dB}``."""
+    import cv2
+    import numpy as np
+    from lightstage.asset import plugin_path
+    plugin_path.register()
+    from pxr import Sdf, Usd, UsdGeom, UsdLux
+    from lightstage.core.metrics import psnr
+    from lightstage.relight import environment
+    from lightstage.render.renderer import Renderer
+    from lightstage.render.scene import SceneReader
+    from lightstage.render.usdcamera import define_camera
+    from lightstage.simulate.render import sample_camera
+    from lightstage.simulate.scene import HEAD, Scene, SceneDescription
+    from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
+    from lightstage.simulate.truth import render_environment
+    scene = Scene(SceneDescription.from_json(capture / "truth" / "scene.json"),
+                  base_dir=capture / "truth")
+    maps = sorted(Path(str(resources.files("lightstage") / "data" / "envmaps")).glob("*.hdr"))
+    renderer = Renderer()
+    out = {}
+    for path in maps:
+        env = environment.load(str(path))
+        for az in azimuths:
+            cam = make_camera(CameraPlacement("new", az, 0.0), SimulationOptions(out=None,
+                                                                                 size=size))
+            stage = Usd.Stage.CreateInMemory()
+            UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+            UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+            stage.DefinePrim("/face").GetReferences().AddReference(str(asset))
+            define_camera(stage, "/cam", cam)
+            dome = UsdLux.DomeLight.Define(stage, "/dome")
+            dome.CreateTextureFileAttr(Sdf.AssetPath(str(path)))
+            dome.CreateTextureFormatAttr("latlong")
+            reader = SceneReader(stage)
+            got = renderer.render(reader.items(), reader.camera("/cam", resolution=size)).rgb
+            s = sample_camera(scene, cam)
+            truth = render_environment(scene, s, env.rotated_image(), samples=samples).total
+            head = s.to_image((s.part == HEAD).astype(np.float32)) > 0
+            head = cv2.erode(head.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            out[(path.stem, az)] = value = psnr(got, truth, head)
+            print(f"new view at azimuth {az:g} under {path.stem} vs direct integration: "
+                  f"{value:.2f} dB", flush=True)
+            if report is not None:
+                report.add(f"new view (azimuth {az:g}) vs direct integration, {path.stem}",
+                           value, "dB", f"{size[0]}x{size[1]}, {samples} samples a pixel")
+    return out
+
+
 if __name__ == "__main__":
     import argparse
     import sys
@@ -205,8 +260,15 @@ if __name__ == "__main__":
     parser.add_argument("--new-views", type=Path, metavar="ASSET", help="print only the "
                         "new-view rows, of this asset")
     parser.add_argument("--azimuth", type=float, default=0.0, help="of the first new view")
+    parser.add_argument("--truth", type=Path, metavar="CAPTURE", help="with --new-views: "
+                        "print the new views against the simulator's direct integration "
+                        "instead (CAPTURE: the simulated capture the asset was published from)")
     args = parser.parse_args()
     log.configure(-1)
+    if args.new_views and args.truth:
+        new_view_truth_psnr(args.new_views, args.truth,
+                            tuple(int(x) for x in args.size.split("x")))
+        sys.exit(0)
     if args.new_views:
         from lightstage_tools.bench import Report
         new_view_figures(args.new_views, Report(), args.azimuth)
