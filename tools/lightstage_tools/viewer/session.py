@@ -264,10 +264,20 @@ class Frame:
 
     rgb: np.ndarray
     alpha: np.ndarray
-    shown: np.ndarray
     rgba: np.ndarray
     lightmap_rgba: np.ndarray
     timings: dict = field(default_factory=dict)
+
+    @property
+    def shown(self) -> np.ndarray:
+        """The display image as floats in [0, 1] ``(H, W, 3)``: the 8-bit codes over 255."""
+        return self.rgba[..., :3] / np.float32(255)
+
+
+def _packed(rgb: np.ndarray) -> np.ndarray:
+    """8-bit ``rgb (m, 3)`` as little-endian RGBA words ``(m,)`` uint32, alpha 255."""
+    rgb = rgb.astype(np.uint32)
+    return rgb[:, 0] | (rgb[:, 1] << 8) | (rgb[:, 2] << 16) | np.uint32(0xFF000000)
 
 
 def impulse_lights(basis, index: int, world_from_asset: np.ndarray):
@@ -523,21 +533,21 @@ class ViewSession:
             result = self.renderer.render(items, camera, COMPONENTS[state.components],
                                           state.output)
             t3 = time.perf_counter()
-            shown, rgba = self._display(result.rgb, result.alpha, state)
+            rgba = self._display(result.rgb, result.alpha, state)
             lightmap = self._lightmap(items.lights, state)
             t4 = time.perf_counter()
         ms = lambda a, b: round(1e3 * (b - a), 2)  # noqa: E731
-        return Frame(result.rgb, result.alpha, shown, rgba, lightmap,
+        return Frame(result.rgb, result.alpha, rgba, lightmap,
                      {"wait": ms(t0, t1), "stage": ms(t1, t2), "render": ms(t2, t3),
                       "display": ms(t3, t4), "total": ms(t1, t4)})
 
-    def _display(self, rgb: np.ndarray, alpha: np.ndarray, state: ViewState
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """The display image (float in [0, 1]) and its 8-bit RGBA: OCIO's display transform of
-        the chosen display, view and looks as 8-bit codes (``colour.display_8bit``, the very
-        codes ``lightstage render --display`` writes; ``shown`` is them over 255); normals as
-        data (``0.5 + 0.5 n``, black where no surface). The transform works per pixel, so it
-        runs on the surface's pixels, and once for the empty background."""
+    def _display(self, rgb: np.ndarray, alpha: np.ndarray, state: ViewState) -> np.ndarray:
+        """The display image's 8-bit RGBA ``(H, W, 4)``: OCIO's display transform of the
+        chosen display, view and looks as 8-bit codes (``colour.display_8bit``, the very
+        codes ``lightstage render --display`` writes); normals as data (``0.5 + 0.5 n``,
+        black where no surface). The transform works per pixel, so it runs on the surface's
+        pixels, and once for the empty background; the pixels are written as packed 32-bit
+        words (one store a pixel)."""
         H, W = alpha.shape
         hit = np.flatnonzero(alpha.ravel() > 0)
         flat = rgb.reshape(-1, 3)
@@ -551,11 +561,10 @@ class ViewSession:
             background = transform(np.zeros((1, 3), np.float32))[0]
             values = transform(flat[hit])
         rgba = np.empty((H * W, 4), np.uint8)
-        rgba[:, :3] = background
-        rgba[hit, :3] = values
-        rgba[:, 3] = 255
-        shown = rgba[:, :3] / np.float32(255)
-        return shown.reshape(H, W, 3), rgba.reshape(H, W, 4)
+        words = rgba.view("<u4").reshape(-1)           # byte 0 red ... byte 3 alpha
+        words[:] = _packed(background[None])[0]
+        words[hit] = _packed(values)
+        return rgba.reshape(H, W, 4)
 
     def _lightmap(self, lights, state: ViewState) -> np.ndarray:
         """The filtered light map of ``lights`` on the asset's basis (rows phi from the top,
