@@ -60,9 +60,14 @@ class DomeItem:
     env: Environment                     # the texture's radiance, as read
     world_from_dome: np.ndarray          # 3x3 rotation, stage frame from the dome's frame
     scale: np.ndarray = field(default_factory=lambda: np.ones(3))  # colour x intensity x 2^EV
+    #: the texture's light map on the last basis asked for (the render and the viewer's
+    #: light-map picture ask for the same one)
+    _projected: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def light_map(self, basis: LightBasis) -> np.ndarray:
-        return self._texture_light_map(basis) * self.scale
+        if self._projected is None or not _same_basis(self._projected[0], basis):
+            self._projected = (basis, self._texture_light_map(basis))
+        return self._projected[1] * self.scale
 
     def _texture_light_map(self, basis: LightBasis) -> np.ndarray:
         R = self.world_from_dome
@@ -77,6 +82,11 @@ class DomeItem:
         img = self.env.radiance_at(dirs @ R)                   # dome frame: R^T w
         small = environment.resample_latlong(img.astype(np.float32), w, h)
         return environment.project(environment.from_array(small, self.env.color_space), basis)
+
+
+def _same_basis(a: LightBasis, b: LightBasis) -> bool:
+    return a is b or (len(a) == len(b) and np.array_equal(a.directions, b.directions)
+                      and np.array_equal(a.solid_angles, b.solid_angles))
 
 
 @dataclass
