@@ -51,14 +51,15 @@ from lightstage.core.skin import WHITE
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
     CHUNK_BYTES, LOBE_CELL_DEGREES, SLOPE_CELL_DEGREES, SLOPE_RANK, LightCells, SlopeBank,
-    build_slope, light_lookup,
-    reduce_operator, relight_sparse, shift_factor, sparse_specular,
+    blend_resynthesized, blend_source, build_slope, entry_sums, light_lookup, reduce_operator,
+    shift_factor, sparse_specular,
 )
 from lightstage.render.usdlights import LightRig
 from lightstage.texture.space import texel_taps
 
 log = get_logger(__name__)
 
+_WHITE = np.asarray(WHITE, np.float64)
 #: Keeps the view-dependent blend finite at a capture camera's own view.
 BLEND_EPSILON = 1e-6
 #: A layer whose share of a texel's blend is below this is left out there (the others'
@@ -207,11 +208,11 @@ class FaceAsset:
         """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
         coefficients: the weights lit onto each tile's bases once per lighting, then ``k``
         multiply-adds a texel and channel from its 8-bit codes, both cores:
-        :mod:`lightstage.asset.relight_kernel`): ``(m, 3)``."""
+        :mod:`lightstage.asset.relight_kernel`): ``(m, 3)`` float32."""
         layer = self.asset.layers[c]
         comp = layer.component(which)
         if comp is None:
-            return np.zeros((len(rows), 3))
+            return np.zeros((len(rows), 3), np.float32)
         key = (c, which)
         coded = layer.coded(which)
         if key not in self._projected:
@@ -219,8 +220,9 @@ class FaceAsset:
                                     else coded.lit(self.weights[None].astype(np.float32)))
         lit = self._projected[key]
         if lit is None:                             # stored uncompressed
-            return comp.relight(self.weights[None])[0][rows, cols].astype(np.float64)
-        return coded.relight(lit, rows, cols)[0].astype(np.float64)
+            return np.ascontiguousarray(comp.relight(self.weights[None])[0][rows, cols],
+                                        np.float32)
+        return coded.relight(lit, rows, cols)[0]
 
 
 @contextmanager
@@ -447,35 +449,27 @@ class Renderer:
             cache["texels"] = self._texel_view(fa, M, camera, rows, cols)
         plan, has_any = cache["texels"]
         total = np.zeros((len(rows), 3))
-        for entry in plan:
-            c, same = entry["c"], entry["same"]
-            own = other = None
-            if len(entry["rs"]):                     # seen from its own camera
-                own = sum(fa.relit_source(c, which, entry["rs"], entry["qs"])
-                          for which in components)
-            if entry["other"] is not None:
+        use_d, use_s = "diffuse" in components, "specular" in components
+        for entry in plan if use_d or use_s else ():
+            c, same, has, share = entry["c"], entry["same"], entry["has"], entry["share"][:, 0]
+            if "own" not in entry:                   # each kind's place in the entry's texels
+                entry["own"] = (has[same], share[same]) if len(entry["rs"]) else None
+                entry["moved"] = (has[~same], share[~same]) if entry["other"] is not None else None
+            if entry["own"] is not None:             # seen from its own camera: eq. 4
+                d = fa.relit_source(c, "diffuse", entry["rs"], entry["qs"]) if use_d else None
+                sp = fa.relit_source(c, "specular", entry["rs"], entry["qs"]) if use_s else None
+                blend_source(total, *entry["own"], sp if d is None else d,
+                             d if sp is None else sp, use_d, use_s)
+            if entry["moved"] is not None:           # from another view: resynthesised
                 ro, qo = entry["other"][:2]
-                other = self._resynthesized(fa, entry, components)
-                if "diffuse" in components:          # the base, from the coefficients
-                    other += fa.relit_source(c, "diffuse", ro, qo)
-            if own is None or other is None:         # one kind only: no masks
-                value = own if other is None else other
-            else:
-                value = np.empty((len(same), 3))
-                value[same], value[~same] = own, other
-            total[entry["has"]] += entry["share"] * value
+                sp = self._specular(fa, entry) if use_s else None
+                base = fa.relit_source(c, "diffuse", ro, qo) if use_d else sp
+                slopes, at = self._slope(fa, entry) if use_d else (np.zeros((1, 3)), None)
+                blend_resynthesized(total, *entry["moved"], base, base if sp is None else sp,
+                                    _WHITE, entry["shift"][:, 0], slopes,
+                                    np.zeros(len(ro), np.int32) if at is None else at,
+                                    use_d, use_s)
         return total, has_any
-
-
-    def _resynthesized(self, fa: FaceAsset, entry: dict, components) -> np.ndarray:
-        """A layer's texels seen from a view other than its camera's, relit under the
-        asset's lighting without the diffuse base (which comes from the coefficients): the
-        moved specular lobe (eq. 9) and the chroma shift (eqs. 6-7), ``(m, 3)`` float64."""
-        out = (self._specular(fa, entry) if "specular" in components
-               else np.zeros((len(entry["other"][0]), 3)))
-        if "diffuse" in components:
-            out += entry["shift"] * self._slope(fa, entry)
-        return out
 
     def _specular(self, fa: FaceAsset, entry: dict) -> np.ndarray:
         """The specular part by the view's operator (:func:`.shading.sparse_specular`: the
@@ -495,16 +489,16 @@ class Renderer:
                 ops.append((sl, sparse_specular(S, bits, no[sl], v0o[sl], vno[sl], fa.basis,
                                                 fa.eta, fa.lut, fa.lobe_cells)))
             entry["specular_op"] = ops
-        out = np.empty((len(entry["other"][0]), 3))
+        out = np.empty((len(entry["other"][0]), 3), np.float32)
         for sl, op in entry["specular_op"]:
-            out[sl] = relight_sparse(op, fa.lobe_light_map)
+            entry_sums(op, fa.lobe_light_map, out[sl])
         return out
 
-    def _slope(self, fa: FaceAsset, entry: dict) -> np.ndarray:
-        """The chroma-shift slopes of the entry's texels under the asset's lighting, from the
-        layer's slope bank relit once per lighting (:meth:`FaceAsset.slopes`: they do not
-        depend on the view); the slope operators of tiles not in the bank yet are made
-        first (once: :meth:`FaceAsset.slope_operator`). The texels' places in the bank are
+    def _slope(self, fa: FaceAsset, entry: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The chroma-shift slopes of the layer's bank under the asset's lighting, relit once
+        per lighting (:meth:`FaceAsset.slopes`: they do not depend on the view), and the
+        places of the entry's texels in it ``(m,)``; the slope operators of tiles not in the
+        bank yet are made first (once: :meth:`FaceAsset.slope_operator`). The places are
         kept in ``entry`` while the bank stands."""
         c, (ro, qo) = entry["c"], entry["other"][:2]
         bank = fa.slope_bank(c)
@@ -516,8 +510,8 @@ class Renderer:
                     fa.slope_operator(c, int(tile))
                 bank = fa.slope_bank(c)
                 at = bank.position[ro, qo]
-            entry["slope_at"] = (bank.version, at)
-        return fa.slopes(c)[entry["slope_at"][1]]
+            entry["slope_at"] = (bank.version, np.ascontiguousarray(at, np.int32))
+        return fa.slopes(c), entry["slope_at"][1]
 
 
 def _kept_bytes(view: dict) -> int:

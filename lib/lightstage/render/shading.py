@@ -449,14 +449,56 @@ def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
                           joined(scales, np.float32), n_cells)
 
 
-def relight_sparse(op: SparseOperator, light_map: np.ndarray, s_rgb=None) -> np.ndarray:
-    """``(T, 3)`` float64: ``s_c sum_p op[t, p] Lbar[p, c]`` under one light map
-    ``Lbar (n, 3)`` (a pass over the entries, both cores)."""
+def entry_sums(op: SparseOperator, light_map: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out (T, 3)`` float32 (contiguous, written and returned) ``= sum_p op[t, p]
+    Lbar[p, c]`` under one light map ``Lbar (n, 3)``, the light's colour left out (a pass
+    over the entries, both cores)."""
     lm = np.ascontiguousarray(np.asarray(light_map, np.float32).reshape(op.n, 3))
-    out = np.empty((len(op), 3), np.float32)
     if len(op):
         _relight_entries(op.start, op.index, op.code, op.scale, lm, out)
+    return out
+
+
+def relight_sparse(op: SparseOperator, light_map: np.ndarray, s_rgb=None) -> np.ndarray:
+    """``(T, 3)`` float64: ``s_c sum_p op[t, p] Lbar[p, c]`` under one light map
+    ``Lbar (n, 3)`` (:func:`entry_sums`)."""
+    out = entry_sums(op, light_map, np.empty((len(op), 3), np.float32))
     return out.astype(np.float64) * np.asarray(WHITE if s_rgb is None else s_rgb, np.float64)
+
+
+@numba.njit(parallel=True, cache=True, error_model="numpy")
+def blend_source(total, index, share, diffuse, specular, use_diffuse, use_specular):
+    """``total[index[i]] += share[i] (diffuse[i] + specular[i])`` (the parts used): a
+    layer's texels seen from its own camera added into the blend (4.5) with their shares;
+    ``index`` holds each texel once."""
+    for i in numba.prange(len(index)):
+        t, w = index[i], share[i]
+        for c in range(3):
+            v = 0.0
+            if use_diffuse:
+                v += diffuse[i, c]
+            if use_specular:
+                v += specular[i, c]
+            total[t, c] += w * v
+
+
+@numba.njit(parallel=True, cache=True, error_model="numpy")
+def blend_resynthesized(total, index, share, base, specular, s_rgb, shift, slopes, at,
+                        use_diffuse, use_specular):
+    """``total[index[i]] += share[i] (base[i] + shift[i] slopes[at[i]] + s_rgb
+    specular[i])`` (the diffuse or specular parts used): a layer's texels seen from another
+    view, resynthesised (the module doc: the diffuse base and its chroma shift, the moved
+    lobe's sums), added into the blend (4.5) with their shares; ``index`` holds each texel
+    once."""
+    for i in numba.prange(len(index)):
+        t, w = index[i], share[i]
+        for c in range(3):
+            v = 0.0
+            if use_diffuse:
+                v += base[i, c] + shift[i] * slopes[at[i], c]
+            if use_specular:
+                v += s_rgb[c] * specular[i, c]
+            total[t, c] += w * v
 
 
 def shift_factor(normal, v0, vn, alpha0, alpha1) -> np.ndarray:
