@@ -113,7 +113,7 @@ class FaceAsset:
         self.alpha0 = self.asset.image("alpha0")[..., 0].astype(np.float64)
         self.alpha1 = self.asset.image("alpha1")[..., 0].astype(np.float64)
         self.eta = float(self.asset.view.eta)       # lightStage:eta, as the analysis chose it
-        self.lut = light_lookup(self.basis)
+        self.lut = _read_layers(self.asset.layers, lambda: light_lookup(self.basis))
         #: the cells the views' specular operators and the slope operators are kept on
         self.lobe_cells = LightCells.of(self.basis, LOBE_CELL_DEGREES)
         self.slope_cells = LightCells.of(self.basis, SLOPE_CELL_DEGREES)
@@ -512,6 +512,32 @@ class Renderer:
                 at = bank.position[ro, qo]
             entry["slope_at"] = (bank.version, np.ascontiguousarray(at, np.int32))
         return fa.slopes(c), entry["slope_at"][1]
+
+
+#: Threads that read an asset's layer files at once (OpenImageIO's decoding and zlib let
+#: go of the GIL: two threads halve the reading of a paper-size asset's coefficients).
+READ_THREADS = 4
+
+
+def _read_layers(layers, also):
+    """Read what the renderer needs of every layer (its components, shadow maps, view
+    directions and weights, each kept by the layer) on :data:`READ_THREADS` threads, while
+    ``also()`` runs on this one; returns what ``also`` returns. A file's error is raised
+    as it would be read alone."""
+    from concurrent.futures import ThreadPoolExecutor
+    jobs = [(layer, what) for layer in layers
+            for what in ("diffuse", "specular", "shadow_bits", "view_directions", "weight")]
+
+    def read(job):
+        layer, what = job
+        return layer.component(what) if what in ("diffuse", "specular") else getattr(layer, what)
+
+    with ThreadPoolExecutor(min(READ_THREADS, max(1, len(jobs)))) as pool:
+        pending = [pool.submit(read, job) for job in jobs]
+        out = also()
+        for f in pending:
+            f.result()
+    return out
 
 
 def _kept_bytes(view: dict) -> int:
