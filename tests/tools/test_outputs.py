@@ -290,3 +290,25 @@ def test_a_killed_relight_leaves_the_old_image_and_the_next_run_no_temporary(wor
     assert temporaries(work)
     assert cli.main(argv) == 0
     assert temporaries(work) == [] and out.read_bytes() == old
+
+
+def test_a_command_imports_only_its_own_module():
+    """`lightstage render ...` builds only the render subcommand's parser: the other
+    commands' modules (publish, pipeline, ...) are not imported; with no command named, every
+    subcommand is listed."""
+    code = textwrap.dedent("""
+        import sys
+        from lightstage_tools import cli
+        parser = cli.build_parser(cli._command_named(["-q", "render", "x.usda"]))
+        loaded = sorted(m for m in sys.modules if m.startswith("lightstage_tools.")
+                        and m.endswith("_cmd"))
+        print(" ".join(loaded))
+        """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["lightstage_tools.render_cmd"]
+    assert cli._command_named(["-v", "nosuch"]) is None
+    full = cli.build_parser()
+    commands = full._subparsers._group_actions[0].choices
+    assert set(commands) == set(cli.COMMANDS)

@@ -36,7 +36,9 @@ def _plugin_path() -> None:
     plugin_path.register()
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand, or of ``only`` that one (its module alone imported:
+    a command's start does not pay for the others' imports)."""
     parser = argparse.ArgumentParser(
         prog="lightstage",
         description="Relightable, publishable USD assets from light-stage captures of a face "
@@ -45,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, module_name in COMMANDS.items():
+        if only is not None and name != only:
+            continue
         module = importlib.import_module(f"lightstage_tools.{module_name}")
         doc = (module.__doc__ or "").strip()
         p = sub.add_parser(name, help=doc.splitlines()[0] if doc else None, description=doc,
@@ -71,9 +75,16 @@ def _join_negative_values(argv: list[str]) -> list[str]:
     return out
 
 
+def _command_named(argv: list[str]) -> str | None:
+    """The subcommand ``argv`` names (its first word that is not an option), if known."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in COMMANDS else None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else argv))
+    argv = _join_negative_values(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_command_named(argv))
+    args = parser.parse_args(argv)
     log.configure(-1 if args.quiet else args.verbose)
     try:
         _plugin_path()

@@ -76,7 +76,7 @@ class LightBasis:
     def nearest(self, w: np.ndarray) -> np.ndarray:
         """Index of the light nearest to each unit vector ``w (..., 3)``."""
         w = np.asarray(w, dtype=np.float64)
-        _, idx = self._tree.query(w.reshape(-1, 3))
+        _, idx = self._tree.query(w.reshape(-1, 3), workers=-1)
         return idx.reshape(w.shape[:-1])
 
     def neighbours(self, k: int) -> tuple[np.ndarray, np.ndarray]:

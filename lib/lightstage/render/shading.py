@@ -62,8 +62,10 @@ from lightstage.core.brdf_jit import fresnel, vgroove_g
 from lightstage.core.skin import WHITE
 from lightstage.texture.compress import pack_shadow_bits, principal_axes
 
-#: Cells per side of the octahedral direction -> light table (about 1.2e-5 sr a cell).
-LUT_WIDTH = 1024
+#: Cells per side of the octahedral direction -> light table (about 2e-5 sr a cell: on the
+#: paper's grid 97% of looked-up lights are the nearest, the others within 0.41 degrees of
+#: it; tests/render/test_render_shading.py).
+LUT_WIDTH = 768
 #: Rows of the table looked up together (:func:`light_lookup`).
 LUT_BAND = 64
 
