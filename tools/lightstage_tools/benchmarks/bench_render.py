@@ -27,7 +27,9 @@ def run(work: Path, report):
     from .bench_view import asset_size, prepared_asset
     size = asset_size()
     report.add("asset", f"published from 2 cameras x {size[0]}x{size[1]} x 2048 lights", "")
-    new_view_figures(prepared_asset(work.parent / "compress", size), report)
+    asset = prepared_asset(work.parent / "compress", size)
+    new_view_figures(asset, report)
+    cold_render_figures(asset, work / "cold", report)
     from .bench_compress import PAPER_SIZE
     capture_camera(work.parent / "compress", report)
     capture_camera(work.parent / "compress", report, size=PAPER_SIZE)
@@ -89,6 +91,63 @@ def new_view_figures(asset: Path, report, azimuth: float = 0.0) -> None:
                f"largest stated group error {max([op.error for op in slope] + [0.0]):.3f} "
                "(relative Frobenius)")
     report.add("peak resident size of the process", peak_rss_mib(), "MiB", "aim <= 4096")
+
+
+def cold_render_figures(asset: Path, work: Path, report, frames: int = 4) -> dict:
+    """`lightstage render` as a farm runs it, one process a job, of a new view of ``asset`` at
+    720 x 480 (azimuth 0, between the cameras) under the first shipped map: the seconds of a
+    one-frame process (start, imports, asset read, first frame, EXR written) and of a
+    ``frames``-frame sequence (the camera turning 2 degrees a frame), whose frames after the
+    first cost ``(sequence - one frame) / (frames - 1)`` each; and the processes' peak resident
+    size. The stages are written under ``work``."""
+    import os
+    import resource
+    import subprocess
+    import sys
+    from lightstage.asset import plugin_path
+    plugin_path.register()
+    from pxr import Sdf, Usd, UsdGeom, UsdLux
+    from lightstage.render.usdcamera import define_camera
+    from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
+    work.mkdir(parents=True, exist_ok=True)
+    env = str(resources.files("lightstage") / "data" / "envmaps" / "royal_esplanade_1k.hdr")
+    opts = SimulationOptions(out=None, size=RES)
+
+    def shot(name: str, n: int) -> Path:
+        path = work / name
+        stage = Usd.Stage.CreateNew(str(path)) if not path.exists() else Usd.Stage.Open(str(path))
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        stage.DefinePrim("/face").GetReferences().SetReferences([Sdf.Reference(str(asset))])
+        for f in range(1, n + 1):
+            define_camera(stage, "/cam", make_camera(CameraPlacement("c", 2.0 * (f - 1), 0.0),
+                                                     opts), time=f if n > 1 else None)
+        dome = UsdLux.DomeLight.Define(stage, "/dome")
+        dome.CreateTextureFileAttr(Sdf.AssetPath(env))
+        stage.GetRootLayer().Save()
+        return path
+
+    def run(stage: Path, out: Path, *extra) -> float:
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "lightstage_tools.cli", "-q", "render",
+                            str(stage), "--camera", "/cam", "--res", f"{RES[0]}x{RES[1]}",
+                            "--out", str(out), *extra], capture_output=True, text=True,
+                           env=os.environ.copy())
+        if r.returncode:
+            raise RuntimeError(r.stderr)
+        return time.perf_counter() - t0
+
+    one = run(shot("cold_one.usda", 1), work / "cold_one.exr")
+    seq = run(shot("cold_sequence.usda", frames), work / "cold_seq.exr", "--frames",
+              f"1:{frames}")
+    further = (seq - one) / (frames - 1)
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    report.add("`lightstage render` of one new-view frame, cold process", one, "s",
+               "aim <= 3 s")
+    report.add(f"each further frame of a {frames}-frame sequence (2 degrees a frame)", further,
+               "s", "aim <= 1 s")
+    report.add("peak resident size of the render processes", peak, "MiB", "")
+    return {"one": one, "further": further, "peak": peak}
 
 
 def kept_operators(renderer) -> tuple[list, list]:
@@ -271,7 +330,9 @@ if __name__ == "__main__":
         sys.exit(0)
     if args.new_views:
         from lightstage_tools.bench import Report
-        new_view_figures(args.new_views, Report(), args.azimuth)
+        report = Report()
+        new_view_figures(args.new_views, report, args.azimuth)
+        cold_render_figures(args.new_views, args.out.parent / "render" / "cold", report)
         sys.exit(0)
     args.out.mkdir(parents=True, exist_ok=True)
     capture_camera(args.out, size=tuple(int(x) for x in args.size.split("x")))
