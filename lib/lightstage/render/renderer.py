@@ -62,10 +62,13 @@ log = get_logger(__name__)
 _WHITE = np.asarray(WHITE, np.float64)
 #: Keeps the view-dependent blend finite at a capture camera's own view.
 BLEND_EPSILON = 1e-6
-#: A layer whose share of a texel's blend is below this is left out there (the others'
-#: shares renormalised): at a capture camera the other layers' shares are ~1e-6, and
-#: resynthesising them would cost most of a relight for no visible change.
-MIN_SHARE = 1e-4
+#: A layer's share of a texel's blend is lowered by this fraction of the texel's largest
+#: share (and left out where that leaves none), the rest renormalised: the weights stay
+#: continuous over the surface (no seam), and a layer seen from far off, whose resynthesis
+#: costs as much as the near one's for a few percent of the blend, is not resynthesised
+#: there. At a capture camera the other layers' shares are ~1e-6; at an orbit view near one
+#: camera the far layer's median share was 0.08.
+BLEND_FLOOR = 0.15
 #: Texels seen within this angle of a layer's own camera (cosine) are relit straight from the
 #: compressed coefficients: resynthesis for the source view is the identity.
 SAME_VIEW_COS = np.cos(1e-3)
@@ -403,7 +406,7 @@ class Renderer:
             views.append(v0)
         wsum = weights.sum(0)
         share = weights / np.maximum(wsum, 1e-30)
-        share = np.where(share > MIN_SHARE, share, 0.0)
+        share = np.maximum(share - BLEND_FLOOR * share.max(0), 0.0)
         share /= np.maximum(share.sum(0), 1e-30)
         plan = []
         for c, layer in enumerate(layers):
