@@ -6,8 +6,10 @@ bound to a lightStage field) the hit's UV finds its texels; each source camera's
 asset resynthesises those texels' reflectance functions for the new view and relights them
 (:mod:`lightstage.render.shading`: eq. 9 for the specular part, the chroma shift for the
 diffuse part), and the layers are blended (section 4.5) with weights that favour the camera
-whose view is closest to the new one: ``w_c = coverage_c / (1 - v0_c . vn + eps)``, so at a
-capture camera its own layer is reproduced. Other meshes are drawn with their preview diffuse
+whose view is closest to the new one: ``w_c = coverage_c / (1 - v0_c . vn + eps)``, each
+share then lowered by :data:`BLEND_FLOOR` of the texel's largest (a far layer is not
+resynthesised for a few percent of the blend), so at a capture camera its own layer is
+reproduced. Other meshes are drawn with their preview diffuse
 colour under the lights' irradiance (a simple fallback, no shadows). Relit texels are blended
 bilinearly at each hit.
 
