@@ -148,17 +148,25 @@ def test_relight_sparse_is_the_dense_relight(texels):
                                    atol=1e-6 * np.abs(want).max())
 
 
-def test_codes_are_within_half_a_step_of_the_weights(texels):
-    """Each coded weight is within half its texel's step (1/131070 of the largest) of the
-    float weight specular_entries computed; and a texel's lights are each listed once."""
+def _kernel_entries(texels, cells, n_cells):
+    """specular_entries of the texels onto ``cells`` (of ``n_cells``): ``cell``, ``weight``
+    ``(T, n)``, ``count``, ``top`` ``(T,)`` as the kernel writes them."""
     s, basis, S, lit, vn, _ = texels
     T, n = S.shape
     cell, weight = np.empty((T, n), np.int32), np.empty((T, n), np.float32)
     count, top = np.zeros(T, np.int32), np.zeros(T, np.float32)
     shading.specular_entries(S.astype(np.float32), pack_shadow_bits(lit), s.normals, s.views,
                              vn, basis.directions, basis.solid_angles,
-                             shading.light_lookup(basis), ETA, np.arange(n, dtype=np.int32), n,
-                             cell, weight, count, top)
+                             shading.light_lookup(basis), ETA, cells, n_cells, cell, weight,
+                             count, top)
+    return cell, weight, count, top
+
+
+def test_codes_are_within_half_a_step_of_the_weights(texels):
+    """Each coded weight is within half its texel's step (1/131070 of the largest) of the
+    float weight specular_entries computed; and a texel's lights are each listed once."""
+    T, n = texels[2].shape
+    cell, weight, count, top = _kernel_entries(texels, np.arange(n, dtype=np.int32), n)
     op = _op(texels)
     np.testing.assert_array_equal(np.diff(op.start), count)
     for t in range(0, T, 7):
@@ -197,14 +205,8 @@ def test_as_close_to_the_truth_as_the_reference(texels):
 
 def _float_entries(texels, cells, n_cells):
     """specular_entries' float weights ``(T, n_cells)`` (dense) onto ``cells``."""
-    s, basis, S, lit, vn, _ = texels
-    T, n = S.shape
-    cell, weight = np.empty((T, n), np.int32), np.empty((T, n), np.float32)
-    count, top = np.zeros(T, np.int32), np.zeros(T, np.float32)
-    shading.specular_entries(S.astype(np.float32), pack_shadow_bits(lit), s.normals, s.views,
-                             vn, basis.directions, basis.solid_angles,
-                             shading.light_lookup(basis), ETA, cells, n_cells, cell, weight,
-                             count, top)
+    cell, weight, count, _ = _kernel_entries(texels, cells, n_cells)
+    T = len(count)
     out = np.zeros((T, n_cells))
     for t in range(T):
         out[t, cell[t, :count[t]]] = weight[t, :count[t]]

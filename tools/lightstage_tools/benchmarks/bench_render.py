@@ -200,6 +200,24 @@ def capture_camera(work: Path, report=None, size=(160, 120)) -> dict:
     return values
 
 
+def _shot(asset, camera, env: str):
+    """An in-memory stage (metres, +Y up) referencing ``asset`` at ``/face``, with ``camera``
+    at ``/cam`` and a dome of the lat-long ``env`` at ``/dome``."""
+    from lightstage.asset import plugin_path
+    plugin_path.register()
+    from pxr import Sdf, Usd, UsdGeom, UsdLux
+    from lightstage.render.usdcamera import define_camera
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.DefinePrim("/face").GetReferences().AddReference(str(asset))
+    define_camera(stage, "/cam", camera)
+    dome = UsdLux.DomeLight.Define(stage, "/dome")
+    dome.CreateTextureFileAttr(Sdf.AssetPath(env))
+    dome.CreateTextureFormatAttr("latlong")
+    return stage
+
+
 def capture_camera_psnr(field_path, asset_path, work: Path, cameras=None) -> dict:
     """The render of ``asset_path`` at each capture camera of ``field_path`` against relighting
     the field itself (``lightstage relight FIELD``) under the same dome, in dB over the face
@@ -210,16 +228,12 @@ def capture_camera_psnr(field_path, asset_path, work: Path, cameras=None) -> dic
     bake, compression and the renderer's texel lookup alone."""
     import cv2
     import numpy as np
-    from lightstage.asset import plugin_path
-    plugin_path.register()
-    from pxr import Sdf, Usd, UsdGeom, UsdLux
     from lightstage.core import imageio
     from lightstage.core.metrics import psnr
     from lightstage.field.store import ReflectanceField
     from lightstage.relight.weighted_sum import eq4_weights, relight_field
     from lightstage.render.renderer import Renderer
     from lightstage.render.scene import SceneReader
-    from lightstage.render.usdcamera import define_camera
     from .bench_compress import sun_environment
     field = ReflectanceField.open(field_path)
     work.mkdir(parents=True, exist_ok=True)
@@ -233,15 +247,7 @@ def capture_camera_psnr(field_path, asset_path, work: Path, cameras=None) -> dic
         out[name] = []
         for cam_name in cameras or field.cameras:
             cam = field.camera(cam_name)
-            stage = Usd.Stage.CreateInMemory()
-            UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-            UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-            stage.DefinePrim("/face").GetReferences().AddReference(str(asset_path))
-            define_camera(stage, "/cam", cam)
-            dome = UsdLux.DomeLight.Define(stage, "/dome")
-            dome.CreateTextureFileAttr(Sdf.AssetPath(env))
-            dome.CreateTextureFormatAttr("latlong")
-            reader = SceneReader(stage)
+            reader = SceneReader(_shot(asset_path, cam, env))
             items = reader.items()
             res = renderer.render(items, reader.camera("/cam", resolution=(cam.width,
                                                                            cam.height)))
@@ -263,14 +269,10 @@ def new_view_truth_psnr(asset: Path, capture: Path, size=(160, 120), azimuths=(0
     outside): ``{(environment, azimuth): dB}``."""
     import cv2
     import numpy as np
-    from lightstage.asset import plugin_path
-    plugin_path.register()
-    from pxr import Sdf, Usd, UsdGeom, UsdLux
     from lightstage.core.metrics import psnr
     from lightstage.relight import environment
     from lightstage.render.renderer import Renderer
     from lightstage.render.scene import SceneReader
-    from lightstage.render.usdcamera import define_camera
     from lightstage.simulate.render import sample_camera
     from lightstage.simulate.scene import HEAD, Scene, SceneDescription
     from lightstage.simulate.stage import CameraPlacement, SimulationOptions, make_camera
@@ -285,15 +287,7 @@ def new_view_truth_psnr(asset: Path, capture: Path, size=(160, 120), azimuths=(0
         for az in azimuths:
             cam = make_camera(CameraPlacement("new", az, 0.0), SimulationOptions(out=None,
                                                                                  size=size))
-            stage = Usd.Stage.CreateInMemory()
-            UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-            UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-            stage.DefinePrim("/face").GetReferences().AddReference(str(asset))
-            define_camera(stage, "/cam", cam)
-            dome = UsdLux.DomeLight.Define(stage, "/dome")
-            dome.CreateTextureFileAttr(Sdf.AssetPath(str(path)))
-            dome.CreateTextureFormatAttr("latlong")
-            reader = SceneReader(stage)
+            reader = SceneReader(_shot(asset, cam, str(path)))
             got = renderer.render(reader.items(), reader.camera("/cam", resolution=size)).rgb
             s = sample_camera(scene, cam)
             truth = render_environment(scene, s, env.rotated_image(), samples=samples).total
