@@ -24,16 +24,23 @@ radiance per cell, eq. 4's weights ``W = Lbar dOmega``). For each texel seen fro
   texel and view).
 
 Both are matrices on the light map, so the renderer builds them once (the specular one per
-view, the slope one per texel) and a dome turn or an exposure change costs a pass over them
-(:func:`relight_sparse`; the slopes by :meth:`SlopeBank.relight`, :func:`relight_reduced` of
-many reduced operators at once). At ``vn = v0`` everything reduces to ``sum_l W[l] R(l)``: a
+view, the slope one per texel) and a dome turn costs a pass over them (:func:`entry_sums`;
+the slopes by :meth:`SlopeBank.relight`, :func:`relight_reduced` of many reduced operators
+at once), the parts then added into the blend by :func:`blend_source` and
+:func:`blend_resynthesized`. At ``vn = v0`` everything reduces to ``sum_l W[l] R(l)``: a
 source view is reproduced exactly.
 
+Both are kept on cells of merged lights (:class:`LightCells`) and relit by the cells' mean
+radiance: the specular one on 2 x 2 lights of the paper's grid (:data:`LOBE_CELL_DEGREES`;
+the lobe moved light by light, its shadow maps read at each light, its weights summed per
+cell), the slope one on 4 x 4 from the diffuse samples pooled onto the cells
+(:data:`SLOPE_CELL_DEGREES`).
+
 The specular operator is kept as its entries (:class:`SparseOperator`, made by
-:func:`sparse_specular`): a texel's row is nonzero only on the lights its moved lobe lands
+:func:`sparse_specular`): a texel's row is nonzero only on the cells its moved lobe lands
 on, each once, its weight a 16-bit code against the texel's largest (within 1/131070 of
-it). Its memory is 4 bytes an entry, about a sixth of ``texels x lights`` floats on skin
-(a lobe of some 330 of 2048 lights), and it is exact up to those codes. The kernel
+it). Its memory is 4 bytes an entry, about 130 of the 512 cells on skin (its lobe covers
+some 330 of 2048 lights), and it is exact up to those codes. The kernel
 (:func:`specular_entries`) gathers a texel's lobe samples and moves them in a branch-free
 loop (:func:`_moved_lobe`) that vectorises.
 
