@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -196,16 +197,24 @@ def layer_prims(field_prim) -> list:
     return [stage.GetPrimAtPath(t) for t in rel.GetTargets()]
 
 
+#: numpy parses an ``.npy`` header with ``ast.literal_eval``, and CPython 3.11's AST
+#: constructor is not safe on several threads at once (python/cpython#106905: "AST
+#: constructor recursion depth mismatch"); the renderer reads a face's layer files on
+#: several threads, so bases files are read one at a time (the images beside them are not).
+_NPY_LOCK = threading.Lock()
+
+
 def read_bases(path) -> tuple[np.ndarray, np.ndarray | None]:
     """``(bases, mean or None)`` from a ``.npy`` or ``.npz`` bases file."""
     path = Path(path)
     try:
-        if path.suffix.lower() == ".npz":
-            with np.load(path) as z:
-                if "bases" not in z:
-                    raise AssetError(path, "the .npz has no 'bases' array")
-                return z["bases"], (z["mean"] if "mean" in z else None)
-        return np.load(path), None
+        with _NPY_LOCK:
+            if path.suffix.lower() == ".npz":
+                with np.load(path) as z:
+                    if "bases" not in z:
+                        raise AssetError(path, "the .npz has no 'bases' array")
+                    return z["bases"], (z["mean"] if "mean" in z else None)
+            return np.load(path), None
     except AssetError:
         raise
     except Exception as e:     # OSError, ValueError, BadZipFile, EOFError, zlib.error, ...
