@@ -234,5 +234,11 @@ def test_pooled_component_decodes_each_cells_weighted_sum(rng=np.random.default_
             want[:, cell[i]] += F[:, i] * weight[i]
         got = comp.pooled(cell, weight, len(coarse)).decode(rows, cols)
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+        # stored uncompressed (method none): the same sums of its functions
+        from lightstage.asset.texel_field import RawComponent
+        image = np.zeros((70, 100, n * C), np.float32)
+        image[rows, cols] = F.reshape(len(rows), -1)
+        raw = RawComponent(image, n).pooled(cell, weight, len(coarse))
+        np.testing.assert_allclose(raw.decode(rows, cols), want, rtol=1e-5, atol=1e-7)
     with pytest.raises(ValueError):
         comp.pooled(cell, weight, len(coarse) + 1)

@@ -23,6 +23,7 @@ from lightstage.asset import read
 from lightstage.asset.relight_kernel import CodedComponent, relight_layer
 from lightstage.texture.bake import WHITE, Baker, LayerTile
 from lightstage.texture.compress import Blend, Component, blend, unpack_shadow_bits
+from lightstage.core.basis import pool_cells
 from lightstage.core.errors import AssetError, LightstageError
 from lightstage.field.store import Tile, tile_grid
 from lightstage.relight.weighted_sum import relight_functions
@@ -53,9 +54,7 @@ class RawComponent:
         """The functions summed over cells of the lights with weights (as
         :meth:`lightstage.texture.compress.Component.pooled`)."""
         H, W, n, C = self.functions.shape
-        out = np.zeros((H, W, n_cells, C), np.float32)
-        for i in range(n):
-            out[:, :, cell[i]] += self.functions[:, :, i] * np.float32(weight[i])
+        out = pool_cells(self.functions, cell, weight, n_cells, axis=2)
         return RawComponent(out.reshape(H, W, n_cells * C), n_cells, self.colour)
 
     def relight(self, weights: np.ndarray) -> np.ndarray:

@@ -127,3 +127,24 @@ class LightBasis:
         img = values[idx].astype(np.float64)
         img[ang > self.cell_radius()] = 0.0
         return img.reshape((height, width) + values.shape[1:])
+
+
+def pool_cells(values: np.ndarray, cell: np.ndarray, weight: np.ndarray, n_cells: int,
+               axis: int = 0) -> np.ndarray:
+    """``sum_i weight[i] values[i]`` over the lights ``i`` of each cell (light ``i`` in cell
+    ``cell[i]``, e.g. of :meth:`LightBasis.merged`; every one of the ``n_cells`` cells holding
+    one at least), the lights along ``axis`` of ``values``, with ``n_cells`` along it (float32,
+    or float64 for float64 values). With each light's share of its cell's solid angle as its
+    weight, each cell's mean."""
+    cell = np.asarray(cell)
+    order = np.argsort(cell, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(cell[order]) != 0])
+    if len(starts) != n_cells or (len(cell) and cell[order[-1]] != n_cells - 1):
+        raise ValueError(f"{n_cells} cells, but the lights fill {len(starts)}")
+    values = np.asarray(values)
+    dtype = np.result_type(values.dtype, np.float32)
+    shape = [1] * values.ndim
+    shape[axis] = len(order)
+    w = np.asarray(weight, dtype)[order].reshape(shape)
+    return np.add.reduceat(np.take(values, order, axis=axis) * w, starts, axis=axis,
+                           dtype=dtype)

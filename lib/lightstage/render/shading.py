@@ -64,7 +64,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from lightstage.core.basis import LightBasis
+from lightstage.core.basis import LightBasis, pool_cells
 from lightstage.core.brdf_jit import fresnel, vgroove_g
 from lightstage.core.skin import WHITE
 from lightstage.texture.compress import pack_shadow_bits, principal_axes
@@ -404,8 +404,7 @@ class LightCells:
     def light_map(self, light_map: np.ndarray) -> np.ndarray:
         """``(cells, 3)`` float64: the mean radiance ``Lbar (n, 3)`` over each cell."""
         lm = np.asarray(light_map, np.float64).reshape(len(self.cell), -1)
-        return np.stack([np.bincount(self.cell, lm[:, c] * self.weight, len(self))
-                         for c in range(lm.shape[1])], 1)
+        return pool_cells(lm, self.cell, self.weight, len(self))
 
 
 def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,

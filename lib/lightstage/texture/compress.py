@@ -52,7 +52,7 @@ import numpy as np
 import scipy.fft
 
 from lightstage.core import writer
-from lightstage.core.basis import LightBasis
+from lightstage.core.basis import LightBasis, pool_cells
 from lightstage.core.errors import LightstageError
 from lightstage.core.skin import WHITE
 
@@ -420,17 +420,12 @@ class Component:
         ``sum_i weight_i f_i`` per cell (a cell's mean where the weights are the lights'
         shares of its solid angle) for a ``K x n_cells`` product a texel. The coefficients
         are shared, not copied."""
-        cell = np.asarray(cell)
-        order = np.argsort(cell, kind="stable")
-        starts = np.flatnonzero(np.r_[True, np.diff(cell[order]) != 0])
-        if len(starts) != n_cells or (len(cell) and cell[order[-1]] != n_cells - 1):
-            raise ValueError(f"{n_cells} cells, but the lights fill {len(starts)}")
-        w = np.asarray(weight, np.float32)[order, None]
+        pool_cells(np.zeros((len(cell), 1)), cell, weight, n_cells)   # the cells, checked
 
         def pool(values: np.ndarray) -> np.ndarray:          # (..., n, C) -> (..., cells, C)
             out = np.zeros(values.shape[:-2] + (n_cells, values.shape[-1]), np.float32)
             for t in self.used_tiles():                      # tile by tile: small temporaries
-                out[t] = np.add.reduceat(values[t][..., order, :] * w, starts, axis=-2)
+                out[t] = pool_cells(values[t], cell, weight, n_cells, axis=-2)
             return out
 
         return Component(self.coefficients, pool(self.bases),
