@@ -39,8 +39,7 @@ def stage(tmp_path_factory):
 def test_family_is_found_with_its_reason_and_filled(stage, family):
     basis, cams = stage
     for seed in (SEED,):
-        cam, clean, subject = cams[list(sa.FAMILIES).index(family) % len(cams)]
-        r = bench.one_draw(family, seed, basis, cam, clean, subject)
+        r = bench.one_draw(family, seed, basis, cams[list(sa.FAMILIES).index(family) % len(cams)])
         print(family, seed, {k: v for k, v in r.items() if k != "fp_lights"})
         assert r["fp"] <= 0.01                                       # <= 1% of the lights
         if r["unusable"]:

@@ -15,6 +15,14 @@ image at once, on thumbnails of the frames, against what its neighbours on the s
 * the **background** near the subject, which every clean light leaves at the same dark level:
   a light whose ring around the subject stands above the per-pixel median of all lights has
   glare (this finds glare clusters, whose neighbours carry the glare too);
+* light from **behind the surface**: a surface point receives no light from directions well
+  behind its tangent plane (subsurface scattering wraps a little past the terminator), so a
+  subject pixel reading above the noise under a light more than :data:`BEHIND_COS` behind it
+  carries added light. A pixel's normal is the mean of the usable lights' directions
+  weighted by what it reads under them (the first moment of a clamped cosine lobe is its
+  normal); a pixel lit from both sides (a translucent ear, a rim) has a normal between
+  them, so neither side is behind it. This finds the spots and ghosts of a cluster of lights
+  pointing into the lens, whose neighbours carry them too;
 * the phi bar's **notch**: much darker (< 1/2) than two usable lights on opposite sides of it
   over a large share of the subject, for a curve of lights;
 * the **persistent deficit** of an occluder too thin or too faint for a notch: per pixel, the
@@ -62,6 +70,10 @@ RING_SHARE = 0.12
 #: A light darker than its neighbours predict is an occluder or dead only where at least this
 #: share of the subject reads under half of both lights of an opposite pair (a notch).
 MIN_NOTCH_SHARE = 0.05
+#: ... or where at least :data:`DIM_COVER` of the subject pixels the pair lights are in the
+#: notch, over at least :data:`DIM_SHARE` of the subject (a dim LED that lights a small part
+#: of the subject: a terminator darkens a thin curve of what a light lights, not most of it).
+DIM_COVER, DIM_SHARE = 0.5, 0.01
 #: ... or where its persistent deficit (the module doc) is at least this share of the median
 #: light's subject level (clean lights' reach 0.33% at most, occluded ones' 0.8% to 30%, on
 #: development seeds 0-7 at 64 x 48 pixels under 2048 lights).
@@ -87,6 +99,15 @@ MIN_BAR_SHARE = 0.05
 #: Above this median light spacing (degrees) a thin bar and the thin shadows that fall between
 #: two lights look alike, so the bar is not looked for.
 MAX_BAR_SPACING_DEG = 10.0
+#: A light is behind a subject pixel when the cosine between them is under minus this
+#: (30 degrees past the tangent plane, well beyond skin's subsurface wrap). On development
+#: seeds 0-11 at 64 x 48 under 2048 lights, the truly unusable ghost lights' excess from
+#: behind was 1.8% to 24% of the median light's level, the clean lights' under 0.5%.
+BEHIND_COS = 0.5
+#: ... and a light is flagged when its excess from behind is at least this share of the
+#: median light's subject level (the truth's bound for a clean light's whole artifact energy:
+#: a clean frame reads nothing from behind) and stands out by :data:`DETECT_SIGMAS`.
+BEHIND_SHARE = 0.005
 #: Neighbours over which a light's energy is compared with the clean lights' nearby.
 LOCAL_LIGHTS = 24
 #: Opposite pairs used for each light's prediction (the nearest usable ones).
@@ -137,6 +158,7 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
     eps = 3 * (_robust_sigma((R[some] - np.median(R[~bad], axis=0)).ravel())
                if ring.sum() >= 8 else 0.0) + 1e-6 * float(np.percentile(Y[some], 99))
     Vs = Y[:, subject].astype(np.float32)
+    behind = _behind_excess(Vs, basis.directions, ~bad, eps)
     added = np.zeros(n, bool)
     taken = np.zeros(n, bool)
     spacing = float(np.degrees(np.median(basis.neighbours(1)[1])))
@@ -166,7 +188,11 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         new_take = np.isfinite(wide_e) & (-wide_e > floor) & (not coarse)
         bref = bg[usable]
         bsig = max(_robust_sigma(bref), 1e-12)
-        new_add |= (bg - np.median(bref) > max(floor, 2 * DETECT_SIGMAS * bsig))
+        evident = bg - np.median(bref) > max(floor, 2 * DETECT_SIGMAS * bsig)
+        href = behind[usable]
+        evident |= (behind - np.median(href) > max(BEHIND_SHARE * level, DETECT_SIGMAS * _robust_sigma(href))
+                    ) & (not coarse)
+        new_add |= evident
         new_add &= ~bad
         new_take &= ~bad & ~new_add
         # a shadow's terminator also makes a light darker than its neighbours' mean; an
@@ -174,15 +200,16 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         cand = np.flatnonzero(new_take & ~taken)
         if len(cand):
             share, cover = _notch_share(Vs, wide, others, cand)
-            weak = share < MIN_NOTCH_SHARE
+            # a light that lights little of the subject (from the side or behind) is dim in
+            # a notch over most of what it lights: a dim or dead LED
+            weak = (share < MIN_NOTCH_SHARE) & ~((cover >= DIM_COVER) & (share >= DIM_SHARE))
             if weak.any():      # no notch: a thin or faint band still leaves a deficit
                 deficit = _persistent_deficit(Vs, wide, others, cand[weak])
                 weak[np.flatnonzero(weak)[deficit >= PERSISTENT_SHARE * level]] = False
             new_take[cand[weak]] = False
         # a light grazing the head's rim is also brighter than its neighbours' mean; added
         # light makes a bump, brighter than both lights of a pair over part of the frame
-        cand = np.flatnonzero(new_add & ~added & ~(bg - np.median(bref) > max(
-            floor, 2 * DETECT_SIGMAS * bsig)))
+        cand = np.flatnonzero(new_add & ~added & ~evident)
         if len(cand):
             share = _bump_share(Y, pairs, usable, cand, eps)
             new_add[cand[share < MIN_BUMP_SHARE]] = False
@@ -207,6 +234,22 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         out["flare"] = added & compact
         out["glare"] = added & ~compact
     return {k: np.flatnonzero(v) for k, v in out.items()}
+
+
+def _behind_excess(V: np.ndarray, directions: np.ndarray, usable: np.ndarray,
+                   eps: float) -> np.ndarray:
+    """Each light's mean, over the subject pixels ``V (n, S)``, of what a pixel reads above
+    ``eps`` under it where the light is more than :data:`BEHIND_COS` behind the pixel's
+    normal (the first moment of the pixel's reading over the ``usable`` lights'
+    ``directions (n, 3)``); 0 elsewhere."""
+    normal = V[usable].T @ directions[usable].astype(np.float32)               # (S, 3)
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
+    out = np.zeros(len(V))
+    for lo in range(0, len(V), 256):                 # (S, 256) cosines at a time
+        cos = normal @ directions[lo:lo + 256].T.astype(np.float32)
+        above = np.maximum(V[lo:lo + 256] - eps, 0.0)
+        out[lo:lo + 256] = np.where(cos.T < -BEHIND_COS, above, 0.0).mean(axis=1)
+    return out
 
 
 def _local_sigma(r: np.ndarray, nbr: np.ndarray, usable: np.ndarray) -> np.ndarray:

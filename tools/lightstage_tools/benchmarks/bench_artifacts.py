@@ -17,6 +17,15 @@ of the median light's level), false positives over the clean lights (< 0.5%) as 
 as a share of the median light's level, for the spline fill and the nearest-neighbour blend of
 earlier versions on the same flagged lights: the median and the worst 5% of draws.
 
+Then what the flags cost downstream, against the **oracle** (the truly unusable lights known,
+filled the same way; the noise floor is not removed in either, see the noise-floor table):
+the relit PSNR over the subject against the clean frames relit, under the two shipped
+environments and a strong backlight (a 5-degree sun on the camera's axis behind the subject,
+where the flare clusters are, over a sky at 2% of its radiance), as dB below the oracle's;
+and the analysis (:func:`lightstage.analysis.analyze_functions` with the flagged lights
+invalid) of the head's pixels lit by at least 5% of the lights: the mean normal error in
+degrees and the median relative error of the albedo's luminance against the simulator's.
+
 ``LIGHTSTAGE_BENCH_ARTIFACT_DRAWS`` (default 50) and ``LIGHTSTAGE_BENCH_ARTIFACT_SEED`` (the
 first seed, default 1000; seeds below 1000 were used while developing) set the draws.
 """
@@ -25,24 +34,69 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
+from importlib import resources
 
 import numpy as np
 
+from lightstage.analysis import analyze_functions
 from lightstage.core.colour import LUMINANCE
+from lightstage.core.metrics import angular_error_deg, psnr
+from lightstage.core.sphere import normalize
 from lightstage.field import artifacts as fa
+from lightstage.relight import environment
 from lightstage.simulate import artifacts as sa
 from lightstage.simulate.render import sample_camera
-from lightstage.simulate.scene import Scene
+from lightstage.simulate.scene import HEAD, Scene
 from lightstage.simulate.stage import (CameraPlacement, SimulationOptions, make_basis,
                                        make_camera, scene_description)
 from lightstage.simulate.truth import render_frames
 
 SIZE = (64, 48)
 CAMERAS = (CameraPlacement("left", -30.0), CameraPlacement("right", 30.0))
+#: The shipped environments the relit figures are under, besides the backlight.
+ENVIRONMENTS = ("royal_esplanade_1k.hdr", "venice_sunset_1k.hdr")
+#: The backlight: a sun of this radius (degrees) on the camera's axis behind the subject, over
+#: a sky at this share of the sun's radiance.
+BACKLIGHT_DEG, BACKLIGHT_SKY = 5.0, 0.02
+#: Head pixels lit by less than this share of the lights are left out of the analysis figures.
+MIN_LIT_SHARE = 0.05
+
+
+@dataclass
+class View:
+    """One camera of the clean stage: its clean frames ``(n, H, W, 3)``, the subject mask,
+    the light maps times solid angles ``(name, (n, 3))`` the relit figures use, and the
+    simulator's truth at the subject's pixels in mask order (normals, albedo, views, head)."""
+
+    camera: object
+    clean: np.ndarray
+    subject: np.ndarray
+    lightings: list
+    normals: np.ndarray
+    albedo: np.ndarray
+    views: np.ndarray
+    head: np.ndarray
+
+
+def lightings(basis, camera):
+    """``[(name, Lbar * dOmega (n, 3))]``: the shipped environments and the backlight."""
+    out = []
+    for name in ENVIRONMENTS:
+        env = environment.load(str(resources.files("lightstage") / "data" / "envmaps" / name))
+        out.append((name.split("_1k")[0], environment.project(env, basis)
+                    * basis.solid_angles[:, None]))
+    behind = -normalize(camera.centre)
+    sun = basis.directions @ behind >= np.cos(np.radians(BACKLIGHT_DEG))
+    sun[np.argmax(basis.directions @ behind)] = True
+    L = np.full((len(basis), 3), BACKLIGHT_SKY)
+    L[sun] = 1.0
+    out.append(("backlight", L * basis.solid_angles[:, None]))
+    return out
 
 
 def clean_stage(work):
-    """The clean frames ``(n, H, W, 3)`` and subject masks of both cameras, rendered once."""
+    """The light basis and a :class:`View` of each camera, its clean frames rendered once."""
     opts = SimulationOptions(out=work / "unused", size=SIZE)
     basis = make_basis(opts)
     scene = Scene(scene_description(opts))
@@ -57,12 +111,16 @@ def clean_stage(work):
             np.save(cache, frames)
         sample = sample_camera(scene, cam)
         subject = sample.to_image(np.ones(len(sample), np.float32)).reshape(SIZE[::-1]) > 0
-        out.append((cam, frames, subject))
+        order = np.argsort(sample.pixel)                       # the mask's row-major order
+        out.append(View(cam, frames, subject, lightings(basis, cam), sample.normals[order],
+                        sample.material.albedo[order], sample.views[order],
+                        sample.part[order] == HEAD))
     return basis, out
 
 
-def one_draw(family, seed, basis, cam, clean, subject):
+def one_draw(family, seed, basis, view):
     """Detection and fill of one seeded draw; returns a dict of figures."""
+    cam, clean, subject = view.camera, view.clean, view.subject
     rng = np.random.default_rng(seed)
     n = len(basis)
     stops = [0.0]
@@ -126,7 +184,29 @@ def one_draw(family, seed, basis, cam, clean, subject):
         # the filled lights are dark (a relative error of nothing is meaningless)
         res[name] = float(np.sqrt(np.mean(err ** 2) / max(np.mean((C[:, targets] @ LUMINANCE)
                                                                   ** 2), level ** 2)))
+    oracle = np.zeros(n, bool)
+    oracle[unusable] = True
+    res.update(downstream(F, C, flagged, oracle, basis, view))
     return res
+
+
+def downstream(F, C, flagged, oracle, basis, view) -> dict:
+    """The relit dB below the oracle per lighting, and the analysis' normal and albedo errors,
+    of a draw's subject functions ``F (P, n, 3)`` (``C``: the clean ones) with ``flagged``
+    lights unusable (``oracle``: the truly unusable ones)."""
+    ours = fa.apply_fill(F.copy(), fa.fill_matrix(basis, ~flagged))
+    best = fa.apply_fill(F.copy(), fa.fill_matrix(basis, ~oracle))
+    out = {}
+    for name, L in view.lightings:
+        truth = np.einsum("pnc,nc->pc", C, L)
+        out["relit_" + name] = (psnr(np.einsum("pnc,nc->pc", best, L), truth)
+                                - psnr(np.einsum("pnc,nc->pc", ours, L), truth))
+    keep = view.head & ((C @ LUMINANCE > 0).mean(axis=1) >= MIN_LIT_SHARE)
+    res = analyze_functions(F[keep], basis, view.views[keep], valid=~flagged)
+    out["normal_deg"] = float(angular_error_deg(res.normal, view.normals[keep]).mean())
+    out["albedo"] = float(np.median(np.abs(res.albedo @ LUMINANCE
+                                           / (view.albedo[keep] @ LUMINANCE) - 1)))
+    return out
 
 
 def _reasons_ok(found, truth_reasons) -> float:
@@ -153,8 +233,7 @@ def run(work, report, families=None, draws=None, first_seed=None):
     for family in families or list(sa.FAMILIES):
         rows = []
         for k in range(draws):
-            cam, clean, subject = cams[k % len(cams)]
-            rows.append(one_draw(family, first_seed + k, basis, cam, clean, subject))
+            rows.append(one_draw(family, first_seed + k, basis, cams[k % len(cams)]))
         tag = f"{family} ({draws} draws, seeds {first_seed}-{first_seed + draws - 1})"
         rec = [r["recall"] for r in rows]
         med, v, m = _stats(rec)
@@ -178,6 +257,18 @@ def run(work, report, families=None, draws=None, first_seed=None):
             if m:
                 report.add(f"  {label} relative RMS error: median", med)
                 report.add(f"  {label}: worst 5% (95th percentile)", float(np.percentile(v, 95)))
+        for name, _ in cams[0].lightings:
+            d = np.array([r["relit_" + name] for r in rows])
+            report.add(f"  relit under {name}, dB below the oracle: median / worst 5%",
+                       f"{np.median(d):.3f} / {np.percentile(d, 95):.3f}")
+            report.add(f"    draws within 0.5 dB of the oracle", float(np.mean(d <= 0.5)))
+        for key, label, limit in (("normal_deg", "normal error, mean deg", 2.0),
+                                  ("albedo", "albedo luminance error, median", 0.05)):
+            for c, view in enumerate(cams):
+                v = np.array([r[key] for k, r in enumerate(rows) if k % len(cams) == c])
+                report.add(f"  {view.camera.name}: {label}: median / worst 5% / draws within "
+                           f"{limit:g}", f"{np.median(v):.4f} / {np.percentile(v, 95):.4f} / "
+                           f"{np.mean(v <= limit):.2f}")
         report.add("  detect seconds per draw (median)",
                    float(np.median([r["seconds"] for r in rows])), "s")
 
