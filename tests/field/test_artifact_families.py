@@ -130,3 +130,68 @@ def test_shipped_photometric_set_flags_nothing(tmp_path):
     f = ReflectanceField.open(ingest(capture.load(out).root, tmp_path / "buddha.field"))
     for name in f.cameras:
         assert f.valid(name).all(), f.camera_attrs(name)["flagged"]
+
+
+def _blob_stage(seed):
+    """Frames ``(n, 24, 32, 3)`` of a sphere-like subject lit by a clamped cosine (its
+    normals point toward the viewer, tilted across it), a dark background, and a seeded smooth
+    blob of added light on some lights; the clean frames and the added lights."""
+    rng = np.random.default_rng(seed)
+    basis = LightBasis.from_grid(16, 8)
+    H, W = 24, 32
+    yy, xx = np.mgrid[0:H, 0:W]
+    u, v = (xx - W / 2) / (0.35 * W), (yy - H / 2) / (0.45 * H)
+    subject = u ** 2 + v ** 2 < 1
+    normal = np.stack([u, -v, np.sqrt(np.clip(1 - u ** 2 - v ** 2, 0, 1))], -1)
+    shade = np.clip(normal @ basis.directions.T, 0, None) * subject[..., None]    # (H, W, n)
+    clean = (shade.transpose(2, 0, 1)[..., None] * rng.uniform(0.3, 0.8, 3)).astype(np.float32)
+    added = np.flatnonzero(basis.directions @ np.array([0.0, 0.0, -1.0]) > 0.8)
+    cx, cy, r = rng.uniform(8, 24), rng.uniform(6, 18), rng.uniform(3, 8)
+    blob = np.exp(-0.5 * ((xx - cx) ** 2 + (yy - cy) ** 2) / r ** 2).astype(np.float32)
+    frames = clean.copy()
+    frames[added] += rng.uniform(0.05, 0.3) * blob[None, ..., None]
+    return basis, frames, clean, subject, added
+
+
+def test_added_light_is_taken_off_its_own_frame():
+    """A smooth blob of added light on the lights behind a subject is estimated from the pixels
+    whose clean value is known (the background; the subject where the light is behind it) and
+    taken off: the lights keep their own frames, closer to the truth than the fill."""
+    for seed in range(3):
+        basis, frames, clean, subject, added = _blob_stage(seed)
+        valid = np.ones(len(basis), bool)
+        valid[added] = False
+        block = np.ascontiguousarray(frames.transpose(1, 2, 0, 3))
+        raw = block[:, :, added].copy()
+        fa.apply_fill(block, fa.fill_matrix(basis, valid))
+        filled_only = block.copy()
+        est = fa.estimate_added(frames, basis, added, valid, subject)
+        fa.remove_added(block, raw, est, 0, 0)
+        truth = clean.transpose(1, 2, 0, 3)[:, :, added]
+        err, err_fill, err_raw = (float(np.sqrt(np.mean((x - truth) ** 2)))
+                                  for x in (block[:, :, added], filled_only[:, :, added], raw))
+        print(f"seed {seed}: RMS against the clean frames: added light taken off {err:.4f}, "
+              f"filled {err_fill:.4f}, as read {err_raw:.4f}")
+        assert err < 0.6 * err_raw and err < 0.85 * err_fill
+        # where the clean value is known (the light is behind the pixel), it is given back
+        known = est.at(0, 24, 0, 32)[1].transpose(1, 2, 0) == 1.0
+        assert known[subject].mean() > 0.3
+        assert np.abs(block[:, :, added] - truth)[known].max() <= 1e-6
+        # no light that was not flagged added changes
+        np.testing.assert_array_equal(block[:, :, valid], frames.transpose(1, 2, 0, 3)[:, :, valid])
+
+
+def test_added_light_is_the_same_tile_by_tile():
+    """The estimate is held at thumbnail size and read bilinearly per tile: any tiling of the
+    frame gives the same pixels as the whole frame at once."""
+    basis, frames, _, subject, added = _blob_stage(5)
+    thumbs = frames.reshape(len(frames), 12, 2, 16, 2, 3).mean(axis=(2, 4))
+    valid = np.ones(len(basis), bool)
+    valid[added] = False
+    est = fa.estimate_added(thumbs, basis, added, valid, None, factor=2)
+    whole_img, whole_cover = est.at(0, 24, 0, 32)
+    assert whole_img.shape == (len(added), 24, 32, 3)
+    for y0, y1, x0, x1 in ((0, 8, 0, 8), (5, 24, 9, 31), (16, 24, 24, 32)):
+        img, cover = est.at(y0, y1, x0, x1)
+        np.testing.assert_array_equal(img, whole_img[:, y0:y1, x0:x1])
+        np.testing.assert_array_equal(cover, whole_cover[:, y0:y1, x0:x1])

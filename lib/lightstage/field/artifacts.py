@@ -41,6 +41,7 @@ usable lights only (:func:`fill_matrix`).
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -133,8 +134,7 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
     Y = lum.reshape(n, -1).astype(np.float64)                                   # (n, Q)
     bad = declared.copy()
     if mask is None:
-        mean = np.median(Y[~bad], axis=0)
-        mask = (mean > 0.05 * np.percentile(mean, 99)).reshape(thumbs.shape[1:3])
+        mask = frames_subject(thumbs, bad)
     subject = mask.reshape(-1)
     out = {k: np.zeros(n, bool) for k in REASONS[1:]}
     if not subject.any() or bad.all():
@@ -236,20 +236,36 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
     return {k: np.flatnonzero(v) for k, v in out.items()}
 
 
+def frames_subject(thumbs: np.ndarray, bad: np.ndarray) -> np.ndarray:
+    """The subject of thumbnails ``(n, h, w, 3)`` without a mask: pixels whose median
+    luminance over the lights not ``bad`` is over 5% of its 99th percentile."""
+    lum = np.tensordot(thumbs[~bad], LUMINANCE.astype(np.float32), axes=1)
+    mean = np.median(lum.reshape(len(lum), -1), axis=0)
+    return (mean > 0.05 * np.percentile(mean, 99)).reshape(thumbs.shape[1:3])
+
+
 def _behind_excess(V: np.ndarray, directions: np.ndarray, usable: np.ndarray,
                    eps: float) -> np.ndarray:
     """Each light's mean, over the subject pixels ``V (n, S)``, of what a pixel reads above
     ``eps`` under it where the light is more than :data:`BEHIND_COS` behind the pixel's
     normal (the first moment of the pixel's reading over the ``usable`` lights'
     ``directions (n, 3)``); 0 elsewhere."""
-    normal = V[usable].T @ directions[usable].astype(np.float32)               # (S, 3)
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
+    normal = first_moment_normals(V, directions, usable)
     out = np.zeros(len(V))
     for lo in range(0, len(V), 256):                 # (S, 256) cosines at a time
         cos = normal @ directions[lo:lo + 256].T.astype(np.float32)
         above = np.maximum(V[lo:lo + 256] - eps, 0.0)
         out[lo:lo + 256] = np.where(cos.T < -BEHIND_COS, above, 0.0).mean(axis=1)
     return out
+
+
+def first_moment_normals(V: np.ndarray, directions: np.ndarray, usable: np.ndarray
+                         ) -> np.ndarray:
+    """``(S, 3)`` unit normals of pixels ``V (n, S)`` (luminance under each light): the mean
+    of the ``usable`` lights' ``directions (n, 3)`` weighted by what the pixel reads (the
+    first moment of a clamped cosine lobe is its normal)."""
+    normal = V[usable].T @ directions[usable].astype(np.float32)
+    return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
 
 
 def _local_sigma(r: np.ndarray, nbr: np.ndarray, usable: np.ndarray) -> np.ndarray:
@@ -597,3 +613,106 @@ def apply_fill(functions: np.ndarray, fill) -> np.ndarray:
         functions[..., targets, :] = np.einsum("...mkc,mk->...mc", functions[..., sources, :],
                                                weights.astype(functions.dtype))
     return functions
+
+
+# --- removing added light ------------------------------------------------------------------
+
+#: The added light of a flare or glare is smooth over the frame: it is estimated from the
+#: pixels whose clean frame is known (the background, at its level under the usable lights;
+#: subject pixels the light is behind, at zero) by a normalised Gaussian blur of this width,
+#: a share of the frame's larger side ...
+ADDED_SIGMA_SHARE = 0.03
+#: ... and taken off wherever the known pixels' share of that blur is at least
+#: ADDED_COVER[1]; under ADDED_COVER[0] the light is filled from its usable neighbours as
+#: the others; in between the two are blended.
+ADDED_COVER = (0.1, 0.3)
+
+
+@dataclass
+class AddedLight:
+    """The estimated added light of some lights (flare, glare) at thumbnail resolution.
+
+    ``lights (k,)``; ``image (k, th, tw, 3)`` the added light (the frame minus its clean
+    value) in the field's units; ``cover (k, th, tw)`` the share of known pixels behind each
+    estimate; ``factor`` frame pixels per thumbnail pixel (thumbnails are block means)."""
+
+    lights: np.ndarray
+    image: np.ndarray
+    cover: np.ndarray
+    factor: int
+
+    @classmethod
+    def none(cls, factor: int = 1) -> "AddedLight":
+        return cls(np.zeros(0, int), np.zeros((0, 1, 1, 3), np.float32),
+                   np.zeros((0, 1, 1), np.float32), factor)
+
+    def at(self, y0: int, y1: int, x0: int, x1: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(image (k, h, w, 3), cover (k, h, w))`` at the frame pixels ``[y0, y1) x [x0,
+        x1)``, bilinear between thumbnail pixel centres (held at the edges)."""
+        th, tw = self.cover.shape[1:]
+        (ya, yb, fy), (xa, xb, fx) = (_bilinear_taps(lo, hi, self.factor, size)
+                                      for lo, hi, size in ((y0, y1, th), (x0, x1, tw)))
+
+        def lerp(a):                                                # (k, th, tw, C)
+            rows = a[:, ya] * (1 - fy)[:, None, None] + a[:, yb] * fy[:, None, None]
+            return rows[:, :, xa] * (1 - fx)[:, None] + rows[:, :, xb] * fx[:, None]
+        return lerp(self.image), lerp(self.cover[..., None])[..., 0]
+
+
+def _bilinear_taps(lo: int, hi: int, factor: int, size: int):
+    """Thumbnail taps and weights for frame pixels ``[lo, hi)`` of a block-mean thumbnail
+    ``size`` long."""
+    t = np.clip((np.arange(lo, hi) + 0.5) / factor - 0.5, 0, size - 1)
+    a = np.floor(t).astype(int)
+    b = np.minimum(a + 1, size - 1)
+    return a, b, (t - a).astype(np.float32)
+
+
+def estimate_added(thumbs: np.ndarray, basis: LightBasis, lights, valid: np.ndarray,
+                   mask: np.ndarray | None, factor: int = 1) -> AddedLight:
+    """The added light of ``lights`` (flagged flare or glare) from thumbnails ``(n, th, tw,
+    3)``: each light's frame minus its known clean value where that is known (outside the
+    subject ``mask``, the background's median over the ``valid`` lights; on the subject, zero
+    where the light is more than :data:`BEHIND_COS` behind the pixel's first-moment normal),
+    spread over the frame by a normalised Gaussian blur (:data:`ADDED_SIGMA_SHARE`).
+    ``mask``: the subject in thumbnail pixels, or None to derive it as :func:`detect` does."""
+    lights = np.asarray(lights, int)
+    if len(lights) == 0:
+        return AddedLight.none(factor)
+    n, th, tw, _ = thumbs.shape
+    mask = frames_subject(thumbs, ~valid) if mask is None else mask
+    lum = np.tensordot(thumbs, LUMINANCE.astype(np.float32), axes=1).reshape(n, -1)
+    normal = first_moment_normals(lum[:, mask.reshape(-1)], basis.directions, valid)
+    background = np.median(thumbs[valid], axis=0)                              # (th, tw, 3)
+    sigma = max(ADDED_SIGMA_SHARE * max(th, tw), 0.5)
+    blur = lambda a: cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    image = np.zeros((len(lights), th, tw, 3), np.float32)
+    cover = np.zeros((len(lights), th, tw), np.float32)
+    for k, i in enumerate(lights):
+        known = ~mask.copy()
+        known[mask] = normal @ basis.directions[i] < -BEHIND_COS
+        clean = np.where(mask[..., None], 0.0, background)
+        excess = np.maximum(thumbs[i] - clean, 0.0).astype(np.float32) * known[..., None]
+        w = blur(known.astype(np.float32))
+        est = blur(excess) / np.maximum(w, 1e-6)[..., None]
+        image[k] = np.where(known[..., None], excess, est)
+        cover[k] = np.where(known, 1.0, w)
+    return AddedLight(lights, image, cover, factor)
+
+
+def remove_added(block: np.ndarray, raw: np.ndarray, added: AddedLight, y0: int, x0: int
+                 ) -> np.ndarray:
+    """Take the estimated added light off the frames of a tile, in place: ``block (h, w, n,
+    3)`` the tile's functions already filled (:func:`apply_fill`), ``raw (h, w, k, 3)`` the
+    observed values of ``added.lights`` before the fill, ``(y0, x0)`` the tile's corner in
+    frame pixels. Where enough of the estimate is known (:data:`ADDED_COVER`) a light keeps
+    its own frame less the added light (never below zero), elsewhere the fill."""
+    if len(added.lights) == 0:
+        return block
+    h, w = block.shape[:2]
+    image, cover = added.at(y0, y0 + h, x0, x0 + w)
+    lo, hi = ADDED_COVER
+    t = np.clip((cover - lo) / (hi - lo), 0.0, 1.0).transpose(1, 2, 0)[..., None]
+    own = np.maximum(raw - image.transpose(1, 2, 0, 3), 0.0)
+    block[:, :, added.lights] = t * own + (1 - t) * block[:, :, added.lights]
+    return block

@@ -182,8 +182,7 @@ def unusable_lights(layout: CameraLayout, cap: Capture, thumbs: np.ndarray,
     ``valid (n,)``."""
     spec = cap.camera(layout.camera)
     n = layout.n_lights
-    thumb_mask = None if mask is None else _block_mean(
-        mask.astype(np.float32)[..., None], layout.thumb_factor)[..., 0] > 0.5
+    thumb_mask = thumbnail_mask(layout, mask)
     forced_bad, forced_good = _operator_lights(operator, layout.camera, n)
     declared = np.zeros(n, bool)
     declared[list(spec.invalid_lights)] = True
@@ -267,6 +266,27 @@ def _operator_lights(operator: dict | None, camera: str, n: int):
     return bad, good
 
 
+def thumbnail_mask(layout: CameraLayout, mask: np.ndarray | None) -> np.ndarray | None:
+    """The subject ``mask`` at thumbnail size (a block more than half in it), or None."""
+    if mask is None:
+        return None
+    return _block_mean(mask.astype(np.float32)[..., None], layout.thumb_factor)[..., 0] > 0.5
+
+
+def added_light(layout: CameraLayout, cap: Capture, thumbs: np.ndarray, mask, flagged: dict,
+                valid: np.ndarray) -> artifacts.AddedLight:
+    """The added light of the lights flagged flare or glare (not the operator's), estimated
+    from the thumbnails (:func:`lightstage.field.artifacts.estimate_added`), for
+    :func:`assemble_tile` to take off their own frames."""
+    operator = set(flagged.get("operator", []))
+    lights = sorted((set(flagged.get("flare", [])) | set(flagged.get("glare", []))) - operator)
+    if lights:
+        log.info("camera %s: the added light of %d flare / glare light(s) is taken off their "
+                 "own frames where the frame around it is known", layout.camera, len(lights))
+    return artifacts.estimate_added(thumbs, cap.basis, lights, valid,
+                                    thumbnail_mask(layout, mask), layout.thumb_factor)
+
+
 def mask_threshold(thumbs: np.ndarray, valid: np.ndarray) -> float:
     """Where the frames see something, when the capture has no mask: a mean luminance over the
     usable lights above 1e-3 of its 99th percentile."""
@@ -275,9 +295,11 @@ def mask_threshold(thumbs: np.ndarray, valid: np.ndarray) -> float:
 
 
 def assemble_tile(layout: CameraLayout, field: ReflectanceField, tile: Tile, fill, valid,
-                  mask: np.ndarray | None, threshold: float | None, step: str = "ingest") -> None:
+                  mask: np.ndarray | None, threshold: float | None, step: str = "ingest",
+                  added: artifacts.AddedLight | None = None) -> None:
     """Pass 2 for one tile: gather every light's tile from the scratch file, fill the unusable
-    lights, write the tile and its mask, mark it done."""
+    lights, take the ``added`` light (:func:`added_light`) off the flare and glare lights'
+    own frames where it is known, write the tile and its mask, mark it done."""
     scratch = LightMajorScratch(Path(layout.scratch), layout.n_lights, layout.n_ty, layout.n_tx,
                                 layout.tile)
     try:
@@ -286,7 +308,10 @@ def assemble_tile(layout: CameraLayout, field: ReflectanceField, tile: Tile, fil
                                      .transpose(1, 2, 0, 3))
     finally:
         scratch.close()
+    raw = None if added is None else block[:, :, added.lights].copy()
     block = artifacts.apply_fill(block, fill)
+    if added is not None:
+        artifacts.remove_added(block, raw, added, tile.y0, tile.x0)
     field.write_tile(layout.camera, tile, block)
     if mask is not None:
         m = mask[tile.y0:tile.y1, tile.x0:tile.x1]

@@ -280,7 +280,8 @@ def _unusable(context, camera, piece, decoded):
     field.set_valid(camera, valid)
     field.set_camera_attrs(camera, flagged=flagged, mask_threshold=threshold,
                            clipped_pixels=int(sum(d["clipped"] for d in decoded)))
-    return {"valid": valid, "mask": mask, "threshold": threshold}
+    added = ingest.added_light(layout, cap, thumbs, mask, flagged, valid)
+    return {"valid": valid, "mask": mask, "threshold": threshold, "added": added}
 
 
 def _assemble(context, camera, keys, unusable):
@@ -290,7 +291,7 @@ def _assemble(context, camera, keys, unusable):
     tiles = {(t.ty, t.tx): t for t in field.tiles(camera)}
     for key in keys:
         ingest.assemble_tile(layout, field, tiles[tuple(key)], fill, found["valid"],
-                             found["mask"], found["threshold"])
+                             found["mask"], found["threshold"], added=found["added"])
     return None
 
 

@@ -171,31 +171,47 @@ def one_draw(family, seed, basis, view):
     level = truth.reference
     F = frames[:, subject].transpose(1, 0, 2).copy()                  # (P, n, 3)
     C = clean[:, subject].transpose(1, 0, 2)
-    for name, matrix in (("fill", fa.fill_matrix(basis, ~flagged)),
-                         ("sectors", fa.fill_matrix(basis, ~flagged, spline=False)),
-                         ("nearest", fa.nearest_fill_matrix(basis, ~flagged))):
-        targets = matrix[0]
+    added = np.concatenate([found["flare"], found["glare"]]).astype(int)
+    oracle = np.zeros(n, bool)
+    oracle[unusable] = True
+    additive = np.array([i for i, why in truth.unusable().items()
+                         if set(why.split("+")) <= {"flare", "glare"}], int)
+    ours = ingest_fill(frames, basis, ~flagged, added, subject)
+    best = ingest_fill(frames, basis, ~oracle, additive, subject)
+    for name, filled in (("fill", ours),
+                         ("sectors", fa.apply_fill(F.copy(), fa.fill_matrix(basis, ~flagged,
+                                                                           spline=False))),
+                         ("nearest", fa.apply_fill(F.copy(), fa.nearest_fill_matrix(
+                             basis, ~flagged)))):
+        targets = np.flatnonzero(flagged)
         if len(targets) == 0:
             res[name] = np.nan
             continue
-        filled = fa.apply_fill(F.copy(), matrix)
         err = (filled[:, targets] - C[:, targets]) @ LUMINANCE
         # relative to the truth's RMS over those lights, or the median light's level where
         # the filled lights are dark (a relative error of nothing is meaningless)
         res[name] = float(np.sqrt(np.mean(err ** 2) / max(np.mean((C[:, targets] @ LUMINANCE)
                                                                   ** 2), level ** 2)))
-    oracle = np.zeros(n, bool)
-    oracle[unusable] = True
-    res.update(downstream(F, C, flagged, oracle, basis, view))
+    res.update(downstream(ours, best, F, C, flagged, basis, view))
     return res
 
 
-def downstream(F, C, flagged, oracle, basis, view) -> dict:
+def ingest_fill(frames, basis, valid, added, subject):
+    """The subject's functions ``(P, n, 3)`` as ingest leaves them (field.ingest's
+    assemble_tile on the whole frame as one tile): the lights not ``valid`` filled from usable
+    ones, then the ``added`` ones (flare, glare) given back their own frames less the added
+    light estimated from the thumbnails (here the frames themselves)."""
+    block = np.ascontiguousarray(frames.transpose(1, 2, 0, 3))
+    raw = block[:, :, added].copy()
+    fa.apply_fill(block, fa.fill_matrix(basis, valid))
+    fa.remove_added(block, raw, fa.estimate_added(frames, basis, added, valid, subject), 0, 0)
+    return block[subject]
+
+
+def downstream(ours, best, F, C, flagged, basis, view) -> dict:
     """The relit dB below the oracle per lighting, and the analysis' normal and albedo errors,
-    of a draw's subject functions ``F (P, n, 3)`` (``C``: the clean ones) with ``flagged``
-    lights unusable (``oracle``: the truly unusable ones)."""
-    ours = fa.apply_fill(F.copy(), fa.fill_matrix(basis, ~flagged))
-    best = fa.apply_fill(F.copy(), fa.fill_matrix(basis, ~oracle))
+    of a draw's subject functions (``F (P, n, 3)`` as read, ``C`` clean; ``ours`` and the
+    oracle's ``best`` as ingest fills them) with ``flagged`` lights unusable."""
     out = {}
     for name, L in view.lightings:
         truth = np.einsum("pnc,nc->pc", C, L)
