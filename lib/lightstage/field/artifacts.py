@@ -26,10 +26,11 @@ image at once, on thumbnails of the frames, against what its neighbours on the s
 * the phi bar's **notch**: much darker (< 1/2) than two usable lights on opposite sides of it
   over a large share of the subject, for a curve of lights;
 * the **persistent deficit** of an occluder too thin or too faint for a notch: per pixel, the
-  median over a light's usable opposite pairs of ``max(0, min(V_a, V_c) - V_i)``, averaged over
-  the subject's pixels where it is deep (:data:`PERSISTENT_DEPTH`). A shadow's terminator
-  falls between two lights of some pairs and not of others, so its median deficit is near
-  zero; a band in front of the lens darkens the light against every pair.
+  upper quartile over a light's usable opposite pairs of ``max(0, min(V_a, V_c) - V_i)``,
+  averaged over the subject's pixels where it is deep (:data:`PERSISTENT_DEPTH`). A shadow's
+  terminator falls between the two lights of most pairs, so that quartile is near zero; a
+  band in front of the lens darkens the light against every pair its arc does not run
+  along.
 
 A light is flagged when its energy is at least :data:`DETECT_SHARE` of the median light's
 subject level and stands out from all lights' by :data:`DETECT_SIGMAS` robust sigmas. Rounds
@@ -83,9 +84,15 @@ PERSISTENT_SHARE = 0.008
 #: (a band in front of the lens takes most of the light; an LED a few percent dimmer than its
 #: neighbours, or brighter ones around it, takes a few percent everywhere).
 PERSISTENT_DEPTH = 0.25
-#: Opposite pairs over which the persistent deficit takes its median (the nearest usable
+#: Opposite pairs over which the persistent deficit takes its quantile (the nearest usable
 #: ones; fewer than :data:`MIN_PERSISTENT_PAIRS` give none).
 PERSISTENT_PAIRS, MIN_PERSISTENT_PAIRS = 24, 4
+#: ... at this quantile over the pairs, not their median: the pairs along a band's own arc of
+#: lights share its shadow and show no deficit, so a band that covers half of the pairs hid
+#: from the median (occluder recall 0.89 / 0 median / worst 5% on development seeds 0-11,
+#: 1.0 / 0.17 at 0.8, no clean light flagged either way); a terminator still falls between
+#: the lights of most pairs.
+PERSISTENT_QUANTILE = 0.75
 #: ... and a band is more than a stray pixel: at least this many lit subject pixels deep (a
 #: clean light's sharp shadow edge can leave one, at 48 x 32 pixels).
 MIN_PERSISTENT_PIXELS = 3
@@ -348,8 +355,9 @@ def _lit_level(V: np.ndarray, usable: np.ndarray) -> float:
 
 def _persistent_deficit(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray,
                         lights) -> np.ndarray:
-    """For each of ``lights``: the mean over the subject pixels ``V (n, S)`` of the median,
-    over its nearest :data:`PERSISTENT_PAIRS` usable opposite pairs (a, c), of
+    """For each of ``lights``: the mean over the subject pixels ``V (n, S)`` of the
+    :data:`PERSISTENT_QUANTILE`, over its nearest :data:`PERSISTENT_PAIRS` usable opposite
+    pairs (a, c), of
     ``max(0, min(V_a, V_c) - V_i)``, where that is at least :data:`PERSISTENT_DEPTH` of the
     pairs' median ``min(V_a, V_c)`` and that is lit (as in :func:`_notch_share`); 0 with
     fewer than :data:`MIN_PERSISTENT_PAIRS` pairs or :data:`MIN_PERSISTENT_PIXELS` such
@@ -361,7 +369,7 @@ def _persistent_deficit(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray,
         if len(a) < MIN_PERSISTENT_PAIRS:
             continue
         ref = np.minimum(V[a], V[c])                                        # (p, S)
-        below = np.median(np.maximum(ref - V[i], 0.0), axis=0)              # (S,)
+        below = np.quantile(np.maximum(ref - V[i], 0.0), PERSISTENT_QUANTILE, axis=0)  # (S,)
         lit = np.median(ref, axis=0)
         deep = (below >= PERSISTENT_DEPTH * lit) & (lit > strong)
         if deep.sum() >= MIN_PERSISTENT_PIXELS:
