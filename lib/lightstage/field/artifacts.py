@@ -76,6 +76,9 @@ MIN_NOTCH_SHARE = 0.05
 #: notch, over at least :data:`DIM_SHARE` of the subject (a dim LED that lights a small part
 #: of the subject: a terminator darkens a thin curve of what a light lights, not most of it).
 DIM_COVER, DIM_SHARE = 0.5, 0.01
+#: (A light in a notch over at least :data:`DEAD_COVER` of what its pair lights is taken
+#: whatever its share, when the notch loses at least :data:`DETECT_SHARE` of the median
+#: light's level: a rim light that lights a few bright pixels.)
 #: ... or where its persistent deficit (the module doc) is at least this share of the median
 #: light's subject level (clean lights' reach 0.33% at most, occluded ones' 0.8% to 30%, on
 #: development seeds 0-7 at 64 x 48 pixels under 2048 lights).
@@ -206,10 +209,12 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         # occluder or a dead light makes a notch, darker than both lights of a pair
         cand = np.flatnonzero(new_take & ~taken)
         if len(cand):
-            share, cover = _notch_share(Vs, wide, others, cand)
+            share, cover, lost = _notch_share(Vs, wide, others, cand)
             # a light that lights little of the subject (from the side or behind) is dim in
-            # a notch over most of what it lights: a dim or dead LED
-            weak = (share < MIN_NOTCH_SHARE) & ~((cover >= DIM_COVER) & (share >= DIM_SHARE))
+            # a notch over most of what it lights (a dim or dead LED), or dark over all of it
+            # with a loss of energy that counts
+            weak = (share < MIN_NOTCH_SHARE) & ~((cover >= DIM_COVER) & (share >= DIM_SHARE)) \
+                & ~((cover >= DEAD_COVER) & (lost >= floor))
             if weak.any():      # no notch: a thin or faint band still leaves a deficit
                 deficit = _persistent_deficit(Vs, wide, others, cand[weak])
                 weak[np.flatnonzero(weak)[deficit >= PERSISTENT_SHARE * level]] = False
@@ -232,7 +237,7 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
     pred = np.where(np.isfinite(pred), pred, m)
     dead = taken & (m < DEAD_SHARE * pred)
     if dead.any():   # dark over nearly all it should light: dead; over a band: an occluder
-        _, cover = _notch_share(Vs, wide, ~(bad | added | taken), np.flatnonzero(dead))
+        _, cover, _ = _notch_share(Vs, wide, ~(bad | added | taken), np.flatnonzero(dead))
         dead[np.flatnonzero(dead)[cover < DEAD_COVER]] = False
     out["dead"] = dead
     out["occluder"] = taken & ~dead
@@ -326,13 +331,15 @@ def _predict(m: np.ndarray, pairs: np.ndarray, usable: np.ndarray, how=np.nanmed
 
 
 def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
-                 max_pairs: int = 12) -> tuple[np.ndarray, np.ndarray]:
+                 max_pairs: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each of ``lights``: the largest share, over its nearest usable opposite pairs
     (a, c), of the lit subject pixels ``V (n, S)`` where the light reads under half of
-    min(V_a, V_c), and the share of those lit pixels that are in the notch for that pair."""
+    min(V_a, V_c); for that pair, the share of its lit pixels that are in the notch and the
+    notch's deficit, the sum of ``min(V_a, V_c) - V_i`` over it divided by ``S``."""
     strong = _lit_level(V, usable)
     out = np.zeros(len(lights))
     cover = np.zeros(len(lights))
+    deficit = np.zeros(len(lights))
     for k, i in enumerate(lights):
         a, c = _usable_pairs(pairs, usable, i, max_pairs)
         if len(a) == 0:
@@ -344,7 +351,9 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
         best = int(np.argmax(counts))
         out[k] = float(counts[best] / max(V.shape[1], 1))
         cover[k] = float(counts[best] / max(lit[best].sum(), 1))
-    return out, cover
+        deficit[k] = float(np.where(notch[best], ref[best] - V[i], 0.0).sum()
+                           / max(V.shape[1], 1))
+    return out, cover, deficit
 
 
 def _lit_level(V: np.ndarray, usable: np.ndarray) -> float:
