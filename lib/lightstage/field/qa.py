@@ -194,8 +194,7 @@ def from_capture(cap: Capture | str | Path, threads: int = 1, detect: bool = Tru
             list(jobs)
         flagged, valid = ingest.unusable_lights(layout, cap, thumbs, decoder.mask, detect)
         floor = decoder.noise_floor
-        thumb_mask = None if decoder.mask is None else ingest._block_mean(
-            decoder.mask.astype(np.float32)[..., None], layout.thumb_factor)[..., 0] > 0.5
+        thumb_mask = ingest.thumbnail_mask(layout, decoder.mask)
         qa.cameras.append(CameraQA(
             spec.name, {k: sorted(int(v) for v in vs) for k, vs in flagged.items()}, valid,
             sheet, _pass_figures(decoder, "every light"),
@@ -358,7 +357,10 @@ def report_html(qa: CaptureQA, data: dict) -> str:
                   _noise_text(cam.noise),
                   _led_text(cam.led_residual),
                   f"<h3>What was filled</h3><p>{len(cam.filled)} light(s) filled for relighting"
-                  " from their usable neighbours (analysis ignores them).</p>",
+                  " from their usable neighbours (analysis ignores them). A flare or glare"
+                  " light keeps its own frame less the added light where the frame around"
+                  " it shows that light (the background, the subject behind the light),"
+                  " and takes this fill elsewhere.</p>",
                   _table(["light", "from lights", "weights"],
                          [[t, " ".join(map(str, s)), " ".join(f"{w:.3f}" for w in ws)]
                           for t, s, ws in cam.filled])]

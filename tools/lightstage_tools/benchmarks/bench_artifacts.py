@@ -24,7 +24,8 @@ environments and a strong backlight (a 5-degree sun on the camera's axis behind 
 where the flare clusters are, over a sky at 2% of its radiance), as dB below the oracle's;
 and the analysis (:func:`lightstage.analysis.analyze_functions` with the flagged lights
 invalid) of the head's pixels lit by at least 5% of the lights: the mean normal error in
-degrees and the median relative error of the albedo's luminance against the simulator's.
+degrees, the median relative error of the albedo's luminance against the simulator's, and the
+Spearman rank correlation of the per-pixel confidence with minus the true normal error.
 
 ``LIGHTSTAGE_BENCH_ARTIFACT_DRAWS`` (default 50) and ``LIGHTSTAGE_BENCH_ARTIFACT_SEED`` (the
 first seed, default 1000; seeds below 1000 were used while developing) set the draws.
@@ -38,6 +39,7 @@ from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np
+from scipy.stats import spearmanr
 
 from lightstage.analysis import analyze_functions
 from lightstage.core.colour import LUMINANCE
@@ -219,7 +221,9 @@ def downstream(ours, best, F, C, flagged, basis, view) -> dict:
                                 - psnr(np.einsum("pnc,nc->pc", ours, L), truth))
     keep = view.head & ((C @ LUMINANCE > 0).mean(axis=1) >= MIN_LIT_SHARE)
     res = analyze_functions(F[keep], basis, view.views[keep], valid=~flagged)
-    out["normal_deg"] = float(angular_error_deg(res.normal, view.normals[keep]).mean())
+    err = angular_error_deg(res.normal, view.normals[keep])
+    out["normal_deg"] = float(err.mean())
+    out["spearman"] = float(spearmanr(res.confidence, -err).correlation)
     out["albedo"] = float(np.median(np.abs(res.albedo @ LUMINANCE
                                            / (view.albedo[keep] @ LUMINANCE) - 1)))
     return out
@@ -279,9 +283,15 @@ def run(work, report, families=None, draws=None, first_seed=None):
                        f"{np.median(d):.3f} / {np.percentile(d, 95):.3f}")
             report.add(f"    draws within 0.5 dB of the oracle", float(np.mean(d <= 0.5)))
         for key, label, limit in (("normal_deg", "normal error, mean deg", 2.0),
-                                  ("albedo", "albedo luminance error, median", 0.05)):
+                                  ("albedo", "albedo luminance error, median", 0.05),
+                                  ("spearman", "Spearman(confidence, -normal error)", None)):
             for c, view in enumerate(cams):
                 v = np.array([r[key] for k, r in enumerate(rows) if k % len(cams) == c])
+                if limit is None:       # larger is better
+                    report.add(f"  {view.camera.name}: {label}: median / worst 5% / draws "
+                               f">= 0.5", f"{np.median(v):.3f} / {np.percentile(v, 5):.3f} / "
+                               f"{np.mean(v >= 0.5):.2f}")
+                    continue
                 report.add(f"  {view.camera.name}: {label}: median / worst 5% / draws within "
                            f"{limit:g}", f"{np.median(v):.4f} / {np.percentile(v, 95):.4f} / "
                            f"{np.mean(v <= limit):.2f}")
