@@ -1,7 +1,8 @@
 """Artifact families (issue 17 items 1-3): each family drawn from seeds on the virtual stage's
 clean frames at 64 x 48 with the full 2048-light grid, through the simulator's sensor model,
-found by ingest's detection with the right reason, and filled from usable lights only; the
-operator's lights file wins; the shipped photometric-stereo set and a clean capture flag no
+found by ingest's detection with the right reason, filled from usable lights only (flare and
+glare lights keeping their own frames less the added light), relit within 0.5 dB of the oracle
+and analysed within the issue's bounds; the operator's lights file wins; the shipped photometric-stereo set and a clean capture flag no
 light. The full figures (>= 50 draws per family) are ``bench --only artifacts``."""
 
 from __future__ import annotations
@@ -47,6 +48,12 @@ def test_family_is_found_with_its_reason_and_filled(stage, family):
             assert r["reasons_ok"] >= 0.8
         if np.isfinite(r["fill"]):
             assert r["fill"] <= 1.05 * r["nearest"] + 1e-9
+        # what the flags cost downstream: relit within 0.5 dB of the oracle (the truly
+        # unusable lights known) under each lighting, a backlight included; the analysis'
+        # normals and albedo against the simulator's
+        for key in (k for k in r if k.startswith("relit_")):
+            assert r[key] <= 0.5, key
+        assert r["normal_deg"] <= 2.0 and r["albedo"] <= 0.05
 
 
 def test_truth_defines_unusable_by_the_stated_threshold():
