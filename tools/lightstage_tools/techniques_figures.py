@@ -1,6 +1,8 @@
 """The pictures and figures of docs/techniques.md and docs/polarized.md (the paper's section
 3.4, fig. 9 and appendix): clothing colour, HDR backdrop, environment matting, local light and
-polarised separation, each on captures this script simulates.
+polarised separation, each on captures this script simulates; and the capture QA report's
+page (``qa``: a capture drawn with ghosts, an occluder and dead LEDs, the page shot in Debian's
+Chromium).
 
     python -m lightstage_tools.techniques_figures --out out/techniques --images docs/images
 
@@ -174,6 +176,33 @@ def local(work: Path, images: Path):
         ["sun and sky", "dappled (leaves)", "shaft of light"], images / "local_light.png")
 
 
+def qa_report(work: Path, images: Path, grid, size):
+    """``lightstage qa`` on a capture with seeded ghost, occluder and LED families; the
+    report's page as ``qa_report.png``."""
+    from playwright.sync_api import sync_playwright
+
+    from lightstage.field import qa
+    from lightstage.simulate.stage import CameraPlacement, SimulationOptions, simulate
+    from lightstage_tools.viewer.launch import CHROMIUM, CHROMIUM_ARGS
+    cap = work / "qa_capture"
+    if not (cap / "capture.json").exists():
+        simulate(SimulationOptions(out=cap, grid=grid, size=size, seed=1701,
+                                   artifact_families=["ghost", "occluder", "led"],
+                                   cameras=[CameraPlacement("left", -30.0)]))
+    report = work / "qa_report"
+    result = qa.from_capture(cap, threads=2)
+    qa.write_report(result, report, inputs=[cap])
+    for cam in result.cameras:
+        print(f"qa: camera {cam.camera}: " + ", ".join(
+            f"{k} {len(v)}" for k, v in cam.flagged.items() if v))
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1100, "height": 1400})
+        page.goto((report / "index.html").resolve().as_uri())
+        page.screenshot(path=str(images / "qa_report.png"))
+        browser.close()
+
+
 def polarisation(work: Path, images: Path, grid, size):
     from lightstage import analysis
     from lightstage.field import polarized
@@ -244,13 +273,13 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/techniques"))
     p.add_argument("--images", type=Path, default=Path("out/techniques/images"))
     p.add_argument("--only", action="append",
-                   choices=["clothing", "backdrop", "matte", "local", "polarized"])
+                   choices=["clothing", "backdrop", "matte", "local", "polarized", "qa"])
     args = p.parse_args(argv)
     os.environ.setdefault("LIGHTSTAGE_PROGRESS", "0")
     log.configure(-1)
     args.out.mkdir(parents=True, exist_ok=True)
     args.images.mkdir(parents=True, exist_ok=True)
-    todo = args.only or ["clothing", "backdrop", "matte", "local", "polarized"]
+    todo = args.only or ["clothing", "backdrop", "matte", "local", "polarized", "qa"]
     if "local" in todo and "clothing" not in todo and not (args.out / "cloth_black.field").exists():
         todo = ["clothing"] + todo
     for name in todo:
@@ -263,6 +292,8 @@ def main(argv=None) -> int:
             matting(args.out, args.images, (32, 16), (160, 120))
         elif name == "local":
             local(args.out, args.images)
+        elif name == "qa":
+            qa_report(args.out, args.images, (64, 32), (160, 120))
         else:
             polarisation(args.out, args.images, (32, 16), (180, 120))
         print(f"({name}: {time.perf_counter() - t0:.0f} s)", flush=True)

@@ -72,13 +72,16 @@ RING_SHARE = 0.12
 #: A light darker than its neighbours predict is an occluder or dead only where at least this
 #: share of the subject reads under half of both lights of an opposite pair (a notch).
 MIN_NOTCH_SHARE = 0.05
-#: ... or where at least :data:`DIM_COVER` of the subject pixels the pair lights are in the
-#: notch, over at least :data:`DIM_SHARE` of the subject (a dim LED that lights a small part
-#: of the subject: a terminator darkens a thin curve of what a light lights, not most of it).
-DIM_COVER, DIM_SHARE = 0.5, 0.01
-#: (A light in a notch over at least :data:`DEAD_COVER` of what its pair lights is taken
-#: whatever its share, when the notch loses at least :data:`DETECT_SHARE` of the median
-#: light's level: a rim light that lights a few bright pixels.)
+#: ... or, for a light that lights a small part of the subject (from the side or behind),
+#: where at least :data:`RIM_PAIRS` of its pairs see it in a notch over :data:`DIM_COVER` of
+#: the pixels they light, the best pair's over :data:`DIM_SHARE` of the subject (a dim LED)
+#: or :data:`DEAD_COVER` of what it lights (a dead rim light that lights a few bright
+#: pixels), and that notch loses at least :data:`DETECT_SHARE` of the median light's level
+#: (the sum of ``min(V_a, V_c) - V_i`` over it, over the subject's pixels). A dim LED is in a
+#: notch against most of its pairs; a grazing light's shadow against the one or two pairs
+#: that straddle its terminator (a clean light at 160 x 120 pixels: 2 of 12 pairs; dim and
+#: dead rim LEDs at 64 x 48: 3 to 9).
+DIM_COVER, DIM_SHARE, RIM_PAIRS = 0.4, 0.01, 3
 #: ... or where its persistent deficit (the module doc) is at least this share of the median
 #: light's subject level (clean lights' reach 0.33% at most, occluded ones' 0.8% to 30%, on
 #: development seeds 0-7 at 64 x 48 pixels under 2048 lights).
@@ -209,12 +212,13 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         # occluder or a dead light makes a notch, darker than both lights of a pair
         cand = np.flatnonzero(new_take & ~taken)
         if len(cand):
-            share, cover, lost = _notch_share(Vs, wide, others, cand)
+            share, cover, lost, agree = _notch_share(Vs, wide, others, cand)
             # a light that lights little of the subject (from the side or behind) is dim in
             # a notch over most of what it lights (a dim or dead LED), or dark over all of it
             # with a loss of energy that counts
-            weak = (share < MIN_NOTCH_SHARE) & ~((cover >= DIM_COVER) & (share >= DIM_SHARE)) \
-                & ~((cover >= DEAD_COVER) & (lost >= floor))
+            rim = (lost >= floor) & (agree >= RIM_PAIRS) & (
+                (share >= DIM_SHARE) | (cover >= DEAD_COVER))
+            weak = (share < MIN_NOTCH_SHARE) & ~rim
             if weak.any():      # no notch: a thin or faint band still leaves a deficit
                 deficit = _persistent_deficit(Vs, wide, others, cand[weak])
                 weak[np.flatnonzero(weak)[deficit >= PERSISTENT_SHARE * level]] = False
@@ -237,7 +241,7 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
     pred = np.where(np.isfinite(pred), pred, m)
     dead = taken & (m < DEAD_SHARE * pred)
     if dead.any():   # dark over nearly all it should light: dead; over a band: an occluder
-        _, cover, _ = _notch_share(Vs, wide, ~(bad | added | taken), np.flatnonzero(dead))
+        _, cover, _, _ = _notch_share(Vs, wide, ~(bad | added | taken), np.flatnonzero(dead))
         dead[np.flatnonzero(dead)[cover < DEAD_COVER]] = False
     out["dead"] = dead
     out["occluder"] = taken & ~dead
@@ -331,15 +335,17 @@ def _predict(m: np.ndarray, pairs: np.ndarray, usable: np.ndarray, how=np.nanmed
 
 
 def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
-                 max_pairs: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 max_pairs: int = 12) -> tuple[np.ndarray, ...]:
     """For each of ``lights``: the largest share, over its nearest usable opposite pairs
     (a, c), of the lit subject pixels ``V (n, S)`` where the light reads under half of
     min(V_a, V_c); for that pair, the share of its lit pixels that are in the notch and the
-    notch's deficit, the sum of ``min(V_a, V_c) - V_i`` over it divided by ``S``."""
+    notch's deficit, the sum of ``min(V_a, V_c) - V_i`` over it divided by ``S``; and how many
+    pairs have at least :data:`DIM_COVER` of their lit pixels in the notch."""
     strong = _lit_level(V, usable)
     out = np.zeros(len(lights))
     cover = np.zeros(len(lights))
     deficit = np.zeros(len(lights))
+    agree = np.zeros(len(lights), int)
     for k, i in enumerate(lights):
         a, c = _usable_pairs(pairs, usable, i, max_pairs)
         if len(a) == 0:
@@ -353,7 +359,8 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
         cover[k] = float(counts[best] / max(lit[best].sum(), 1))
         deficit[k] = float(np.where(notch[best], ref[best] - V[i], 0.0).sum()
                            / max(V.shape[1], 1))
-    return out, cover, deficit
+        agree[k] = int(np.count_nonzero(counts >= DIM_COVER * np.maximum(lit.sum(axis=1), 1)))
+    return out, cover, deficit, agree
 
 
 def _lit_level(V: np.ndarray, usable: np.ndarray) -> float:
