@@ -2,8 +2,8 @@
 clean frames at 64 x 48 with the full 2048-light grid, through the simulator's sensor model,
 found by ingest's detection with the right reason, filled from usable lights only (flare and
 glare lights keeping their own frames less the added light), relit within 0.5 dB of the oracle
-and analysed within the issue's bounds; the operator's lights file wins; the shipped photometric-stereo set and a clean capture flag no
-light. The full figures (>= 50 draws per family) are ``bench --only artifacts``."""
+and analysed within the issue's bounds; the operator's lights file wins; the shipped
+photometric-stereo set and clean captures flag no light. The full figures (>= 50 draws per family) are ``bench --only artifacts``."""
 
 from __future__ import annotations
 
@@ -130,6 +130,20 @@ def test_operator_choice_wins_and_clean_capture_flags_nothing(tmp_path):
     assert f3.valid("left").all(), f3.camera_attrs("left")["flagged"]
 
 
+@pytest.mark.slow
+def test_clean_capture_at_160_x_120_flags_nothing(tmp_path):
+    """A clean capture whose thumbnails are larger than the benchmark's frames (80 x 60): its
+    grazing lights' shadows are notches against the pairs that straddle their terminators, and
+    no light is flagged (one had been, as an occluder, by a rule for dim rim lights)."""
+    from lightstage.field import qa
+    cap = tmp_path / "clean"
+    simulate(SimulationOptions(out=cap, grid=(64, 32), size=(160, 120), seed=1701,
+                               cameras=[bench.CAMERAS[0]]))
+    result = qa.from_capture(cap, threads=2, show_progress=False)
+    for cam in result.cameras:
+        assert cam.valid.all(), cam.flagged
+
+
 def test_shipped_photometric_set_flags_nothing(tmp_path):
     seitz = Path(photometric.__file__).parents[1] / "data" / "multilight" / "seitz"
     pset = photometric.find_set(seitz / "buddha")
@@ -185,7 +199,8 @@ def test_added_light_is_taken_off_its_own_frame():
         assert known[subject].mean() > 0.3
         assert np.abs(block[:, :, added] - truth)[known].max() <= 1e-6
         # no light that was not flagged added changes
-        np.testing.assert_array_equal(block[:, :, valid], frames.transpose(1, 2, 0, 3)[:, :, valid])
+        np.testing.assert_array_equal(block[:, :, valid],
+                                      frames.transpose(1, 2, 0, 3)[:, :, valid])
 
 
 def test_added_light_is_the_same_tile_by_tile():

@@ -203,8 +203,8 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         bsig = max(_robust_sigma(bref), 1e-12)
         evident = bg - np.median(bref) > max(floor, 2 * DETECT_SIGMAS * bsig)
         href = behind[usable]
-        evident |= (behind - np.median(href) > max(BEHIND_SHARE * level, DETECT_SIGMAS * _robust_sigma(href))
-                    ) & (not coarse)
+        evident |= (behind - np.median(href) > max(
+            BEHIND_SHARE * level, DETECT_SIGMAS * _robust_sigma(href))) & (not coarse)
         new_add |= evident
         new_add &= ~bad
         new_take &= ~bad & ~new_add
@@ -213,9 +213,8 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         cand = np.flatnonzero(new_take & ~taken)
         if len(cand):
             share, cover, lost, agree = _notch_share(Vs, wide, others, cand)
-            # a light that lights little of the subject (from the side or behind) is dim in
-            # a notch over most of what it lights (a dim or dead LED), or dark over all of it
-            # with a loss of energy that counts
+            # a light that lights little of the subject (from the side or behind): in a
+            # notch against most of its pairs, losing energy that counts (a dim or dead LED)
             rim = (lost >= floor) & (agree >= RIM_PAIRS) & (
                 (share >= DIM_SHARE) | (cover >= DEAD_COVER))
             weak = (share < MIN_NOTCH_SHARE) & ~rim
@@ -709,11 +708,14 @@ def estimate_added(thumbs: np.ndarray, basis: LightBasis, lights, valid: np.ndar
     normal = first_moment_normals(lum[:, mask.reshape(-1)], basis.directions, valid)
     background = np.median(thumbs[valid], axis=0)                              # (th, tw, 3)
     sigma = max(ADDED_SIGMA_SHARE * max(th, tw), 0.5)
-    blur = lambda a: cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+
+    def blur(a):
+        return cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+
     image = np.zeros((len(lights), th, tw, 3), np.float32)
     cover = np.zeros((len(lights), th, tw), np.float32)
     for k, i in enumerate(lights):
-        known = ~mask.copy()
+        known = ~mask
         known[mask] = normal @ basis.directions[i] < -BEHIND_COS
         clean = np.where(mask[..., None], 0.0, background)
         excess = np.maximum(thumbs[i] - clean, 0.0).astype(np.float32) * known[..., None]
