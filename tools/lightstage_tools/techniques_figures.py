@@ -186,7 +186,7 @@ def qa_report(work: Path, images: Path, grid, size):
     from lightstage_tools.viewer.launch import CHROMIUM, CHROMIUM_ARGS
     cap = work / "qa_capture"
     if not (cap / "capture.json").exists():
-        simulate(SimulationOptions(out=cap, grid=grid, size=size, seed=1701,
+        simulate(SimulationOptions(out=cap, grid=grid, size=size, seed=1701, artifacts=True,
                                    artifact_families=["ghost", "occluder", "led"],
                                    cameras=[CameraPlacement("left", -30.0)]))
     report = work / "qa_report"
