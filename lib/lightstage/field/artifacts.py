@@ -726,6 +726,19 @@ def estimate_added(thumbs: np.ndarray, basis: LightBasis, lights, valid: np.ndar
     return AddedLight(lights, image, cover, factor)
 
 
+def fill_tile(block: np.ndarray, fill, added: AddedLight | None = None, y0: int = 0,
+              x0: int = 0) -> np.ndarray:
+    """A tile's functions ``(h, w, n, 3)`` as ingest keeps them, in place: the unusable lights
+    filled from usable ones (``fill`` from :func:`fill_matrix`, :func:`apply_fill`), then the
+    ``added`` ones (flare, glare) given back their own frames less the added light where it is
+    known (:func:`remove_added`); ``(y0, x0)`` the tile's corner in frame pixels."""
+    raw = None if added is None else block[:, :, added.lights].copy()
+    apply_fill(block, fill)
+    if added is not None:
+        remove_added(block, raw, added, y0, x0)
+    return block
+
+
 def remove_added(block: np.ndarray, raw: np.ndarray, added: AddedLight, y0: int, x0: int
                  ) -> np.ndarray:
     """Take the estimated added light off the frames of a tile, in place: ``block (h, w, n,

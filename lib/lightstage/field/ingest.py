@@ -275,11 +275,11 @@ def thumbnail_mask(layout: CameraLayout, mask: np.ndarray | None) -> np.ndarray 
 
 def added_light(layout: CameraLayout, cap: Capture, thumbs: np.ndarray, mask, flagged: dict,
                 valid: np.ndarray) -> artifacts.AddedLight:
-    """The added light of the lights flagged flare or glare (not the operator's), estimated
-    from the thumbnails (:func:`lightstage.field.artifacts.estimate_added`), for
-    :func:`assemble_tile` to take off their own frames."""
-    operator = set(flagged.get("operator", []))
-    lights = sorted((set(flagged.get("flare", [])) | set(flagged.get("glare", []))) - operator)
+    """The added light of the lights flagged flare or glare (detection never flags the
+    operator's or declared lights), estimated from the thumbnails
+    (:func:`lightstage.field.artifacts.estimate_added`), for :func:`assemble_tile` to take
+    off their own frames."""
+    lights = sorted(set(flagged.get("flare", [])) | set(flagged.get("glare", [])))
     if lights:
         log.info("camera %s: the added light of %d flare / glare light(s) is taken off their "
                  "own frames where the frame around it is known", layout.camera, len(lights))
@@ -308,10 +308,7 @@ def assemble_tile(layout: CameraLayout, field: ReflectanceField, tile: Tile, fil
                                      .transpose(1, 2, 0, 3))
     finally:
         scratch.close()
-    raw = None if added is None else block[:, :, added.lights].copy()
-    block = artifacts.apply_fill(block, fill)
-    if added is not None:
-        artifacts.remove_added(block, raw, added, tile.y0, tile.x0)
+    block = artifacts.fill_tile(block, fill, added, tile.y0, tile.x0)
     field.write_tile(layout.camera, tile, block)
     if mask is not None:
         m = mask[tile.y0:tile.y1, tile.x0:tile.x1]

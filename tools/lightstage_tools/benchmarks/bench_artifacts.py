@@ -204,9 +204,8 @@ def ingest_fill(frames, basis, valid, added, subject):
     ones, then the ``added`` ones (flare, glare) given back their own frames less the added
     light estimated from the thumbnails (here the frames themselves)."""
     block = np.ascontiguousarray(frames.transpose(1, 2, 0, 3))
-    raw = block[:, :, added].copy()
-    fa.apply_fill(block, fa.fill_matrix(basis, valid))
-    fa.remove_added(block, raw, fa.estimate_added(frames, basis, added, valid, subject), 0, 0)
+    fa.fill_tile(block, fa.fill_matrix(basis, valid),
+                 fa.estimate_added(frames, basis, added, valid, subject))
     return block[subject]
 
 
