@@ -40,9 +40,12 @@ def texels():
 
 
 def test_source_view_is_exact(texels):
+    """At the samples' own view, with every positive specular sample in the lobes (floor 0),
+    the resynthesis is eq. 4 of the functions. (The renderer relights a layer's texels seen
+    from its own camera straight from the coefficients, renderer.SAME_VIEW_COS.)"""
     s, D, S, lit, vn, basis, lm = texels
     got = relight_resynthesized(D, S, lit, s.normals, s.views, s.views, s.material.alpha0,
-                                s.material.alpha1, basis, lm, 1.4)
+                                s.material.alpha1, basis, lm, 1.4, floor=0.0)
     want = relight_functions(D + S[..., None] * skin.WHITE, eq4_weights(basis, lm))
     np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-7)
 

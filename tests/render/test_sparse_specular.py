@@ -76,11 +76,24 @@ def octahedral_cell(d, N):
     return row, col
 
 
-def reference_operator(S, lit, normal, v0, vn, basis, eta):
-    """Eq. 9 by the change of variables l_q -> l_p in float64 numpy, the new light that of
-    l_p's cell in the renderer's table (shading.light_lookup, checked on its own in
+def reference_lobe(S, solid, floor):
+    """A texel's lobe as eq. 9 moves it, in float64 numpy: ``S_q dOmega_q`` on the samples
+    at least ``floor`` times its largest, scaled to keep its positive sum; 0 elsewhere."""
+    S = np.asarray(S, np.float64)
+    weights = np.where(S > 0, S, 0.0) * solid
+    keep = (S >= floor * S.max(1, keepdims=True)) & (S > 0)
+    kept = np.where(keep, weights, 0.0)
+    gain = weights.sum(1, keepdims=True) / np.maximum(kept.sum(1, keepdims=True), 1e-300)
+    return kept * gain
+
+
+def reference_operator(S, lit, normal, v0, vn, basis, eta, floor=None):
+    """Eq. 9 by the change of variables l_q -> l_p in float64 numpy over each texel's lobe
+    (:func:`reference_lobe` at ``floor``, default shading.LOBE_FLOOR), the new light that
+    of l_p's cell in the renderer's table (shading.light_lookup, checked on its own in
     test_render_shading.py): ``(T, n)``."""
     T, n = S.shape
+    lobe = reference_lobe(S, basis.solid_angles, shading.LOBE_FLOOR if floor is None else floor)
     L = basis.directions
     lut = shading.light_lookup(basis)
     out = np.zeros((T, n))
@@ -89,7 +102,7 @@ def reference_operator(S, lit, normal, v0, vn, basis, eta):
     for t in range(T):
         if nv0[t] <= 0 or nvn[t] <= 0:
             continue
-        q = np.flatnonzero(S[t] > 0)
+        q = np.flatnonzero(lobe[t] > 0)
         lq = L[q]
         H = v0[t] + lq
         H /= np.linalg.norm(H, axis=1, keepdims=True)
@@ -102,7 +115,7 @@ def reference_operator(S, lit, normal, v0, vn, basis, eta):
         ok = (n_lq > 0) & (h_v0 > 0) & (h_vn > 0) & (n_lp > 0) & (g_old > 1e-6) & lit[t, p]
         ratio = (g_new * _fresnel(h_vn, eta) * nv0[t]) / (
             np.maximum(g_old, 1e-6) * _fresnel(h_v0, eta) * nvn[t])
-        w = S[t, q] * basis.solid_angles[q] * ratio * h_vn / np.maximum(h_v0, 1e-9)
+        w = lobe[t, q] * ratio * h_vn / np.maximum(h_v0, 1e-9)
         np.add.at(out[t], p[ok], w[ok])
     return out
 
@@ -155,10 +168,11 @@ def _kernel_entries(texels, cells, n_cells):
     T, n = S.shape
     cell, weight = np.empty((T, n), np.int32), np.empty((T, n), np.float32)
     count, top = np.zeros(T, np.int32), np.zeros(T, np.float32)
-    shading.specular_entries(S.astype(np.float32), pack_shadow_bits(lit), s.normals, s.views,
-                             vn, basis.directions, basis.solid_angles,
-                             shading.light_lookup(basis), ETA, cells, n_cells, cell, weight,
-                             count, top)
+    lobe = shading.lobe_samples(S, basis.solid_angles)
+    shading.specular_entries(lobe.start, lobe.index, lobe.code, lobe.scale,
+                             np.arange(T, dtype=np.int64), pack_shadow_bits(lit), s.normals,
+                             s.views, vn, basis.directions, shading.light_lookup(basis), ETA,
+                             cells, n_cells, cell, weight, count, top)
     return cell, weight, count, top
 
 
@@ -180,27 +194,58 @@ def test_codes_are_within_half_a_step_of_the_weights(texels):
 
 
 def test_source_view_gives_the_samples(texels):
-    """At the samples' own view the operator is ``S dOmega`` (eq. 4), shadows and all."""
+    """At the samples' own view the operator is the lobe, ``S dOmega`` (eq. 4) on the
+    samples above the floor scaled to keep the sum, shadows and all."""
     s, basis, S, lit, vn, _ = texels
     op = _op(texels, vn=s.views)
-    want = np.where(S > 0, S, 0) * basis.solid_angles
+    want = reference_lobe(S, basis.solid_angles, shading.LOBE_FLOOR)
     want[np.sum(s.normals * s.views, -1) <= 0] = 0
-    np.testing.assert_allclose(op.dense(), want, atol=0.5 * op.scale.max() * (1 + 1e-3))
+    lobe = shading.lobe_samples(S, basis.solid_angles)
+    np.testing.assert_allclose(op.dense(), want,
+                               atol=0.5 * (op.scale.max() + lobe.scale.max()) * (1 + 1e-3))
+
+
+@pytest.mark.parametrize("floor", [0.0, 0.01, 0.05])
+def test_lobe_samples_keep_the_samples_above_the_floor_and_their_sum(texels, floor):
+    """lobe_samples keeps exactly the samples at least ``floor`` times the texel's largest
+    (all the positive ones at 0), each within half a code step of the reference lobe, and
+    the texel's positive sum ``sum S dOmega`` to within those steps."""
+    _, basis, S, _, _, _ = texels
+    lobe = shading.lobe_samples(S, basis.solid_angles, floor)
+    want = reference_lobe(S, basis.solid_angles, floor)
+    got = lobe.dense()
+    kept = np.zeros(S.shape, bool)
+    kept[np.repeat(np.arange(len(S)), np.diff(lobe.start)), lobe.index] = True
+    np.testing.assert_array_equal(kept, want > 0)
+    if floor == 0.0:
+        np.testing.assert_array_equal(kept, S > 0)
+    else:
+        assert lobe.start[-1] < np.count_nonzero(S > 0)
+    step = lobe.scale[:, None].astype(np.float64)
+    assert np.all(np.abs(got - want) <= 0.5 * step * (1 + 1e-3) + 1e-7 * want)
+    total = (np.where(S > 0, S, 0) * basis.solid_angles).sum(1)
+    np.testing.assert_allclose(got.sum(1), total,
+                               atol=float(0.5 * (step[:, 0] * np.diff(lobe.start)).max()))
 
 
 def test_as_close_to_the_truth_as_the_reference(texels):
     """Against the simulator's own specular part seen from the new view, the operator's
     relit specular is within 0.05 dB of the numpy reference's under a sky, random cells and
-    a sun."""
+    a sun; and the reference on the lobes above the floor within 0.2 dB of the reference on
+    every positive sample (the README's accuracy budget for the renderer's changes)."""
     s, basis, S, lit, vn, truth = texels
     ref = reference_operator(S, lit, s.normals, s.views, vn, basis, ETA)
+    whole = reference_operator(S, lit, s.normals, s.views, vn, basis, ETA, floor=0.0)
     op = _op(texels)
     for name, lm in light_maps(basis):
         want = (truth * basis.solid_angles) @ lm * skin.WHITE
-        db = [_psnr(x, want) for x in (shading.relight_sparse(op, lm), (ref @ lm) * skin.WHITE)]
+        db = [_psnr(x, want) for x in (shading.relight_sparse(op, lm), (ref @ lm) * skin.WHITE,
+                                       (whole @ lm) * skin.WHITE)]
         print(f"specular at the new view vs the simulator's, {name}: sparse operator "
-              f"{db[0]:.2f} dB, numpy reference {db[1]:.2f} dB")
+              f"{db[0]:.2f} dB, numpy reference {db[1]:.2f} dB, every positive sample "
+              f"{db[2]:.2f} dB")
         assert db[0] >= db[1] - 0.05
+        assert db[1] >= db[2] - 0.2
 
 
 def _float_entries(texels, cells, n_cells):

@@ -269,6 +269,35 @@ def test_kept_views_stay_within_their_byte_budget(view_asset, tmp_path, monkeypa
     np.testing.assert_array_equal(got.rgb, want.rgb)
 
 
+@pytest.mark.slow           # the shared published asset (tests/tools/test_view.py's)
+def test_kept_lobes_are_the_decoded_ones_and_do_not_change_the_pixels(view_asset, tmp_path,
+                                                                      monkeypatch):
+    """A face's kept specular lobes (FaceAsset.lobes) are lobe_samples of the layer's decoded
+    specular at those texels; with room for one tile's (every other one dropped and made
+    again) a renderer through two views gives the pixels of one that keeps them all, and
+    its lobes stay within the budget but for the one tile."""
+    from lightstage.render import renderer as rmod
+    default = rmod.Renderer()
+    _render(default, _stage(view_asset, tmp_path, 10.0))
+    want = _render(default, _stage(view_asset, tmp_path, 16.0))
+    fa = next(iter(default._faces.values()))
+    assert fa._lobes and fa._lobe_bytes == sum(v[3].nbytes + v[2].nbytes
+                                               for v in fa._lobes.values())
+    (c, tile), (r0, c0, place, samples) = next(iter(fa._lobes.items()))
+    rows, cols = np.nonzero(place >= 0)
+    layer = fa.asset.layers[c]
+    got, at = fa.lobes(c, tile, rows + r0, cols + c0)
+    S, _ = layer.decode_specular(rows + r0, cols + c0)
+    ref = shading.lobe_samples(S, fa.basis.solid_angles)
+    np.testing.assert_array_equal(got.dense()[at], ref.dense())
+    monkeypatch.setattr(rmod, "LOBE_BYTES", 1)
+    tight = rmod.Renderer()
+    _render(tight, _stage(view_asset, tmp_path, 10.0))
+    np.testing.assert_array_equal(_render(tight, _stage(view_asset, tmp_path, 16.0)).rgb,
+                                  want.rgb)
+    assert len(next(iter(tight._faces.values()))._lobes) == 1
+
+
 def test_channel_scale_finds_only_multiples():
     """_channel_scale finds ``k`` where a light map is another times a colour, and nothing
     for a turned map, a zero channel that becomes lit, or another shape."""

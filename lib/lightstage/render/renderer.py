@@ -54,7 +54,7 @@ from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
     CHUNK_BYTES, LOBE_CELL_DEGREES, SLOPE_CELL_DEGREES, SLOPE_RANK, LightCells, SlopeBank,
     blend_resynthesized, blend_source, build_slope, entry_sums, light_lookup, reduce_operator,
-    shift_factor, sparse_specular,
+    lobe_samples, moved_lobes, shift_factor,
 )
 from lightstage.render.usdlights import LightRig
 from lightstage.texture.space import texel_taps
@@ -81,6 +81,9 @@ FALLBACK_GRID = (32, 16)
 #: the current one is always kept).
 VIEW_CACHE = 2
 VIEW_BYTES = 1 << 30
+#: The most bytes a face asset's specular lobes (:meth:`FaceAsset.lobes`, 4 bytes a sample)
+#: may hold: both layers of a paper-size asset (some 270,000 texels, 330 samples each) fit.
+LOBE_BYTES = 512 << 20
 #: The chroma-shift slope operator of a layer's tile (:mod:`.shading`: ``3 x texels x
 #: lights`` float32 when built) is built in chunks (memory bounded by a chunk), reduced as it
 #: is made (:func:`.shading.reduce_operator`: per group of texels of one compression tile a
@@ -131,6 +134,8 @@ class FaceAsset:
         self._slope_ops: dict = {}
         self._slope_banks: dict[int, SlopeBank] = {}
         self._pooled: dict[int, object] = {}
+        self._lobes: OrderedDict = OrderedDict()
+        self._lobe_bytes = 0
 
     def set_lighting(self, key, light_map: np.ndarray) -> None:
         """Invalidate the lighting caches when the light map changes."""
@@ -208,6 +213,38 @@ class FaceAsset:
             bank = SlopeBank.of(parts, self.shape, version=len(keys))
             self._slope_banks[c] = bank
         return bank
+
+    def lobes(self, c: int, tile: int, rows, cols) -> tuple:
+        """The specular lobes (:func:`.shading.lobe_samples`: they depend on neither the
+        view nor the lighting) of layer ``c``'s texels ``(rows, cols)`` in ``tile`` (the
+        compression tile, or :data:`GROUP_TILE` block): ``(samples, rows into them)``. A
+        tile's are made once, from all its texels the layer has (decoded in one product),
+        and kept while the asset's lobes stay within :data:`LOBE_BYTES` (the tiles used
+        least recently dropped first)."""
+        key = (c, tile)
+        kept = self._lobes.get(key)
+        if kept is None:
+            layer = self.asset.layers[c]
+            edge = self.tile or GROUP_TILE
+            per_row = -(-self.shape[1] // edge)
+            r0, c0 = (tile // per_row) * edge, (tile % per_row) * edge
+            held = layer.weight[r0:r0 + edge, c0:c0 + edge] > 0
+            rr, cc = np.nonzero(held)
+            place = np.full(held.shape, -1, np.int64)
+            place[rr, cc] = np.arange(len(rr))
+            S, _ = layer.decode_specular(rr + r0, cc + c0, packed=True)
+            kept = (r0, c0, place, lobe_samples(S, self.basis.solid_angles))
+            self._lobes[key] = kept
+            self._lobe_bytes += kept[3].nbytes + place.nbytes
+            while self._lobe_bytes > LOBE_BYTES and len(self._lobes) > 1:
+                _, old = self._lobes.popitem(last=False)
+                self._lobe_bytes -= old[3].nbytes + old[2].nbytes
+        self._lobes.move_to_end(key)
+        r0, c0, place, samples = kept
+        at = place[np.asarray(rows) - r0, np.asarray(cols) - c0]
+        if np.any(at < 0):
+            raise LightstageError(f"texels asked of layer {c}'s lobes that it does not hold")
+        return samples, at
 
     def relit_source(self, c: int, which: str, rows, cols) -> np.ndarray:
         """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
@@ -477,22 +514,22 @@ class Renderer:
         return total, has_any
 
     def _specular(self, fa: FaceAsset, entry: dict) -> np.ndarray:
-        """The specular part by the view's operator (:func:`.shading.sparse_specular`: the
-        moved lobes' entries on the merged cells of :class:`.shading.LightCells`, relit by the
-        cells' mean radiance), built from the decoded samples in chunks of
-        :data:`.shading.CHUNK_BYTES` and kept in ``entry`` for the next lighting (a dome
-        turn then costs one pass over the entries)."""
+        """The specular part by the view's operator (:func:`.shading.moved_lobes`: the
+        texels' lobes, kept per tile by :meth:`FaceAsset.lobes`, moved to the view, their
+        entries on the merged cells of :class:`.shading.LightCells`, relit by the cells'
+        mean radiance), made per compression tile and kept in ``entry`` for the next
+        lighting (a dome turn then costs one pass over the entries)."""
         if "specular_op" not in entry:
             ro, qo, v0o, vno, no = entry["other"]
-            layer = fa.asset.layers[entry["c"]]
+            c = entry["c"]
+            bits = fa.asset.layers[c].shadow_bits
             ops = []
-            step = max(1, CHUNK_BYTES // (4 * len(fa.basis)))
-            buffer = np.empty(min(step, len(ro)) * len(fa.basis), np.float32)
-            for a in range(0, len(ro), step):
-                sl = slice(a, a + step)
-                S, bits = layer.decode_specular(ro[sl], qo[sl], packed=True, out=buffer)
-                ops.append((sl, sparse_specular(S, bits, no[sl], v0o[sl], vno[sl], fa.basis,
-                                                fa.eta, fa.lut, fa.lobe_cells)))
+            for sl, tile in _tile_runs(_tile_of(fa, ro, qo)):
+                samples, rows = fa.lobes(c, tile, ro[sl], qo[sl])
+                ops.append((sl, moved_lobes(samples, rows,
+                                            None if bits is None else bits[ro[sl], qo[sl]],
+                                            no[sl], v0o[sl], vno[sl], fa.basis, fa.eta,
+                                            fa.lut, fa.lobe_cells)))
             entry["specular_op"] = ops
         out = np.empty((len(entry["other"][0]), 3), np.float32)
         for sl, op in entry["specular_op"]:
@@ -556,6 +593,16 @@ def _tile_of(fa: FaceAsset, rows, cols) -> np.ndarray:
     """The group (compression tile, or :data:`GROUP_TILE` block) of each texel."""
     tile = fa.tile or GROUP_TILE
     return (rows // tile) * (-(-fa.shape[1] // tile)) + cols // tile
+
+
+def _tile_runs(tiles: np.ndarray):
+    """``(slice, tile)`` of each run of equal ``tiles`` (texels grouped by tile, in order)."""
+    if not len(tiles):
+        return
+    cuts = np.flatnonzero(np.diff(tiles)) + 1
+    bounds = np.concatenate([[0], cuts, [len(tiles)]])
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        yield slice(int(a), int(b)), int(tiles[a])
 
 
 def _grouped_chunks(tiles: np.ndarray, step: int):

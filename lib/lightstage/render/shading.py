@@ -15,8 +15,10 @@ radiance per cell, eq. 4's weights ``W = Lbar dOmega``). For each texel seen fro
   simulator's skin, a 60-degree move's shift (2.7% of the relit diffuse) is reproduced to
   0.06% (L1; tests/render/test_render_shading.py);
 * specular: eq. 9 integrated over the sphere by the change of variables ``l_p -> l_q`` (the
-  reflection of ``vn`` about ``H`` maps the new lights onto the original ones): each original
-  sample ``q`` with a specular part is visited once, its light ``l_p = 2 (H . vn) H - vn`` for
+  reflection of ``vn`` about ``H`` maps the new lights onto the original ones): each sample
+  ``q`` of the texel's lobe (:func:`lobe_samples`: the samples above :data:`LOBE_FLOOR` of
+  its largest, scaled to keep its sum; made once per texel, independent of the view) is
+  visited once, its light ``l_p = 2 (H . vn) H - vn`` for
   ``H = normalize(v0 + l_q)`` found, and it adds ``S_q * ratio(eq. 9) * J * dOmega_q`` to
   the weight of ``Lbar(l_p)`` (times the light's colour), where ``J = dOmega_p / dOmega_q =
   (vn . H) / (v0 . H)`` and the cell of ``l_p`` comes from a lookup table; the shadow map at
@@ -27,8 +29,9 @@ Both are matrices on the light map, so the renderer builds them once (the specul
 view, the slope one per texel) and a dome turn costs a pass over them (:func:`entry_sums`;
 the slopes by :meth:`SlopeBank.relight`, :func:`relight_reduced` of many reduced operators
 at once), the parts then added into the blend by :func:`blend_source` and
-:func:`blend_resynthesized`. At ``vn = v0`` everything reduces to ``sum_l W[l] R(l)``: a
-source view is reproduced exactly.
+:func:`blend_resynthesized`. At ``vn = v0`` everything reduces to ``sum_l W[l] R(l)`` on
+the lobes (with a floor of 0, every positive sample: a source view is reproduced exactly;
+the renderer relights a layer's own view straight from its coefficients anyway).
 
 Both are kept on cells of merged lights (:class:`LightCells`) and relit by the cells' mean
 radiance: the specular one on 2 x 2 lights of the paper's grid (:data:`LOBE_CELL_DEGREES`;
@@ -41,8 +44,9 @@ The specular operator is kept as its entries (:class:`SparseOperator`, made by
 on, each once, its weight a 16-bit code against the texel's largest (within 1/131070 of
 it). Its memory is 4 bytes an entry, about 130 of the 512 cells on skin (its lobe covers
 some 330 of 2048 lights), and it is exact up to those codes. The kernel
-(:func:`specular_entries`) gathers a texel's lobe samples and moves them in a branch-free
-loop (:func:`_moved_lobe`) that vectorises.
+(:func:`specular_entries`) gathers a texel's lobe samples (kept as a :class:`SparseOperator`
+on the lights too, 4 bytes a sample) and moves them in a branch-free loop
+(:func:`_moved_lobe`) that vectorises.
 
 The slope operator is smooth in the light and scaled by the small :func:`shift_factor`, so it
 is held reduced (:class:`ReducedOperator`, made by :func:`reduce_operator`): its texels in
@@ -92,11 +96,12 @@ def octahedral_directions(width: int, rows: slice = slice(None)) -> np.ndarray:
 
 
 def light_lookup(basis: LightBasis, width: int = LUT_WIDTH) -> np.ndarray:
-    """Nearest light of every cell of a ``width x width`` octahedral map (``int32``), for the
+    """Nearest light of every cell of a ``width x width`` octahedral map (``uint16``; ``int32``
+    past 65536 lights: half the table the kernels read at every sample), for the
     kernel's direction -> cell lookups (no trigonometry per look-up). Made by bands of
     :data:`LUT_BAND` rows: the whole map's directions and their temporaries would be some
     150 MiB of float64 for a 4 MiB table."""
-    lut = np.empty((width, width), np.int32)
+    lut = np.empty((width, width), np.uint16 if len(basis) <= 1 << 16 else np.int32)
     for r0 in range(0, width, LUT_BAND):
         band = slice(r0, min(r0 + LUT_BAND, width))
         lut[band] = basis.nearest(octahedral_directions(width, band))
@@ -196,21 +201,98 @@ def _moved_lobe(lx, ly, lz, w0, nx, ny, nz, ax, ay, az, bx, by, bz, eta, N, cell
         cell[j] = _cell(px, py, pz, N)
 
 
+@numba.njit(parallel=True, cache=True, error_model="numpy")
+def _lobe_counts(S, floor, count):
+    """Per texel, how many of its samples ``S (T, n)`` are kept in its lobe: positive and at
+    least ``floor`` times its largest (:func:`lobe_samples`), into ``count (T,)``."""
+    T, n = S.shape
+    for t in numba.prange(T):
+        top = np.float32(0.0)
+        for l in range(n):
+            top = max(top, S[t, l])
+        at_least = np.float32(floor) * top
+        c = 0
+        for l in range(n):
+            if S[t, l] > 0.0 and S[t, l] >= at_least:
+                c += 1
+        count[t] = c
+
+
+@numba.njit(parallel=True, cache=True, error_model="numpy")
+def _lobe_fill(S, solid, floor, start, index, code, scale):
+    """:func:`lobe_samples`' entries: texel ``t``'s kept samples ``S_q dOmega_q``, scaled by
+    its positive sum over its kept sum, as 16-bit codes against its largest (``scale[t]``
+    the weight of code 1)."""
+    T, n = S.shape
+    for t in numba.prange(T):
+        top = np.float32(0.0)
+        for l in range(n):
+            top = max(top, S[t, l])
+        at_least = np.float32(floor) * top
+        total = 0.0
+        kept = 0.0
+        largest = 0.0
+        for l in range(n):
+            if S[t, l] > 0.0:
+                v = float(S[t, l]) * solid[l]
+                total += v
+                if S[t, l] >= at_least:
+                    kept += v
+                    largest = max(largest, v)
+        gain = total / kept if kept > 0.0 else 0.0
+        step = largest * gain / CODE_MAX
+        scale[t] = step
+        inv = 1.0 / step if step > 0.0 else 0.0
+        k = start[t]
+        for l in range(n):
+            if S[t, l] > 0.0 and S[t, l] >= at_least:
+                index[k] = l
+                code[k] = min(int(float(S[t, l]) * solid[l] * gain * inv + 0.5), CODE_MAX)
+                k += 1
+
+
+def lobe_samples(S, solid: np.ndarray, floor: float | None = None) -> "SparseOperator":
+    """The specular lobe that eq. 9 moves, per texel: its samples ``S_q dOmega_q`` (``S (T,
+    n)`` the specular samples seen from ``v0``, ``solid (n,)`` the lights' solid angles) at
+    least ``floor`` (default :data:`LOBE_FLOOR`) times the texel's largest, scaled so that
+    they keep the texel's positive sum, as a :class:`SparseOperator` on the lights. It does
+    not depend on the view, so the renderer keeps it per texel for every view
+    (:meth:`lightstage.render.renderer.FaceAsset.lobes`)."""
+    S = np.ascontiguousarray(S, np.float32)
+    T, n = S.shape
+    if n > CODE_MAX + 1:
+        raise ValueError(f"a sparse operator indexes at most {CODE_MAX + 1} lights, not {n}")
+    floor = LOBE_FLOOR if floor is None else float(floor)
+    count = np.zeros(T, np.int64)
+    if T:
+        _lobe_counts(S, floor, count)
+    start = np.zeros(T + 1, np.int64)
+    np.cumsum(count, out=start[1:])
+    index = np.empty(start[-1], np.uint16)
+    code = np.empty(start[-1], np.uint16)
+    scale = np.zeros(T, np.float32)
+    if T:
+        _lobe_fill(S, np.asarray(solid, np.float64), floor, start, index, code, scale)
+    return SparseOperator(start, index, code, scale, n)
+
+
 @numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
-def specular_entries(S, bits, normal, v0, vn, L, solid, lut, eta, cells, n_cells, cell, weight,
-                     count, top):
+def specular_entries(start, index, code, scale, rows, bits, normal, v0, vn, L, lut, eta, cells,
+                     n_cells, cell, weight, count, top):
     """The specular part seen from ``vn`` as entries on the light map (eq. 9 by the change
     of variables of the module docstring), for a white light: texel ``t``'s are the cells
     ``cell[t, :count[t]]`` (each once) with weights ``weight[t, :count[t]]`` of their
-    ``Lbar``, ``top[t]`` the largest. ``S (T, n)`` float32: the specular samples seen from
-    ``v0``; ``bits (T, ceil(n / 32))`` uint32: the packed shadow maps (light ``p`` lit where
-    bit ``p % 32`` of word ``p // 32`` is set); ``cells (n,)`` int32: the cell (of
-    ``n_cells``) each light's weight goes to (:class:`LightCells`; ``arange(n)``: the lights
-    themselves); ``cell``, ``weight`` ``(T, n)`` int32 / float32, ``count (T,)`` int32 and
-    ``top (T,)`` float32, written. Only the samples with ``S > 0`` are visited: gathered,
-    moved by :func:`_moved_lobe` (vectorised), their lights looked up, the shadowed ones
-    left out (4.4; at the light, before any merging) and the weights of a cell summed."""
-    T, n = S.shape
+    ``Lbar``, ``top[t]`` the largest. Texel ``t``'s lobe is row ``rows[t]`` of the lobe
+    samples ``(start, index, code, scale)`` (a :class:`SparseOperator` made by
+    :func:`lobe_samples`: lights ``l_q`` and ``S_q dOmega_q``); ``bits (T, ceil(n / 32))``
+    uint32: the texels' packed shadow maps (light ``p`` lit where bit ``p % 32`` of word
+    ``p // 32`` is set); ``cells (n,)`` int32: the cell (of ``n_cells``) each light's
+    weight goes to (:class:`LightCells`; ``arange(n)``: the lights themselves); ``cell``,
+    ``weight`` ``(T, >= lobe size)`` int32 / float32, ``count (T,)`` int32 and ``top (T,)``
+    float32, written. The samples are gathered, moved by :func:`_moved_lobe`
+    (vectorised), their lights looked up, the shadowed ones left out (4.4; at the light,
+    before any merging) and the weights of a cell summed."""
+    T = len(rows)
     N = lut.shape[0]
     flat = lut.ravel()
     for t in numba.prange(T):
@@ -223,18 +305,20 @@ def specular_entries(S, bits, normal, v0, vn, L, solid, lut, eta, cells, n_cells
             continue
         same = (abs(v0[t, 0] - vn[t, 0]) + abs(v0[t, 1] - vn[t, 1])
                 + abs(v0[t, 2] - vn[t, 2])) < 1e-12
-        g = np.empty((4, n), np.float32)           # l_q and S_q dOmega_q, gathered
-        lights = np.empty(n, np.int32)
-        c = 0
-        for l in range(n):
-            if S[t, l] > 0.0:
-                lights[c] = l
-                g[0, c] = L[l, 0]
-                g[1, c] = L[l, 1]
-                g[2, c] = L[l, 2]
-                g[3, c] = S[t, l] * solid[l]
-                c += 1
-        w = np.empty(n, np.float32)                # distinct from g: so that it vectorises
+        r = rows[t]
+        a = start[r]
+        c = start[r + 1] - a
+        step = scale[r]
+        g = np.empty((4, c), np.float32)           # l_q and S_q dOmega_q, gathered
+        lights = np.empty(c, np.int32)
+        for j in range(c):
+            q = np.int32(index[a + j])
+            lights[j] = q
+            g[0, j] = L[q, 0]
+            g[1, j] = L[q, 1]
+            g[2, j] = L[q, 2]
+            g[3, j] = np.float32(code[a + j]) * step
+        w = np.empty(c, np.float32)                # distinct from g: so that it vectorises
         if same:                                   # the source view: the samples (eq. 4)
             for j in range(c):
                 w[j] = g[3, j]
@@ -242,20 +326,18 @@ def specular_entries(S, bits, normal, v0, vn, L, solid, lut, eta, cells, n_cells
             _moved_lobe(g[0], g[1], g[2], g[3], nx, ny, nz, ax, ay, az, bx, by, bz, eta, N,
                         lights, w, c)
         acc = np.zeros(n_cells, np.float32)
-        k = 0
         for j in range(c):                         # the light of l_p, if lit (4.4), its cell
-            if w[j] > 0.0:
-                p = lights[j] if same else flat[lights[j]]
-                if same or (bits[t, p >> 5] >> (p & 31)) & 1:
-                    q = cells[p]
-                    if acc[q] == 0.0:
-                        cell[t, k] = q
-                        k += 1
-                    acc[q] += w[j]
+            p = lights[j] if same else flat[lights[j]]
+            lit = np.float32(1.0) if same else np.float32((bits[t, p >> 5] >> (p & 31)) & 1)
+            acc[cells[p]] += w[j] * lit
+        k = 0
         best = np.float32(0.0)
-        for j in range(k):
-            weight[t, j] = acc[cell[t, j]]
-            best = max(best, weight[t, j])
+        for q in range(n_cells):                   # the cells it lands on, in order
+            if acc[q] > 0.0:
+                cell[t, k] = q
+                weight[t, k] = acc[q]
+                best = max(best, acc[q])
+                k += 1
         count[t] = k
         top[t] = best
 
@@ -355,6 +437,14 @@ BLOCK = 256
 #: unevenly on the lights (some get two, some none), which a cell averages out. Cells of
 #: 4 x 4 lights (22.5 degrees) let a sun leak past shadow edges.
 LOBE_CELL_DEGREES = 12.0
+#: A texel's specular samples below this fraction of its largest are left out of the lobe
+#: that eq. 9 moves (:func:`lobe_samples`), the others scaled to keep the texel's positive
+#: sum ``sum S_q dOmega_q``: the lobe's tail and the compression's noise around it (on the
+#: paper-size asset a texel has some 670 positive samples of 2048, 330 of them above 1% of
+#: its largest). Each moved sample costs the same, so this halves a new view's specular
+#: operator; against the simulator's direct integration the renders moved by at most
+#: 0.0x dB (README, "New views").
+LOBE_FLOOR = 0.01
 #: The same for the chroma-shift slope operators (:func:`chroma_slope_operator`), made from
 #: the diffuse samples pooled onto the cells (:meth:`lightstage.texture.compress.Component.pooled`:
 #: ``G`` is of degree 1 in ``D``, so the pooled samples give each cell's slope but for the
@@ -408,34 +498,46 @@ class LightCells:
 
 
 def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
-                    lut: np.ndarray | None = None, cells: LightCells | None = None
-                    ) -> SparseOperator:
-    """The :class:`SparseOperator` of the specular part of texels seen from ``vn``
-    (:func:`specular_entries`, then coded): ``S (T, n)`` the specular samples seen from
-    ``v0``, ``bits (T, ceil(n / 32))`` their packed shadow maps
-    (:func:`lightstage.texture.compress.pack_shadow_bits`; None: all lit); ``cells``: the
-    cells it is kept on (:class:`LightCells`, relit by its :meth:`LightCells.light_map`;
-    None: the lights themselves)."""
-    T, n = len(S), len(basis)
+                    lut: np.ndarray | None = None, cells: LightCells | None = None,
+                    floor: float | None = None) -> SparseOperator:
+    """The :class:`SparseOperator` of the specular part of texels seen from ``vn``: their
+    lobes (:func:`lobe_samples` of ``S (T, n)``, the specular samples seen from ``v0``, at
+    ``floor``) moved by :func:`moved_lobes`; ``bits (T, ceil(n / 32))`` their packed shadow
+    maps (:func:`lightstage.texture.compress.pack_shadow_bits`; None: all lit)."""
+    samples = lobe_samples(S, basis.solid_angles, floor)
+    return moved_lobes(samples, None, bits, normal, v0, vn, basis, eta, lut, cells)
+
+
+def moved_lobes(samples: SparseOperator, rows, bits, normal, v0, vn, basis: LightBasis,
+                eta: float, lut: np.ndarray | None = None, cells: LightCells | None = None
+                ) -> SparseOperator:
+    """The :class:`SparseOperator` of the specular part of ``T`` texels seen from ``vn``
+    (:func:`specular_entries`, then coded), from their lobes: texel ``t``'s is row
+    ``rows[t]`` of ``samples`` (:func:`lobe_samples`; None: row ``t``); ``normal``, ``v0``,
+    ``vn`` ``(T, 3)``; ``bits (T, ceil(n / 32))`` uint32 their packed shadow maps (None: all
+    lit); ``cells``: the cells it is kept on (:class:`LightCells`, relit by its
+    :meth:`LightCells.light_map`; None: the lights themselves)."""
+    n = len(basis)
+    T = len(normal)
+    rows = np.arange(T, dtype=np.int64) if rows is None else np.asarray(rows, np.int64)
     cell_of = np.arange(n, dtype=np.int32) if cells is None else cells.cell
     n_cells = n if cells is None else len(cells)
     if n_cells > CODE_MAX + 1:
         raise ValueError(f"a sparse operator indexes at most {CODE_MAX + 1} lights, not {n_cells}")
     lut = light_lookup(basis) if lut is None else lut
-    rows = min(T, BLOCK)
-    all_lit = np.full((rows, -(-n // 32)), 0xFFFFFFFF, np.uint32)
-    cell = np.empty((rows, n), np.int32)
-    weight = np.empty((rows, n), np.float32)
+    block = min(T, BLOCK)
+    all_lit = np.full((block, -(-n // 32)), 0xFFFFFFFF, np.uint32)
+    cell = np.empty((block, n_cells), np.int32)
+    weight = np.empty((block, n_cells), np.float32)
     counts, scales, indices, codes = [], [], [], []
     for a in range(0, T, BLOCK):
         sl = slice(a, min(a + BLOCK, T))
         m = sl.stop - sl.start
         count, top = np.zeros(m, np.int32), np.zeros(m, np.float32)
-        specular_entries(np.ascontiguousarray(S[sl], np.float32),
+        specular_entries(samples.start, samples.index, samples.code, samples.scale, rows[sl],
                          all_lit[:m] if bits is None else np.ascontiguousarray(bits[sl], np.uint32),
                          _f64(normal[sl]), _f64(v0[sl]), _f64(vn[sl]), basis.directions,
-                         basis.solid_angles, lut, float(eta), cell_of, n_cells, cell, weight,
-                         count, top)
+                         lut, float(eta), cell_of, n_cells, cell, weight, count, top)
         start = np.zeros(m + 1, np.int64)
         np.cumsum(count, out=start[1:])
         scale = (top / CODE_MAX).astype(np.float32)
@@ -538,12 +640,12 @@ def build_slope(D, normal, v0, alpha0, alpha1, basis: LightBasis, s_rgb=None) ->
 
 
 def build_specular(S, lit, normal, v0, vn, basis: LightBasis, eta: float,
-                   lut: np.ndarray | None = None) -> np.ndarray:
+                   lut: np.ndarray | None = None, floor: float | None = None) -> np.ndarray:
     """``Bs (T, n)`` float32: the specular operator of samples ``S (T, n)`` seen from ``v0``,
     moved to ``vn``, with shadow maps ``lit (T, n)`` bool, dense (:func:`sparse_specular`'s
-    operator, whose weights it is)."""
+    operator at ``floor``, whose weights it is)."""
     bits = pack_shadow_bits(np.asarray(lit, bool)).astype(np.uint32) if len(S) else None
-    return sparse_specular(S, bits, normal, v0, vn, basis, eta, lut).dense()
+    return sparse_specular(S, bits, normal, v0, vn, basis, eta, lut, floor=floor).dense()
 
 
 def _maps(light_maps, n) -> np.ndarray:
@@ -574,12 +676,13 @@ def relight_specular(Bs: np.ndarray, light_maps: np.ndarray, s_rgb=None) -> np.n
 def relight_resynthesized(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: LightBasis,
                           light_maps: np.ndarray, eta: float, lut: np.ndarray | None = None,
                           s_rgb=None, with_base: bool = True,
-                          components=("diffuse", "specular")) -> np.ndarray:
+                          components=("diffuse", "specular"),
+                          floor: float | None = None) -> np.ndarray:
     """Relit values ``(K, T, 3)`` (float64) of texels seen from ``vn`` under light maps
     ``(K, n, 3)`` (mean radiance per cell): ``base + shift * slope + specular`` (the module
     docstring; ``with_base=False`` leaves the base out, ``components`` the diffuse or the
-    specular part), with the operators built and applied in texel chunks of
-    :data:`CHUNK_BYTES`."""
+    specular part; ``floor``: the lobes' :data:`LOBE_FLOOR`), with the operators built and
+    applied in texel chunks of :data:`CHUNK_BYTES`."""
     n = len(basis)
     light_maps = np.asarray(light_maps, dtype=np.float64).reshape(-1, n, 3)
     T = len(S)
@@ -596,7 +699,8 @@ def relight_resynthesized(D, S, lit, normal, v0, vn, alpha0, alpha1, basis: Ligh
             if with_base:
                 out[:, sl] += np.einsum("tlc,klc->ktc", np.asarray(D[sl], np.float64), W)
         if "specular" in components:
-            Bs = build_specular(S[sl], lit[sl], normal[sl], v0[sl], vn[sl], basis, eta, lut)
+            Bs = build_specular(S[sl], lit[sl], normal[sl], v0[sl], vn[sl], basis, eta, lut,
+                                floor)
             out[:, sl] += relight_specular(Bs, light_maps, s_rgb)
     return out
 
