@@ -222,7 +222,7 @@ def test_lobe_samples_keep_the_samples_above_the_floor_and_their_sum(texels, flo
     else:
         assert lobe.start[-1] < np.count_nonzero(S > 0)
     step = lobe.scale[:, None].astype(np.float64)
-    assert np.all(np.abs(got - want) <= 0.5 * step * (1 + 1e-3) + 1e-7 * want)
+    assert np.all(np.abs(got - want) <= 0.5 * step * (1 + 1e-3) + 1e-6 * want)  # float32 S
     total = (np.where(S > 0, S, 0) * basis.solid_angles).sum(1)
     np.testing.assert_allclose(got.sum(1), total,
                                atol=float(0.5 * (step[:, 0] * np.diff(lobe.start)).max()))

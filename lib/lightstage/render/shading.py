@@ -201,53 +201,57 @@ def _moved_lobe(lx, ly, lz, w0, nx, ny, nz, ax, ay, az, bx, by, bz, eta, N, cell
         cell[j] = _cell(px, py, pz, N)
 
 
-@numba.njit(parallel=True, cache=True, error_model="numpy")
-def _lobe_counts(S, floor, count):
-    """Per texel, how many of its samples ``S (T, n)`` are kept in its lobe: positive and at
-    least ``floor`` times its largest (:func:`lobe_samples`), into ``count (T,)``."""
+@numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
+def _lobe_sums(S, solid, floor, count, total, kept, largest):
+    """Per texel of ``S (T, n)``: how many samples its lobe keeps (:func:`lobe_samples`:
+    positive and at least ``floor`` times its largest) into ``count``, and over its positive
+    samples and its kept ones the sums of ``S_q dOmega_q`` (``solid (n,)`` float32) into
+    ``total`` and ``kept`` (float64), the largest kept into ``largest``. Branch-free passes,
+    so that they vectorise."""
     T, n = S.shape
+    zero = np.float32(0.0)
     for t in numba.prange(T):
-        top = np.float32(0.0)
+        top = zero
         for l in range(n):
             top = max(top, S[t, l])
         at_least = np.float32(floor) * top
         c = 0
+        whole = 0.0                                # float64 sums: the gain to 1e-7
+        part = 0.0
+        best = zero
         for l in range(n):
-            if S[t, l] > 0.0 and S[t, l] >= at_least:
-                c += 1
+            v = S[t, l] * solid[l]
+            keep = (S[t, l] > zero) & (S[t, l] >= at_least)
+            c += np.int64(keep)
+            whole += np.float64(max(v, zero))
+            part += np.float64(v if keep else zero)
+            best = max(best, v if keep else zero)
         count[t] = c
+        total[t] = whole
+        kept[t] = part
+        largest[t] = best
 
 
 @numba.njit(parallel=True, cache=True, error_model="numpy")
-def _lobe_fill(S, solid, floor, start, index, code, scale):
-    """:func:`lobe_samples`' entries: texel ``t``'s kept samples ``S_q dOmega_q``, scaled by
-    its positive sum over its kept sum, as 16-bit codes against its largest (``scale[t]``
-    the weight of code 1)."""
+def _lobe_fill(S, solid, floor, start, total, kept, largest, index, code, scale):
+    """:func:`lobe_samples`' entries from :func:`_lobe_sums`' sums: texel ``t``'s kept
+    samples ``S_q dOmega_q``, scaled by its positive sum over its kept sum, as 16-bit codes
+    against its largest (``scale[t]`` the weight of code 1)."""
     T, n = S.shape
     for t in numba.prange(T):
         top = np.float32(0.0)
         for l in range(n):
             top = max(top, S[t, l])
         at_least = np.float32(floor) * top
-        total = 0.0
-        kept = 0.0
-        largest = 0.0
-        for l in range(n):
-            if S[t, l] > 0.0:
-                v = float(S[t, l]) * solid[l]
-                total += v
-                if S[t, l] >= at_least:
-                    kept += v
-                    largest = max(largest, v)
-        gain = total / kept if kept > 0.0 else 0.0
-        step = largest * gain / CODE_MAX
+        gain = total[t] / kept[t] if kept[t] > 0.0 else 0.0
+        step = largest[t] * gain / CODE_MAX
         scale[t] = step
-        inv = 1.0 / step if step > 0.0 else 0.0
+        factor = gain / step if step > 0.0 else 0.0
         k = start[t]
         for l in range(n):
             if S[t, l] > 0.0 and S[t, l] >= at_least:
                 index[k] = l
-                code[k] = min(int(float(S[t, l]) * solid[l] * gain * inv + 0.5), CODE_MAX)
+                code[k] = min(int(np.float64(S[t, l] * solid[l]) * factor + 0.5), CODE_MAX)
                 k += 1
 
 
@@ -263,16 +267,19 @@ def lobe_samples(S, solid: np.ndarray, floor: float | None = None) -> "SparseOpe
     if n > CODE_MAX + 1:
         raise ValueError(f"a sparse operator indexes at most {CODE_MAX + 1} lights, not {n}")
     floor = LOBE_FLOOR if floor is None else float(floor)
+    solid = np.ascontiguousarray(solid, np.float32)
     count = np.zeros(T, np.int64)
+    total, kept = np.zeros(T), np.zeros(T)
+    largest = np.zeros(T, np.float32)
     if T:
-        _lobe_counts(S, floor, count)
+        _lobe_sums(S, solid, floor, count, total, kept, largest)
     start = np.zeros(T + 1, np.int64)
     np.cumsum(count, out=start[1:])
     index = np.empty(start[-1], np.uint16)
     code = np.empty(start[-1], np.uint16)
     scale = np.zeros(T, np.float32)
     if T:
-        _lobe_fill(S, np.asarray(solid, np.float64), floor, start, index, code, scale)
+        _lobe_fill(S, solid, floor, start, total, kept, largest, index, code, scale)
     return SparseOperator(start, index, code, scale, n)
 
 
