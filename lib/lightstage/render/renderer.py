@@ -18,12 +18,14 @@ geometry per asset; per layer and lighting, the lighting projected onto the comp
 bases and the chroma-shift slopes of the texels computed so far; per layer and tile, the
 slope operator of its texels (it depends on neither the view nor the lighting), made once
 and kept reduced (:func:`.shading.reduce_operator`: per group of texels a few light
-directions, per texel a few coefficients); per camera view (the last :data:`VIEW_CACHE`
+directions, per texel a few coefficients), and the specular lobes of its texels
+(:func:`.shading.lobe_samples`: neither view- nor lighting-dependent either; within
+:data:`LOBE_BYTES`); per camera view (the last :data:`VIEW_CACHE`
 views, within :data:`VIEW_BYTES`), the rays' hits, each hit's texel footprint, the layers'
 blend shares and the specular operator on the lighting of the texels a layer fills in from
 another camera's view (:func:`.shading.sparse_specular`: the lights each moved lobe lands on,
 4 bytes an entry). A camera move then costs the rays and the specular operator of the
-visible texels; a dome turn at an unchanged view costs the relighting alone: ``k``
+visible texels (their kept lobes moved to the view); a dome turn at an unchanged view costs the relighting alone: ``k``
 multiply-adds per texel from the coefficients, a pass over the specular entries, each slope
 group's light directions lit once and a few multiply-adds per texel. An exposure, intensity
 or colour change of the whole lighting (a light map that is the last one times a colour)
