@@ -449,8 +449,9 @@ LOBE_CELL_DEGREES = 12.0
 #: sum ``sum S_q dOmega_q``: the lobe's tail and the compression's noise around it (on the
 #: paper-size asset a texel has some 670 positive samples of 2048, 330 of them above 1% of
 #: its largest). Each moved sample costs the same, so this halves a new view's specular
-#: operator; against the simulator's direct integration the renders moved by at most
-#: 0.0x dB (README, "New views").
+#: operator. Against the simulator's direct integration the small asset's renders moved by
+#: -0.01 to +0.14 dB, and the test's specular alone under a sun lost 0.13 dB (3%: 0.45 dB;
+#: README, "New views").
 LOBE_FLOOR = 0.01
 #: The same for the chroma-shift slope operators (:func:`chroma_slope_operator`), made from
 #: the diffuse samples pooled onto the cells (:meth:`lightstage.texture.compress.Component.pooled`:
