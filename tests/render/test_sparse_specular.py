@@ -228,6 +228,28 @@ def test_lobe_samples_keep_the_samples_above_the_floor_and_their_sum(texels, flo
                                atol=float(0.5 * (step[:, 0] * np.diff(lobe.start)).max()))
 
 
+def test_folded_lobes_move_as_their_samples_do(texels):
+    """Lobes folded over the old view's terms of eq. 9 (what the renderer keeps) keep the
+    same samples and, moved to the new view, give the operator of the plain lobes: on the
+    lights and on merged cells within 1e-4 (relative L2) and 80 dB relit."""
+    s, basis, S, lit, vn, _ = texels
+    plain = shading.lobe_samples(S, basis.solid_angles)
+    folded = shading.lobe_samples(S, basis.solid_angles, normal=s.normals, v0=s.views,
+                                  directions=basis.directions, eta=ETA)
+    assert folded.folded and not plain.folded
+    np.testing.assert_array_equal(folded.start, plain.start)
+    np.testing.assert_array_equal(folded.index, plain.index)
+    bits = pack_shadow_bits(lit)
+    for cells in (None, shading.LightCells.of(basis, shading.LOBE_CELL_DEGREES)):
+        a, b = (shading.moved_lobes(x, None, bits, s.normals, s.views, vn, basis, ETA,
+                                    cells=cells) for x in (plain, folded))
+        A, B = a.dense(), b.dense()
+        assert np.linalg.norm(A - B) <= 1e-4 * np.linalg.norm(A)
+        for _, lm in light_maps(basis):
+            lm = lm if cells is None else cells.light_map(lm)
+            assert _psnr(shading.relight_sparse(b, lm), shading.relight_sparse(a, lm)) > 80
+
+
 def test_as_close_to_the_truth_as_the_reference(texels):
     """Against the simulator's own specular part seen from the new view, the operator's
     relit specular is within 0.05 dB of the numpy reference's under a sky, random cells and

@@ -273,7 +273,7 @@ def test_kept_views_stay_within_their_byte_budget(view_asset, tmp_path, monkeypa
 def test_kept_lobes_are_the_decoded_ones_and_do_not_change_the_pixels(view_asset, tmp_path,
                                                                       monkeypatch):
     """A face's kept specular lobes (FaceAsset.lobes) are lobe_samples of the layer's decoded
-    specular at those texels; with room for one tile's (every other one dropped and made
+    specular at those texels, folded with their normals and view directions; with room for one tile's (every other one dropped and made
     again) a renderer through two views gives the pixels of one that keeps them all, and
     its lobes stay within the budget but for the one tile."""
     from lightstage.render import renderer as rmod
@@ -288,7 +288,10 @@ def test_kept_lobes_are_the_decoded_ones_and_do_not_change_the_pixels(view_asset
     layer = fa.asset.layers[c]
     got, at = fa.lobes(c, tile, rows + r0, cols + c0)
     S, _ = layer.decode_specular(rows + r0, cols + c0)
-    ref = shading.lobe_samples(S, fa.basis.solid_angles)
+    ref = shading.lobe_samples(S, fa.basis.solid_angles, normal=fa.normals[rows + r0, cols + c0],
+                               v0=layer.view_directions[rows + r0, cols + c0],
+                               directions=fa.basis.directions, eta=fa.eta)
+    assert got.folded
     np.testing.assert_array_equal(got.dense()[at], ref.dense())
     monkeypatch.setattr(rmod, "LOBE_BYTES", 1)
     tight = rmod.Renderer()

@@ -217,8 +217,9 @@ class FaceAsset:
         return bank
 
     def lobes(self, c: int, tile: int, rows, cols) -> tuple:
-        """The specular lobes (:func:`.shading.lobe_samples`: they depend on neither the
-        view nor the lighting) of layer ``c``'s texels ``(rows, cols)`` in ``tile`` (the
+        """The specular lobes (:func:`.shading.lobe_samples`, folded: each sample over its
+        own view's terms of eq. 9; they depend on neither the new view nor the lighting) of
+        layer ``c``'s texels ``(rows, cols)`` in ``tile`` (the
         compression tile, or :data:`GROUP_TILE` block): ``(samples, rows into them)``. A
         tile's are made once, from all its texels the layer has (decoded in one product),
         and kept while the asset's lobes stay within :data:`LOBE_BYTES` (the tiles used
@@ -234,8 +235,12 @@ class FaceAsset:
             rr, cc = np.nonzero(held)
             place = np.full(held.shape, -1, np.int64)
             place[rr, cc] = np.arange(len(rr))
-            S, _ = layer.decode_specular(rr + r0, cc + c0, packed=True)
-            kept = (r0, c0, place, lobe_samples(S, self.basis.solid_angles))
+            held_rows, held_cols = rr + r0, cc + c0
+            S, _ = layer.decode_specular(held_rows, held_cols, packed=True)
+            kept = (r0, c0, place, lobe_samples(
+                S, self.basis.solid_angles, normal=self.normals[held_rows, held_cols],
+                v0=layer.view_directions[held_rows, held_cols],
+                directions=self.basis.directions, eta=self.eta))
             self._lobes[key] = kept
             self._lobe_bytes += kept[3].nbytes + place.nbytes
             while self._lobe_bytes > LOBE_BYTES and len(self._lobes) > 1:

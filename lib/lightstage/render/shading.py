@@ -168,46 +168,68 @@ def chroma_slope_operator(D, normal, v0, alpha0, alpha1, L, solid, s_rgb, G):
             G[2, t, l] = g * (s2 - c2 * cs)
 
 
+@numba.njit(cache=True, inline="always", fastmath=True, error_model="numpy")
+def _half_vector(lx, ly, lz, ax, ay, az):
+    """``H = normalize(v0 + l_q)`` in float32 (the half vector of the samples' own view)."""
+    hx, hy, hz = ax + lx, ay + ly, az + lz
+    inv = np.float32(1.0) / np.sqrt(hx * hx + hy * hy + hz * hz + np.float32(1e-30))
+    return hx * inv, hy * inv, hz * inv
+
+
+@numba.njit(cache=True, inline="always", fastmath=True, error_model="numpy")
+def _old_view_terms(nx, ny, nz, lx, ly, lz, hx, hy, hz, ax, ay, az, nv0, eta):
+    """What eq. 9 divides a sample seen from ``v0`` by: ``G(v0, l_q) F(H . v0) (H . v0)``
+    (the V-groove term and Fresnel of the old view, and the Jacobian's denominator), 0
+    where the sample has no specular part to move (``n . l_q``, ``H . v0`` or ``G`` not
+    positive)."""
+    n_lq = nx * lx + ny * ly + nz * lz
+    h_v0 = hx * ax + hy * ay + hz * az
+    nh = nx * hx + ny * hy + nz * hz
+    g_old = vgroove_g(nh, nv0, n_lq, h_v0)
+    ok = (n_lq > 0.0) & (h_v0 > 0.0) & (g_old > 1e-6)
+    return max(g_old, 1e-6) * fresnel(h_v0, eta) * max(h_v0, 1e-9) if ok else 0.0
+
+
 @numba.njit(cache=True, fastmath=True, error_model="numpy")
-def _moved_lobe(lx, ly, lz, w0, nx, ny, nz, ax, ay, az, bx, by, bz, eta, N, cell, weight, c):
+def _moved_lobe(lx, ly, lz, w0, nx, ny, nz, ax, ay, az, bx, by, bz, eta, N, cell, weight, c,
+                folded):
     """:func:`specular_entries`' inner loop over one texel's ``c`` lobe samples, their
-    directions ``l_q = (lx, ly, lz)[:c]`` and ``S_q dOmega_q = w0[:c]`` gathered: each
-    one's weight on the light map (eq. 9 x J x dOmega_q; 0 where it has none) into
-    ``weight[:c]`` and the octahedral map cell of its light ``l_p`` into ``cell[:c]``.
-    Contiguous and branch-free (the geometry in float32, the shared Fresnel and V-groove
-    terms in float64), so that it vectorises; ``weight`` must not be ``w0``: an array that
-    may alias another keeps LLVM from vectorising the loop (it then runs 3 to 4 times
-    slower)."""
+    directions ``l_q = (lx, ly, lz)[:c]`` and weights ``w0[:c]`` gathered (``S_q dOmega_q``,
+    or with ``folded`` that divided by :func:`_old_view_terms` already, as
+    :func:`lobe_samples` keeps it for the renderer): each one's weight on the light map
+    (eq. 9 x J x dOmega_q; 0 where it has none) into ``weight[:c]`` and the octahedral map
+    cell of its light ``l_p`` into ``cell[:c]``. Contiguous and branch-free (the geometry in
+    float32, the shared Fresnel and V-groove terms in float64), so that it vectorises;
+    ``weight`` must not be ``w0``: an array that may alias another keeps LLVM from
+    vectorising the loop (it then runs 3 to 4 times slower)."""
     nv0 = nx * ax + ny * ay + nz * az
     nvn = nx * bx + ny * by + nz * bz
     scale = nv0 / nvn
     for j in range(c):
-        n_lq = nx * lx[j] + ny * ly[j] + nz * lz[j]
-        hx, hy, hz = ax + lx[j], ay + ly[j], az + lz[j]            # H = normalize(v0 + l_q)
-        inv = np.float32(1.0) / np.sqrt(hx * hx + hy * hy + hz * hz + np.float32(1e-30))
-        hx, hy, hz = hx * inv, hy * inv, hz * inv
-        h_v0 = hx * ax + hy * ay + hz * az
+        hx, hy, hz = _half_vector(lx[j], ly[j], lz[j], ax, ay, az)
         h_vn = hx * bx + hy * by + hz * bz
         two = np.float32(2.0) * h_vn
         px, py, pz = two * hx - bx, two * hy - by, two * hz - bz    # l_p = 2 (H . vn) H - vn
         n_lp = nx * px + ny * py + nz * pz
         nh = nx * hx + ny * hy + nz * hz
-        g_old = vgroove_g(nh, nv0, n_lq, h_v0)
         g_new = vgroove_g(nh, nvn, n_lp, h_vn)
-        ok = (n_lq > 0.0) & (h_v0 > 0.0) & (h_vn > 0.0) & (n_lp > 0.0) & (g_old > 1e-6)
-        ratio = (g_new * fresnel(h_vn, eta)) / (max(g_old, 1e-6) * fresnel(h_v0, eta))
-        w = w0[j] * ratio * scale * h_vn / max(h_v0, 1e-9)         # eq. 9 x J x dOmega_q
+        if folded:
+            old = 1.0
+        else:
+            old = _old_view_terms(nx, ny, nz, lx[j], ly[j], lz[j], hx, hy, hz, ax, ay, az,
+                                  nv0, eta)
+        ok = (h_vn > 0.0) & (n_lp > 0.0) & (old > 0.0)
+        w = w0[j] * g_new * fresnel(h_vn, eta) * scale * h_vn / max(old, 1e-30)  # eq. 9 x J x dOmega_q
         weight[j] = w if ok else 0.0
         cell[j] = _cell(px, py, pz, N)
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
-def _lobe_sums(S, solid, floor, count, total, kept, largest):
+def _lobe_sums(S, solid, floor, count, total, kept):
     """Per texel of ``S (T, n)``: how many samples its lobe keeps (:func:`lobe_samples`:
     positive and at least ``floor`` times its largest) into ``count``, and over its positive
     samples and its kept ones the sums of ``S_q dOmega_q`` (``solid (n,)`` float32) into
-    ``total`` and ``kept`` (float64), the largest kept into ``largest``. Branch-free passes,
-    so that they vectorise."""
+    ``total`` and ``kept`` (float64). Branch-free passes, so that they vectorise."""
     T, n = S.shape
     zero = np.float32(0.0)
     for t in numba.prange(T):
@@ -218,25 +240,25 @@ def _lobe_sums(S, solid, floor, count, total, kept, largest):
         c = 0
         whole = 0.0                                # float64 sums: the gain to 1e-7
         part = 0.0
-        best = zero
         for l in range(n):
             v = S[t, l] * solid[l]
             keep = (S[t, l] > zero) & (S[t, l] >= at_least)
             c += np.int64(keep)
             whole += np.float64(max(v, zero))
             part += np.float64(v if keep else zero)
-            best = max(best, v if keep else zero)
         count[t] = c
         total[t] = whole
         kept[t] = part
-        largest[t] = best
 
 
 @numba.njit(parallel=True, cache=True, error_model="numpy")
-def _lobe_fill(S, solid, floor, start, total, kept, largest, index, code, scale):
+def _lobe_fill(S, solid, floor, start, total, kept, index, code, scale, normal, v0, L, eta,
+               folded):
     """:func:`lobe_samples`' entries from :func:`_lobe_sums`' sums: texel ``t``'s kept
-    samples ``S_q dOmega_q``, scaled by its positive sum over its kept sum, as 16-bit codes
-    against its largest (``scale[t]`` the weight of code 1)."""
+    samples ``S_q dOmega_q``, scaled by its positive sum over its kept sum (with ``folded``
+    divided by :func:`_old_view_terms` of its ``normal`` and ``v0 (T, 3)``, the lights ``L
+    (n, 3)`` float32 and ``eta``), as 16-bit codes against its largest (``scale[t]`` the
+    weight of code 1)."""
     T, n = S.shape
     for t in numba.prange(T):
         top = np.float32(0.0)
@@ -244,54 +266,80 @@ def _lobe_fill(S, solid, floor, start, total, kept, largest, index, code, scale)
             top = max(top, S[t, l])
         at_least = np.float32(floor) * top
         gain = total[t] / kept[t] if kept[t] > 0.0 else 0.0
-        step = largest[t] * gain / CODE_MAX
-        scale[t] = step
-        factor = gain / step if step > 0.0 else 0.0
-        k = start[t]
+        a = start[t]
+        value = np.empty(start[t + 1] - a)
+        nx, ny, nz = np.float32(normal[t, 0]), np.float32(normal[t, 1]), np.float32(normal[t, 2])
+        ax, ay, az = np.float32(v0[t, 0]), np.float32(v0[t, 1]), np.float32(v0[t, 2])
+        nv0 = nx * ax + ny * ay + nz * az
+        k = 0
+        best = 0.0
         for l in range(n):
             if S[t, l] > 0.0 and S[t, l] >= at_least:
-                index[k] = l
-                code[k] = min(int(np.float64(S[t, l] * solid[l]) * factor + 0.5), CODE_MAX)
+                v = np.float64(S[t, l] * solid[l]) * gain
+                if folded:
+                    hx, hy, hz = _half_vector(L[l, 0], L[l, 1], L[l, 2], ax, ay, az)
+                    old = _old_view_terms(nx, ny, nz, L[l, 0], L[l, 1], L[l, 2], hx, hy, hz,
+                                          ax, ay, az, nv0, eta)
+                    v = v / old if old > 0.0 else 0.0
+                index[a + k] = l
+                value[k] = v
+                best = max(best, v)
                 k += 1
+        step = best / CODE_MAX
+        scale[t] = step
+        inv = 1.0 / step if step > 0.0 else 0.0
+        for j in range(k):
+            code[a + j] = min(int(value[j] * inv + 0.5), CODE_MAX)
 
 
-def lobe_samples(S, solid: np.ndarray, floor: float | None = None) -> "SparseOperator":
+def lobe_samples(S, solid: np.ndarray, floor: float | None = None, normal=None, v0=None,
+                 directions=None, eta: float | None = None) -> "Lobes":
     """The specular lobe that eq. 9 moves, per texel: its samples ``S_q dOmega_q`` (``S (T,
     n)`` the specular samples seen from ``v0``, ``solid (n,)`` the lights' solid angles) at
     least ``floor`` (default :data:`LOBE_FLOOR`) times the texel's largest, scaled so that
-    they keep the texel's positive sum, as a :class:`SparseOperator` on the lights. It does
-    not depend on the view, so the renderer keeps it per texel for every view
-    (:meth:`lightstage.render.renderer.FaceAsset.lobes`)."""
+    they keep the texel's positive sum, as :class:`Lobes` on the lights. With the texels'
+    ``normal`` and ``v0 (T, 3)``, the lights' ``directions (n, 3)`` and ``eta``, folded:
+    each divided by the old view's terms of eq. 9. It does not depend on the new view, so the
+    renderer keeps it per texel for every view (:meth:`lightstage.render.renderer.
+    FaceAsset.lobes`)."""
     S = np.ascontiguousarray(S, np.float32)
     T, n = S.shape
     if n > CODE_MAX + 1:
         raise ValueError(f"a sparse operator indexes at most {CODE_MAX + 1} lights, not {n}")
     floor = LOBE_FLOOR if floor is None else float(floor)
     solid = np.ascontiguousarray(solid, np.float32)
+    folded = normal is not None
+    if folded:
+        normal, v0 = _f64(normal), _f64(v0)
+        L = np.ascontiguousarray(directions, np.float32)
+    else:
+        normal = v0 = np.zeros((T, 3))
+        L = np.zeros((n, 3), np.float32)
     count = np.zeros(T, np.int64)
     total, kept = np.zeros(T), np.zeros(T)
-    largest = np.zeros(T, np.float32)
     if T:
-        _lobe_sums(S, solid, floor, count, total, kept, largest)
+        _lobe_sums(S, solid, floor, count, total, kept)
     start = np.zeros(T + 1, np.int64)
     np.cumsum(count, out=start[1:])
     index = np.empty(start[-1], np.uint16)
     code = np.empty(start[-1], np.uint16)
     scale = np.zeros(T, np.float32)
     if T:
-        _lobe_fill(S, solid, floor, start, total, kept, largest, index, code, scale)
-    return SparseOperator(start, index, code, scale, n)
+        _lobe_fill(S, solid, floor, start, total, kept, index, code, scale, normal, v0, L,
+                   float(eta or 0.0), folded)
+    return Lobes(start, index, code, scale, n, folded)
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def specular_entries(start, index, code, scale, rows, bits, normal, v0, vn, L, lut, eta, cells,
-                     n_cells, cell, weight, count, top):
+                     n_cells, cell, weight, count, top, folded=False):
     """The specular part seen from ``vn`` as entries on the light map (eq. 9 by the change
     of variables of the module docstring), for a white light: texel ``t``'s are the cells
     ``cell[t, :count[t]]`` (each once) with weights ``weight[t, :count[t]]`` of their
     ``Lbar``, ``top[t]`` the largest. Texel ``t``'s lobe is row ``rows[t]`` of the lobe
     samples ``(start, index, code, scale)`` (a :class:`SparseOperator` made by
-    :func:`lobe_samples`: lights ``l_q`` and ``S_q dOmega_q``); ``bits (T, ceil(n / 32))``
+    :func:`lobe_samples`: lights ``l_q`` and ``S_q dOmega_q``, or with ``folded`` that over
+    the old view's terms, :func:`_old_view_terms`); ``bits (T, ceil(n / 32))``
     uint32: the texels' packed shadow maps (light ``p`` lit where bit ``p % 32`` of word
     ``p // 32`` is set); ``cells (n,)`` int32: the cell (of ``n_cells``) each light's
     weight goes to (:class:`LightCells`; ``arange(n)``: the lights themselves); ``cell``,
@@ -326,12 +374,13 @@ def specular_entries(start, index, code, scale, rows, bits, normal, v0, vn, L, l
             g[2, j] = L[q, 2]
             g[3, j] = np.float32(code[a + j]) * step
         w = np.empty(c, np.float32)                # distinct from g: so that it vectorises
+        same = same and not folded
         if same:                                   # the source view: the samples (eq. 4)
             for j in range(c):
                 w[j] = g[3, j]
         else:                                      # lights[j] becomes l_p's table cell
             _moved_lobe(g[0], g[1], g[2], g[3], nx, ny, nz, ax, ay, az, bx, by, bz, eta, N,
-                        lights, w, c)
+                        lights, w, c, folded)
         acc = np.zeros(n_cells, np.float32)
         for j in range(c):                         # the light of l_p, if lit (4.4), its cell
             p = lights[j] if same else flat[lights[j]]
@@ -428,6 +477,16 @@ class SparseOperator:
         return out
 
 
+@dataclass
+class Lobes(SparseOperator):
+    """Texels' specular lobes (:func:`lobe_samples`), a :class:`SparseOperator` on the
+    lights: with ``folded``, each sample's ``S_q dOmega_q`` already divided by the old
+    view's terms of eq. 9 (:func:`_old_view_terms`: they do not depend on the new view), so
+    moving it to a view (:func:`moved_lobes`) computes only the new view's."""
+
+    folded: bool = False
+
+
 #: Texels a :func:`sparse_specular` call moves at once (its scratch, ``2 x BLOCK x n`` words,
 #: stays in the caches and is reused).
 BLOCK = 256
@@ -516,13 +575,14 @@ def sparse_specular(S, bits, normal, v0, vn, basis: LightBasis, eta: float,
     return moved_lobes(samples, None, bits, normal, v0, vn, basis, eta, lut, cells)
 
 
-def moved_lobes(samples: SparseOperator, rows, bits, normal, v0, vn, basis: LightBasis,
+def moved_lobes(samples: Lobes, rows, bits, normal, v0, vn, basis: LightBasis,
                 eta: float, lut: np.ndarray | None = None, cells: LightCells | None = None
                 ) -> SparseOperator:
     """The :class:`SparseOperator` of the specular part of ``T`` texels seen from ``vn``
     (:func:`specular_entries`, then coded), from their lobes: texel ``t``'s is row
     ``rows[t]`` of ``samples`` (:func:`lobe_samples`; None: row ``t``); ``normal``, ``v0``,
-    ``vn`` ``(T, 3)``; ``bits (T, ceil(n / 32))`` uint32 their packed shadow maps (None: all
+    ``vn`` ``(T, 3)`` (folded lobes with the normal and ``v0`` they were folded with);
+    ``bits (T, ceil(n / 32))`` uint32 their packed shadow maps (None: all
     lit); ``cells``: the cells it is kept on (:class:`LightCells`, relit by its
     :meth:`LightCells.light_map`; None: the lights themselves)."""
     n = len(basis)
@@ -533,6 +593,7 @@ def moved_lobes(samples: SparseOperator, rows, bits, normal, v0, vn, basis: Ligh
     if n_cells > CODE_MAX + 1:
         raise ValueError(f"a sparse operator indexes at most {CODE_MAX + 1} lights, not {n_cells}")
     lut = light_lookup(basis) if lut is None else lut
+    directions = np.ascontiguousarray(basis.directions, np.float32)   # gathered as float32
     block = min(T, BLOCK)
     all_lit = np.full((block, -(-n // 32)), 0xFFFFFFFF, np.uint32)
     cell = np.empty((block, n_cells), np.int32)
@@ -544,8 +605,9 @@ def moved_lobes(samples: SparseOperator, rows, bits, normal, v0, vn, basis: Ligh
         count, top = np.zeros(m, np.int32), np.zeros(m, np.float32)
         specular_entries(samples.start, samples.index, samples.code, samples.scale, rows[sl],
                          all_lit[:m] if bits is None else np.ascontiguousarray(bits[sl], np.uint32),
-                         _f64(normal[sl]), _f64(v0[sl]), _f64(vn[sl]), basis.directions,
-                         lut, float(eta), cell_of, n_cells, cell, weight, count, top)
+                         _f64(normal[sl]), _f64(v0[sl]), _f64(vn[sl]), directions,
+                         lut, float(eta), cell_of, n_cells, cell, weight, count, top,
+                         getattr(samples, "folded", False))
         start = np.zeros(m + 1, np.int64)
         np.cumsum(count, out=start[1:])
         scale = (top / CODE_MAX).astype(np.float32)
