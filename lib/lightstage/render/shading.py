@@ -487,9 +487,10 @@ class Lobes(SparseOperator):
     folded: bool = False
 
 
-#: Texels a :func:`sparse_specular` call moves at once (its scratch, ``2 x BLOCK x n`` words,
-#: stays in the caches and is reused).
-BLOCK = 256
+#: Texels :func:`moved_lobes` moves in one kernel call (its scratch, ``2 x BLOCK x cells``
+#: words, 4 MiB on the paper's grid, is reused from block to block; 256 a block had cost a
+#: tenth of a new view in the calls' overhead).
+BLOCK = 1024
 
 
 #: The widest (degrees of ``theta``) a cell of the lights may be that a view's specular
