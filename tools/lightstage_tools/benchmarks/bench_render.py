@@ -11,7 +11,7 @@ capture at the paper's size (64 x 32 grid, two cameras at 720 x 480;
 And the render at the capture cameras against relighting the field (:func:`capture_camera`),
 of the asset published at the defaults from the benchmark capture at 160 x 120 and at the
 paper's 720 x 480: ``python -m lightstage_tools.benchmarks.bench_render [--size 720x480]``
-prints only that."""
+prints only that; ``--round-trip FIELD`` where its error comes from (:func:`capture_round_trip`)."""
 
 from __future__ import annotations
 
@@ -259,6 +259,55 @@ def capture_camera_psnr(field_path, asset_path, work: Path, cameras=None) -> dic
     return out
 
 
+def capture_round_trip(field_path, resolution: int | None = None) -> dict:
+    """Where a capture-camera render's error comes from, uncompressed: each camera's relit
+    image under the compression benchmark's environments baked into texels (the plain bake's
+    taps, :meth:`lightstage.texture.bake.Baker`) and looked up again as the renderer does at
+    that camera (:func:`lightstage.texture.backproject.texel_footprint` over the texels the
+    layer holds), in the image domain (relighting commutes with both). Prints per camera and
+    environment the dB over the face (the mask without its 1-pixel rim) and the share of the
+    squared error in the worst 0.1% and 1% of its pixels; ``resolution``: the texels' edge
+    (default the bake's). ``{(camera, environment): dB}``."""
+    import cv2
+    import numpy as np
+    import scipy.sparse
+    from lightstage.core.metrics import psnr
+    from lightstage.field.store import ReflectanceField
+    from lightstage.relight.weighted_sum import relight_field
+    from lightstage.texture.backproject import texel_footprint
+    from lightstage.texture.bake import Baker
+    from .bench_compress import environment_weights
+    field = ReflectanceField.open(field_path)
+    names, weights = environment_weights(field.basis)
+    baker = Baker(field, resolution=resolution)
+    R = baker.resolution
+    out = {}
+    for cam in field.cameras:
+        camera, view = field.camera(cam), baker.views[cam]
+        rows, cols = np.nonzero(view.weight > 0)
+        taps = view.taps(rows, cols, baker.masks[cam])
+        A = scipy.sparse.csr_matrix(                                 # texels <- pixels
+            (taps.weights.ravel(), (np.repeat(np.arange(len(rows)), 4),
+                                    (taps.rows * camera.width + taps.cols).ravel())),
+            shape=(len(rows), camera.width * camera.height))
+        B = texel_footprint(baker.mesh, camera, (R, R), baker._tracer, baker.masks[cam])
+        B = B[:, rows * R + cols].tocsr()                            # pixels <- held texels
+        total = np.asarray(B.sum(1)).ravel()
+        B = scipy.sparse.diags(np.where(total > 0, 1.0 / np.maximum(total, 1e-30), 0.0)) @ B
+        face = cv2.erode(np.asarray(field.mask(cam), np.uint8), np.ones((3, 3), np.uint8)) > 0
+        relit = relight_field(field, cam, weights, desc="")
+        for name, image in zip(names, relit):
+            back = (B @ (A @ image.reshape(-1, 3))).reshape(image.shape)
+            err = np.sort(((back - image) ** 2).sum(-1)[face])[::-1]
+            share = [err[:max(1, int(f * len(err)))].sum() / max(err.sum(), 1e-30)
+                     for f in (0.001, 0.01)]
+            out[(cam, name)] = value = psnr(back, image, face)
+            print(f"round trip at camera {cam} ({R} x {R} texels), {name}: {value:.2f} dB; "
+                  f"worst 0.1% / 1% of the pixels hold {share[0]:.2f} / {share[1]:.2f} of "
+                  "the squared error", flush=True)
+    return out
+
+
 def new_view_truth_psnr(asset: Path, capture: Path, size=(160, 120), azimuths=(0.0, 50.0),
                         samples: int = 8192, report=None) -> dict:
     """New views of ``asset`` (published from the simulated ``capture``, whose ``truth/``
@@ -313,11 +362,18 @@ if __name__ == "__main__":
     parser.add_argument("--new-views", type=Path, metavar="ASSET", help="print only the "
                         "new-view rows, of this asset")
     parser.add_argument("--azimuth", type=float, default=0.0, help="of the first new view")
+    parser.add_argument("--round-trip", type=Path, metavar="FIELD", help="print only the "
+                        "capture cameras' bake -> lookup round trip of this field, "
+                        "uncompressed (capture_round_trip)")
+    parser.add_argument("--resolution", type=int, help="with --round-trip: the texels' edge")
     parser.add_argument("--truth", type=Path, metavar="CAPTURE", help="with --new-views: "
                         "print the new views against the simulator's direct integration "
                         "instead (CAPTURE: the simulated capture the asset was published from)")
     args = parser.parse_args()
     log.configure(-1)
+    if args.round_trip:
+        capture_round_trip(args.round_trip, args.resolution)
+        sys.exit(0)
     if args.new_views and args.truth:
         new_view_truth_psnr(args.new_views, args.truth,
                             tuple(int(x) for x in args.size.split("x")))
