@@ -267,28 +267,35 @@ def _lobe_fill(S, solid, floor, start, total, kept, index, code, scale, normal, 
         at_least = np.float32(floor) * top
         gain = total[t] / kept[t] if kept[t] > 0.0 else 0.0
         a = start[t]
-        value = np.empty(start[t + 1] - a)
-        nx, ny, nz = np.float32(normal[t, 0]), np.float32(normal[t, 1]), np.float32(normal[t, 2])
-        ax, ay, az = np.float32(v0[t, 0]), np.float32(v0[t, 1]), np.float32(v0[t, 2])
-        nv0 = nx * ax + ny * ay + nz * az
+        c = start[t + 1] - a
+        value = np.empty(c)
         k = 0
-        best = 0.0
         for l in range(n):
             if S[t, l] > 0.0 and S[t, l] >= at_least:
-                v = np.float64(S[t, l] * solid[l]) * gain
-                if folded:
-                    hx, hy, hz = _half_vector(L[l, 0], L[l, 1], L[l, 2], ax, ay, az)
-                    old = _old_view_terms(nx, ny, nz, L[l, 0], L[l, 1], L[l, 2], hx, hy, hz,
-                                          ax, ay, az, nv0, eta)
-                    v = v / old if old > 0.0 else 0.0
                 index[a + k] = l
-                value[k] = v
-                best = max(best, v)
+                value[k] = np.float64(S[t, l] * solid[l]) * gain
                 k += 1
+        if folded:                                 # over the old view's terms, gathered
+            nx, ny, nz = (np.float32(normal[t, 0]), np.float32(normal[t, 1]),
+                          np.float32(normal[t, 2]))
+            ax, ay, az = np.float32(v0[t, 0]), np.float32(v0[t, 1]), np.float32(v0[t, 2])
+            nv0 = nx * ax + ny * ay + nz * az
+            lx, ly, lz = np.empty(c, np.float32), np.empty(c, np.float32), np.empty(c, np.float32)
+            for j in range(c):
+                q = index[a + j]
+                lx[j], ly[j], lz[j] = L[q, 0], L[q, 1], L[q, 2]
+            for j in range(c):                     # branch-free: it vectorises
+                hx, hy, hz = _half_vector(lx[j], ly[j], lz[j], ax, ay, az)
+                old = _old_view_terms(nx, ny, nz, lx[j], ly[j], lz[j], hx, hy, hz, ax, ay, az,
+                                      nv0, eta)
+                value[j] = value[j] / old if old > 0.0 else 0.0
+        best = 0.0
+        for j in range(c):
+            best = max(best, value[j])
         step = best / CODE_MAX
         scale[t] = step
         inv = 1.0 / step if step > 0.0 else 0.0
-        for j in range(k):
+        for j in range(c):
             code[a + j] = min(int(value[j] * inv + 0.5), CODE_MAX)
 
 
@@ -485,6 +492,15 @@ class Lobes(SparseOperator):
     moving it to a view (:func:`moved_lobes`) computes only the new view's."""
 
     folded: bool = False
+
+    def joined(self, other: "Lobes") -> "Lobes":
+        """These texels' lobes followed by ``other``'s (the same lights, folded alike)."""
+        if other.n != self.n or other.folded != self.folded:
+            raise ValueError("lobes on other lights, or folded otherwise, cannot be joined")
+        return Lobes(np.concatenate([self.start, self.start[-1] + other.start[1:]]),
+                     np.concatenate([self.index, other.index]),
+                     np.concatenate([self.code, other.code]),
+                     np.concatenate([self.scale, other.scale]), self.n, self.folded)
 
 
 #: Texels :func:`moved_lobes` moves in one kernel call (its scratch, ``2 x BLOCK x cells``
