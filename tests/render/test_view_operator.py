@@ -273,8 +273,7 @@ def test_kept_views_stay_within_their_byte_budget(view_asset, tmp_path, monkeypa
 def test_kept_lobes_are_the_decoded_ones_and_do_not_change_the_pixels(view_asset, tmp_path,
                                                                       monkeypatch):
     """A face's kept specular lobes (FaceAsset.lobes) are lobe_samples of the layer's decoded
-    specular at those texels, folded with their normals and view directions, whether made
-    at once or a part first; with room for one tile's (every other one dropped and made
+    specular at those texels, folded with their normals and view directions; with room for one tile's (every other one dropped and made
     again) a renderer through two views gives the pixels of one that keeps them all, and
     its lobes stay within the budget but for the one tile."""
     from lightstage.render import renderer as rmod
@@ -294,11 +293,6 @@ def test_kept_lobes_are_the_decoded_ones_and_do_not_change_the_pixels(view_asset
                                directions=fa.basis.directions, eta=fa.eta)
     assert got.folded
     np.testing.assert_array_equal(got.dense()[at], ref.dense())
-    fresh = rmod.FaceAsset(view_asset)                  # made in two goes: the same lobes
-    fresh.lobes(c, tile, rows[::2] + r0, cols[::2] + c0)
-    again, at2 = fresh.lobes(c, tile, rows + r0, cols + c0)
-    assert len(again) == len(rows)
-    np.testing.assert_array_equal(again.dense()[at2], ref.dense())
     monkeypatch.setattr(rmod, "LOBE_BYTES", 1)
     tight = rmod.Renderer()
     _render(tight, _stage(view_asset, tmp_path, 10.0))

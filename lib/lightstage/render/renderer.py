@@ -219,43 +219,39 @@ class FaceAsset:
     def lobes(self, c: int, tile: int, rows, cols) -> tuple:
         """The specular lobes (:func:`.shading.lobe_samples`, folded: each sample over its
         own view's terms of eq. 9; they depend on neither the new view nor the lighting) of
-        layer ``c``'s texels ``(rows, cols)`` in ``tile`` (the compression tile, or
-        :data:`GROUP_TILE` block): ``(samples, rows into them)``. A texel's are made once,
-        when first asked for (the tile's new ones decoded in one product and added to its
-        kept ones), and kept while the asset's lobes stay within :data:`LOBE_BYTES` (the
-        tiles used least recently dropped first)."""
-        rows, cols = np.asarray(rows), np.asarray(cols)
+        layer ``c``'s texels ``(rows, cols)`` in ``tile`` (the
+        compression tile, or :data:`GROUP_TILE` block): ``(samples, rows into them)``. A
+        tile's are made once, from all its texels the layer has (decoded in one product),
+        and kept while the asset's lobes stay within :data:`LOBE_BYTES` (the tiles used
+        least recently dropped first)."""
         key = (c, tile)
-        layer = self.asset.layers[c]
-        kept = self._lobes.pop(key, None)
+        kept = self._lobes.get(key)
         if kept is None:
+            layer = self.asset.layers[c]
             edge = self.tile or GROUP_TILE
             per_row = -(-self.shape[1] // edge)
             r0, c0 = (tile // per_row) * edge, (tile % per_row) * edge
-            place = np.full(layer.weight[r0:r0 + edge, c0:c0 + edge].shape, -1, np.int64)
-            kept = (r0, c0, place, None)
-        else:
-            self._lobe_bytes -= _lobe_bytes(kept)
+            held = layer.weight[r0:r0 + edge, c0:c0 + edge] > 0
+            rr, cc = np.nonzero(held)
+            place = np.full(held.shape, -1, np.int64)
+            place[rr, cc] = np.arange(len(rr))
+            held_rows, held_cols = rr + r0, cc + c0
+            S, _ = layer.decode_specular(held_rows, held_cols, packed=True)
+            kept = (r0, c0, place, lobe_samples(
+                S, self.basis.solid_angles, normal=self.normals[held_rows, held_cols],
+                v0=layer.view_directions[held_rows, held_cols],
+                directions=self.basis.directions, eta=self.eta))
+            self._lobes[key] = kept
+            self._lobe_bytes += kept[3].nbytes + place.nbytes
+            while self._lobe_bytes > LOBE_BYTES and len(self._lobes) > 1:
+                _, old = self._lobes.popitem(last=False)
+                self._lobe_bytes -= old[3].nbytes + old[2].nbytes
+        self._lobes.move_to_end(key)
         r0, c0, place, samples = kept
-        if np.any(layer.weight[rows, cols] <= 0):
+        at = place[np.asarray(rows) - r0, np.asarray(cols) - c0]
+        if np.any(at < 0):
             raise LightstageError(f"texels asked of layer {c}'s lobes that it does not hold")
-        local = (rows - r0) * place.shape[1] + (cols - c0)
-        new = np.unique(local[place[rows - r0, cols - c0] < 0])      # not made yet
-        if len(new):
-            nr, nc = np.divmod(new, place.shape[1])
-            S, _ = layer.decode_specular(nr + r0, nc + c0, packed=True)
-            made = lobe_samples(S, self.basis.solid_angles, normal=self.normals[nr + r0, nc + c0],
-                                v0=layer.view_directions[nr + r0, nc + c0],
-                                directions=self.basis.directions, eta=self.eta)
-            place[nr, nc] = (0 if samples is None else len(samples)) + np.arange(len(new))
-            samples = made if samples is None else samples.joined(made)
-            kept = (r0, c0, place, samples)
-        self._lobes[key] = kept
-        self._lobe_bytes += _lobe_bytes(kept)
-        while self._lobe_bytes > LOBE_BYTES and len(self._lobes) > 1:
-            _, old = self._lobes.popitem(last=False)
-            self._lobe_bytes -= _lobe_bytes(old)
-        return samples, place[rows - r0, cols - c0]
+        return samples, at
 
     def relit_source(self, c: int, which: str, rows, cols) -> np.ndarray:
         """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
@@ -604,11 +600,6 @@ def _tile_of(fa: FaceAsset, rows, cols) -> np.ndarray:
     """The group (compression tile, or :data:`GROUP_TILE` block) of each texel."""
     tile = fa.tile or GROUP_TILE
     return (rows // tile) * (-(-fa.shape[1] // tile)) + cols // tile
-
-
-def _lobe_bytes(kept: tuple) -> int:
-    """The bytes a tile's kept lobes (:meth:`FaceAsset.lobes`) hold."""
-    return kept[2].nbytes + (0 if kept[3] is None else kept[3].nbytes)
 
 
 def _tile_runs(tiles: np.ndarray):

@@ -493,15 +493,6 @@ class Lobes(SparseOperator):
 
     folded: bool = False
 
-    def joined(self, other: "Lobes") -> "Lobes":
-        """These texels' lobes followed by ``other``'s (the same lights, folded alike)."""
-        if other.n != self.n or other.folded != self.folded:
-            raise ValueError("lobes on other lights, or folded otherwise, cannot be joined")
-        return Lobes(np.concatenate([self.start, self.start[-1] + other.start[1:]]),
-                     np.concatenate([self.index, other.index]),
-                     np.concatenate([self.code, other.code]),
-                     np.concatenate([self.scale, other.scale]), self.n, self.folded)
-
 
 #: Texels :func:`moved_lobes` moves in one kernel call (its scratch, ``2 x BLOCK x cells``
 #: words, 4 MiB on the paper's grid, is reused from block to block; 256 a block had cost a
