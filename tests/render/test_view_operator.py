@@ -273,9 +273,10 @@ def test_kept_views_stay_within_their_byte_budget(view_asset, tmp_path, monkeypa
 def test_kept_lobes_are_the_decoded_ones_and_do_not_change_the_pixels(view_asset, tmp_path,
                                                                       monkeypatch):
     """A face's kept specular lobes (FaceAsset.lobes) are lobe_samples of the layer's decoded
-    specular at those texels, folded with their normals and view directions; with room for one tile's (every other one dropped and made
-    again) a renderer through two views gives the pixels of one that keeps them all, and
-    its lobes stay within the budget but for the one tile."""
+    specular at those texels, folded with their normals and view directions; with room
+    for one tile's (every other one dropped and made again) a renderer through two views
+    gives the pixels of one that keeps them all, and its lobes stay within the budget but
+    for the one tile."""
     from lightstage.render import renderer as rmod
     default = rmod.Renderer()
     _render(default, _stage(view_asset, tmp_path, 10.0))

@@ -23,11 +23,12 @@ directions, per texel a few coefficients), and the specular lobes of its texels
 :data:`LOBE_BYTES`); per camera view (the last :data:`VIEW_CACHE`
 views, within :data:`VIEW_BYTES`), the rays' hits, each hit's texel footprint, the layers'
 blend shares and the specular operator on the lighting of the texels a layer fills in from
-another camera's view (:func:`.shading.sparse_specular`: the lights each moved lobe lands on,
+another camera's view (:func:`.shading.moved_lobes`: the lights each moved lobe lands on,
 4 bytes an entry). A camera move then costs the rays and the specular operator of the
-visible texels (their kept lobes moved to the view); a dome turn at an unchanged view costs the relighting alone: ``k``
-multiply-adds per texel from the coefficients, a pass over the specular entries, each slope
-group's light directions lit once and a few multiply-adds per texel. An exposure, intensity
+visible texels (their kept lobes moved to the view); a dome turn at an unchanged view
+costs the relighting alone: ``k`` multiply-adds per texel from the coefficients, a pass
+over the specular entries, each slope group's light directions lit once and a few
+multiply-adds per texel. An exposure, intensity
 or colour change of the whole lighting (a light map that is the last one times a colour)
 costs a scale of the view's kept relit texels: relighting is linear in the light map,
 channel by channel.
@@ -163,6 +164,13 @@ class FaceAsset:
             self._slopes[c] = known
         return known[1]
 
+    def tile_window(self, tile: int) -> tuple[int, int, int]:
+        """``(row, column, edge)`` of ``tile``'s first texel and its edge: the compression
+        tile (or :data:`GROUP_TILE` block), row-major over the texture (:func:`_tile_of`)."""
+        edge = self.tile or GROUP_TILE
+        per_row = -(-self.shape[1] // edge)
+        return (tile // per_row) * edge, (tile % per_row) * edge, edge
+
     def slope_operator(self, c: int, tile: int):
         """Layer ``c``'s chroma-shift slope operator (:func:`.shading.chroma_slope_operator`:
         independent of the view and the lighting) on the texels it has in ``tile`` (the
@@ -174,9 +182,7 @@ class FaceAsset:
         key = (c, tile)
         if key not in self._slope_ops:
             layer = self.asset.layers[c]
-            edge = self.tile or GROUP_TILE
-            per_row = -(-self.shape[1] // edge)
-            r0, c0 = (tile // per_row) * edge, (tile % per_row) * edge
+            r0, c0, edge = self.tile_window(tile)
             rr, cc = np.nonzero(layer.weight[r0:r0 + edge, c0:c0 + edge] > 0)
             rows, cols = rr + r0, cc + c0
             v0 = layer.view_directions[rows, cols].astype(np.float64)
@@ -219,8 +225,8 @@ class FaceAsset:
     def lobes(self, c: int, tile: int, rows, cols) -> tuple:
         """The specular lobes (:func:`.shading.lobe_samples`, folded: each sample over its
         own view's terms of eq. 9; they depend on neither the new view nor the lighting) of
-        layer ``c``'s texels ``(rows, cols)`` in ``tile`` (the
-        compression tile, or :data:`GROUP_TILE` block): ``(samples, rows into them)``. A
+        layer ``c``'s texels ``(rows, cols)`` in ``tile`` (:meth:`tile_window`):
+        ``(samples, rows into them)``. A
         tile's are made once, from all its texels the layer has (decoded in one product),
         and kept while the asset's lobes stay within :data:`LOBE_BYTES` (the tiles used
         least recently dropped first)."""
@@ -228,9 +234,7 @@ class FaceAsset:
         kept = self._lobes.get(key)
         if kept is None:
             layer = self.asset.layers[c]
-            edge = self.tile or GROUP_TILE
-            per_row = -(-self.shape[1] // edge)
-            r0, c0 = (tile // per_row) * edge, (tile % per_row) * edge
+            r0, c0, edge = self.tile_window(tile)
             held = layer.weight[r0:r0 + edge, c0:c0 + edge] > 0
             rr, cc = np.nonzero(held)
             place = np.full(held.shape, -1, np.int64)

@@ -40,7 +40,8 @@ cell), the slope one on 4 x 4 from the diffuse samples pooled onto the cells
 (:data:`SLOPE_CELL_DEGREES`).
 
 The specular operator is kept as its entries (:class:`SparseOperator`, made by
-:func:`sparse_specular`): a texel's row is nonzero only on the cells its moved lobe lands
+:func:`moved_lobes` from the texels' kept :class:`Lobes`, or by :func:`sparse_specular` from
+their samples): a texel's row is nonzero only on the cells its moved lobe lands
 on, each once, its weight a 16-bit code against the texel's largest (within 1/131070 of
 it). Its memory is 4 bytes an entry, about 130 of the 512 cells on skin (its lobe covers
 some 330 of 2048 lights), and it is exact up to those codes. The kernel
@@ -219,7 +220,8 @@ def _moved_lobe(lx, ly, lz, w0, nx, ny, nz, ax, ay, az, bx, by, bz, eta, N, cell
             old = _old_view_terms(nx, ny, nz, lx[j], ly[j], lz[j], hx, hy, hz, ax, ay, az,
                                   nv0, eta)
         ok = (h_vn > 0.0) & (n_lp > 0.0) & (old > 0.0)
-        w = w0[j] * g_new * fresnel(h_vn, eta) * scale * h_vn / max(old, 1e-30)  # eq. 9 x J x dOmega_q
+        # eq. 9 x J x dOmega_q
+        w = w0[j] * g_new * fresnel(h_vn, eta) * scale * h_vn / max(old, 1e-30)
         weight[j] = w if ok else 0.0
         cell[j] = _cell(px, py, pz, N)
 

@@ -11,7 +11,8 @@ capture at the paper's size (64 x 32 grid, two cameras at 720 x 480;
 And the render at the capture cameras against relighting the field (:func:`capture_camera`),
 of the asset published at the defaults from the benchmark capture at 160 x 120 and at the
 paper's 720 x 480: ``python -m lightstage_tools.benchmarks.bench_render [--size 720x480]``
-prints only that; ``--round-trip FIELD`` where its error comes from (:func:`capture_round_trip`)."""
+prints only that; ``--round-trip FIELD`` where its error comes from
+(:func:`capture_round_trip`)."""
 
 from __future__ import annotations
 
