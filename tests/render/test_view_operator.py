@@ -302,6 +302,35 @@ def test_kept_lobes_are_the_decoded_ones_and_do_not_change_the_pixels(view_asset
     assert len(next(iter(tight._faces.values()))._lobes) == 1
 
 
+@pytest.mark.slow           # the shared published asset (tests/tools/test_view.py's)
+def test_slopes_added_in_batches_are_the_banks_of_them_all(view_asset):
+    """A layer's slope operators added tile by tile are kept in chunks (one bank a batch,
+    FaceAsset.slope_bank), and its slopes and each texel's place in them are those of one
+    bank of every tile's operator."""
+    from lightstage.render import renderer as rmod
+    fa = rmod.FaceAsset(view_asset)
+    lm = 0.5 + 0.5 * np.abs(fa.basis.directions @ [0.3, 0.8, 0.5])[:, None] * [1.0, 0.9, 0.8]
+    fa.set_lighting("test", lm)
+    layer = fa.asset.layers[0]
+    tiles = np.unique(rmod._tile_of(fa, *np.nonzero(layer.weight > 0)))
+    assert len(tiles) >= 2
+    for tile in tiles[:len(tiles) // 2]:
+        fa.slope_operator(0, int(tile))
+    first = fa.slopes(0).copy()
+    for tile in tiles[len(tiles) // 2:]:
+        fa.slope_operator(0, int(tile))
+    bank = fa.slope_bank(0)
+    assert len(bank.chunks) == 2 and bank.version == len(tiles)
+    parts = [(r[sl], q[sl], op) for key in sorted(fa._slope_ops)
+             for r, q, ops in [fa._slope_ops[key]] for sl, op in ops]
+    whole = shading.SlopeBank.of(parts, fa.shape)
+    got = fa.slopes(0)
+    rows, cols = whole.rows, whole.cols
+    np.testing.assert_allclose(got[bank.position[rows, cols]],
+                               whole.relight(fa.slope_light_map), rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(got[:len(first)], first)     # the first chunk kept
+
+
 def test_channel_scale_finds_only_multiples():
     """_channel_scale finds ``k`` where a light map is another times a colour, and nothing
     for a turned map, a zero channel that becomes lit, or another shape."""

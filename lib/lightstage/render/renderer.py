@@ -107,6 +107,23 @@ class RenderResult:
     stats: dict = field(default_factory=dict)
 
 
+@dataclass
+class SlopeChunks:
+    """A layer's chroma-shift slope operators as the renderer keeps them: one
+    :class:`.shading.SlopeBank` per batch of tiles added, in order.
+
+    version:   the tiles in it
+    position:  ``(H, W)`` int32 each texel's row over the chunks in order (-1: not in it)
+    chunks:    the banks
+    tiles:     the ``(layer, tile)`` keys in it
+    """
+
+    version: int
+    position: np.ndarray
+    chunks: list
+    tiles: set
+
+
 class FaceAsset:
     """A face asset as the renderer keeps it: the texel field, its texel geometry, and the
     per-layer lighting caches."""
@@ -135,7 +152,7 @@ class FaceAsset:
         self._projected: dict = {}
         self._slopes: dict[int, tuple[int, np.ndarray]] = {}
         self._slope_ops: dict = {}
-        self._slope_banks: dict[int, SlopeBank] = {}
+        self._slope_banks: dict[int, SlopeChunks] = {}
         self._pooled: dict[int, object] = {}
         self._lobes: OrderedDict = OrderedDict()
         self._lobe_bytes = 0
@@ -155,12 +172,16 @@ class FaceAsset:
     def slopes(self, c: int) -> np.ndarray:
         """Layer ``c``'s chroma-shift slopes under this lighting (:mod:`.shading`: they do
         not depend on the view, so a camera move reuses them) at the texels of its
-        :meth:`slope_bank`, in the bank's order: ``(T, 3)``, one pass over the bank per
-        lighting and bank."""
+        :meth:`slope_bank`, in the bank's order: ``(T, 3)``; each of its chunks relit once
+        per lighting (a chunk added since, alone)."""
         bank = self.slope_bank(c)
         known = self._slopes.get(c)
         if known is None or known[0] != bank.version:
-            known = (bank.version, bank.relight(self.slope_light_map))
+            parts = [] if known is None else known[2]
+            parts = parts + [chunk.relight(self.slope_light_map)
+                             for chunk in bank.chunks[len(parts):]]
+            joined = np.concatenate(parts) if parts else np.zeros((0, 3))
+            known = (bank.version, joined, parts)
             self._slopes[c] = known
         return known[1]
 
@@ -207,18 +228,28 @@ class FaceAsset:
                 cells.cell, cells.weight, len(cells))
         return self._pooled[c]
 
-    def slope_bank(self, c: int) -> SlopeBank:
-        """Every slope operator of layer ``c`` made so far, gathered into one
-        :class:`.shading.SlopeBank` (remade when a tile's is added; its ``version`` counts
-        them), so that a lighting relights them all in one pass."""
+    def slope_bank(self, c: int) -> "SlopeChunks":
+        """Every slope operator of layer ``c`` made so far, in :class:`SlopeChunks`: the
+        tiles' operators gathered into a :class:`.shading.SlopeBank` per batch of tiles
+        added (each relit in one pass per lighting), so adding tiles copies only theirs;
+        its ``version`` counts the tiles."""
         keys = sorted(k for k in self._slope_ops if k[0] == c)
         bank = self._slope_banks.get(c)
-        if bank is None or bank.version != len(keys):
+        if bank is None:
+            bank = SlopeChunks(0, np.full(self.shape, -1, np.int32), [], set())
+        if bank.version != len(keys):
+            new = [k for k in keys if k not in bank.tiles]
             parts = []
-            for key in keys:
+            for key in new:
                 rows, cols, ops = self._slope_ops[key]
                 parts.extend((rows[sl], cols[sl], op) for sl, op in ops)
-            bank = SlopeBank.of(parts, self.shape, version=len(keys))
+            chunk = SlopeBank.of(parts, None)
+            position = bank.position.copy()
+            offset = sum(len(b.rows) for b in bank.chunks)
+            position[chunk.rows, chunk.cols] = offset + np.arange(len(chunk.rows),
+                                                                  dtype=np.int32)
+            bank = SlopeChunks(len(keys), position, bank.chunks + [chunk],
+                               bank.tiles | set(new))
             self._slope_banks[c] = bank
         return bank
 

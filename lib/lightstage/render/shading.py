@@ -905,8 +905,8 @@ class SlopeBank:
     U:           ``(3, T, R)`` float32 coefficients (zero past a group's rank)
     V:           ``(G, R, n)`` float32 each group's light directions (zero rows past its rank)
     bounds:      ``(G, 2)`` int64 each group's texels ``start:stop``
-    position:    ``(H, W)`` int32 each texel's row in the bank (-1: not in it)
-    version:     what the bank's maker counts it as (the renderer: the tiles in it)
+    position:    ``(H, W)`` int32 each texel's row in the bank (-1: not in it), or None
+    version:     what the bank's maker counts it as
     """
 
     rows: np.ndarray
@@ -914,13 +914,14 @@ class SlopeBank:
     U: np.ndarray
     V: np.ndarray
     bounds: np.ndarray
-    position: np.ndarray
+    position: np.ndarray | None
     version: int = 0
 
     @classmethod
-    def of(cls, parts, shape: tuple[int, int], version: int = 0) -> "SlopeBank":
+    def of(cls, parts, shape: tuple[int, int] | None, version: int = 0) -> "SlopeBank":
         """The bank of ``parts`` (``(rows, cols, ReducedOperator)`` each, texels of a
-        ``shape (H, W)`` map, each in one part)."""
+        ``shape (H, W)`` map, each in one part; None: no :attr:`position` map, the caller
+        keeps its own)."""
         parts = [(r, q, op) for r, q, op in parts if len(r)]
         R = max([op.U.shape[2] for _, _, op in parts] + [1])
         n = next((Vg.shape[1] for _, _, op in parts for _, _, Vg in op.groups), 0)
@@ -938,8 +939,10 @@ class SlopeBank:
             at += len(r)
         rows = np.concatenate([r for r, _, _ in parts]) if parts else np.zeros(0, np.int64)
         cols = np.concatenate([q for _, q, _ in parts]) if parts else np.zeros(0, np.int64)
-        position = np.full(shape, -1, np.int32)
-        position[rows, cols] = np.arange(len(rows), dtype=np.int32)
+        position = None
+        if shape is not None:
+            position = np.full(shape, -1, np.int32)
+            position[rows, cols] = np.arange(len(rows), dtype=np.int32)
         return cls(rows, cols, U, np.stack(V) if V else np.zeros((0, R, n), np.float32),
                    np.array(bounds, np.int64).reshape(-1, 2), position, version)
 
