@@ -10,6 +10,7 @@ direction is the same for every pixel.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -96,12 +97,17 @@ class Camera:
     def rays(self, u=None, v=None) -> tuple[np.ndarray, np.ndarray]:
         """World-space ray origins and unit directions through pixels ``(u, v)`` (default: every
         pixel centre), shapes ``u.shape + (3,)``."""
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        R_wc = self.world_from_camera[:3, :3]
+        turn = np.allclose(R_wc.T @ R_wc, np.eye(3), atol=1e-12)
+        if u is None and self.projection != "orthographic" and turn:
+            # the same in the camera's frame for every pose, and a turn keeps them unit
+            directions = _pixel_directions(self.width, self.height, fx, fy, cx, cy) @ R_wc.T
+            return np.broadcast_to(self.centre, directions.shape).copy(), directions
         if u is None:
             u, v = self.pixel_grid()
         u = np.asarray(u, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        R_wc = self.world_from_camera[:3, :3]
         if self.projection == "orthographic":
             local = np.stack([(u - cx) / fx, (v - cy) / fy, np.zeros_like(u)], axis=-1)
             origins = local @ R_wc.T + self.centre
@@ -132,3 +138,15 @@ class Camera:
         if self.projection == "orthographic":
             return np.broadcast_to(-self.forward, p.shape).copy()
         return normalize(self.centre - p)
+
+
+@lru_cache(maxsize=4)
+def _pixel_directions(width: int, height: int, fx: float, fy: float, cx: float,
+                      cy: float) -> np.ndarray:
+    """Unit directions ``(H, W, 3)`` through every pixel centre of a pinhole camera, in its
+    own frame (read-only): a moving camera's rays are these turned into the world (a turn
+    keeps them unit), so :meth:`Camera.rays` does not remake them at every view."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    local = normalize(np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1))
+    local.flags.writeable = False
+    return local
