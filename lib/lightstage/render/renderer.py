@@ -112,16 +112,19 @@ class SlopeChunks:
     """A layer's chroma-shift slope operators as the renderer keeps them: one
     :class:`.shading.SlopeBank` per batch of tiles added, in order.
 
-    version:   the tiles in it
     position:  ``(H, W)`` int32 each texel's row over the chunks in order (-1: not in it)
     chunks:    the banks
     tiles:     the ``(layer, tile)`` keys in it
     """
 
-    version: int
     position: np.ndarray
     chunks: list
     tiles: set
+
+    @property
+    def version(self) -> int:
+        """The tiles in it (what the renderer compares a kept lookup against)."""
+        return len(self.tiles)
 
 
 class FaceAsset:
@@ -150,7 +153,7 @@ class FaceAsset:
                          for layer in self.asset.layers] + [0])
         self._lighting_key = None
         self._projected: dict = {}
-        self._slopes: dict[int, tuple[int, np.ndarray]] = {}
+        self._slopes: dict[int, tuple[int, np.ndarray, list]] = {}   # version, slopes, chunks
         self._slope_ops: dict = {}
         self._slope_banks: dict[int, SlopeChunks] = {}
         self._pooled: dict[int, object] = {}
@@ -236,7 +239,7 @@ class FaceAsset:
         keys = sorted(k for k in self._slope_ops if k[0] == c)
         bank = self._slope_banks.get(c)
         if bank is None:
-            bank = SlopeChunks(0, np.full(self.shape, -1, np.int32), [], set())
+            bank = SlopeChunks(np.full(self.shape, -1, np.int32), [], set())
         if bank.version != len(keys):
             new = [k for k in keys if k not in bank.tiles]
             parts = []
@@ -248,8 +251,7 @@ class FaceAsset:
             offset = sum(len(b.rows) for b in bank.chunks)
             position[chunk.rows, chunk.cols] = offset + np.arange(len(chunk.rows),
                                                                   dtype=np.int32)
-            bank = SlopeChunks(len(keys), position, bank.chunks + [chunk],
-                               bank.tiles | set(new))
+            bank = SlopeChunks(position, bank.chunks + [chunk], bank.tiles | set(new))
             self._slope_banks[c] = bank
         return bank
 
@@ -277,10 +279,10 @@ class FaceAsset:
                 v0=layer.view_directions[held_rows, held_cols],
                 directions=self.basis.directions, eta=self.eta))
             self._lobes[key] = kept
-            self._lobe_bytes += kept[3].nbytes + place.nbytes
+            self._lobe_bytes += _lobe_bytes(kept)
             while self._lobe_bytes > LOBE_BYTES and len(self._lobes) > 1:
                 _, old = self._lobes.popitem(last=False)
-                self._lobe_bytes -= old[3].nbytes + old[2].nbytes
+                self._lobe_bytes -= _lobe_bytes(old)
         self._lobes.move_to_end(key)
         r0, c0, place, samples = kept
         at = place[np.asarray(rows) - r0, np.asarray(cols) - c0]
@@ -637,6 +639,11 @@ def _tile_of(fa: FaceAsset, rows, cols) -> np.ndarray:
     return (rows // tile) * (-(-fa.shape[1] // tile)) + cols // tile
 
 
+def _lobe_bytes(kept: tuple) -> int:
+    """The bytes of a tile's kept lobes (:meth:`FaceAsset.lobes`): the samples and the map."""
+    return kept[3].nbytes + kept[2].nbytes
+
+
 def _tile_runs(tiles: np.ndarray):
     """``(slice, tile)`` of each run of equal ``tiles`` (texels grouped by tile, in order)."""
     if not len(tiles):
@@ -651,12 +658,9 @@ def _grouped_chunks(tiles: np.ndarray, step: int):
     """Chunks ``(slice, groups)`` of ``range(len(tiles))``: consecutive runs of one tile (a
     run longer than ``step`` split into pieces of at most ``step``), gathered while a chunk
     holds at most ``step`` items; ``groups``: the runs as ``(start, stop)`` in the chunk."""
-    m = len(tiles)
-    starts = np.flatnonzero(np.r_[True, tiles[1:] != tiles[:-1]]) if m else np.zeros(0, int)
-    bounds = np.append(starts, m)
     runs = []
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        runs.extend((x, min(x + step, b)) for x in range(int(a), int(b), step))
+    for sl, _ in _tile_runs(np.asarray(tiles)):
+        runs.extend((x, min(x + step, sl.stop)) for x in range(sl.start, sl.stop, step))
     chunks, current = [], []
     for a, b in runs:
         if current and b - current[0][0] > step:

@@ -227,17 +227,19 @@ def _moved_lobe(lx, ly, lz, w0, nx, ny, nz, ax, ay, az, bx, by, bz, eta, N, cell
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
-def _lobe_sums(S, solid, floor, count, total, kept):
-    """Per texel of ``S (T, n)``: how many samples its lobe keeps (:func:`lobe_samples`:
-    positive and at least ``floor`` times its largest) into ``count``, and over its positive
-    samples and its kept ones the sums of ``S_q dOmega_q`` (``solid (n,)`` float32) into
-    ``total`` and ``kept`` (float64). Branch-free passes, so that they vectorise."""
+def _lobe_sums(S, solid, floor, largest, count, total, kept):
+    """Per texel of ``S (T, n)``: its largest sample into ``largest``, how many samples its
+    lobe keeps (:func:`lobe_samples`: positive and at least ``floor`` times the largest) into
+    ``count``, and over its positive samples and its kept ones the sums of ``S_q dOmega_q``
+    (``solid (n,)`` float32) into ``total`` and ``kept`` (float64). Branch-free passes, so
+    that they vectorise."""
     T, n = S.shape
     zero = np.float32(0.0)
     for t in numba.prange(T):
         top = zero
         for l in range(n):
             top = max(top, S[t, l])
+        largest[t] = top
         at_least = np.float32(floor) * top
         c = 0
         whole = 0.0                                # float64 sums: the gain to 1e-7
@@ -254,19 +256,17 @@ def _lobe_sums(S, solid, floor, count, total, kept):
 
 
 @numba.njit(parallel=True, cache=True, error_model="numpy")
-def _lobe_fill(S, solid, floor, start, total, kept, index, code, scale, normal, v0, L, eta,
-               folded):
-    """:func:`lobe_samples`' entries from :func:`_lobe_sums`' sums: texel ``t``'s kept
+def _lobe_fill(S, solid, floor, largest, start, total, kept, index, code, scale, normal, v0, L,
+               eta, folded):
+    """:func:`lobe_samples`' entries from :func:`_lobe_sums`' largest samples and sums:
+    texel ``t``'s kept
     samples ``S_q dOmega_q``, scaled by its positive sum over its kept sum (with ``folded``
     divided by :func:`_old_view_terms` of its ``normal`` and ``v0 (T, 3)``, the lights ``L
     (n, 3)`` float32 and ``eta``), as 16-bit codes against its largest (``scale[t]`` the
     weight of code 1)."""
     T, n = S.shape
     for t in numba.prange(T):
-        top = np.float32(0.0)
-        for l in range(n):
-            top = max(top, S[t, l])
-        at_least = np.float32(floor) * top
+        at_least = np.float32(floor) * largest[t]
         gain = total[t] / kept[t] if kept[t] > 0.0 else 0.0
         a = start[t]
         c = start[t + 1] - a
@@ -324,18 +324,18 @@ def lobe_samples(S, solid: np.ndarray, floor: float | None = None, normal=None, 
     else:
         normal = v0 = np.zeros((T, 3))
         L = np.zeros((n, 3), np.float32)
-    count = np.zeros(T, np.int64)
+    count, largest = np.zeros(T, np.int64), np.zeros(T, np.float32)
     total, kept = np.zeros(T), np.zeros(T)
     if T:
-        _lobe_sums(S, solid, floor, count, total, kept)
+        _lobe_sums(S, solid, floor, largest, count, total, kept)
     start = np.zeros(T + 1, np.int64)
     np.cumsum(count, out=start[1:])
     index = np.empty(start[-1], np.uint16)
     code = np.empty(start[-1], np.uint16)
     scale = np.zeros(T, np.float32)
     if T:
-        _lobe_fill(S, solid, floor, start, total, kept, index, code, scale, normal, v0, L,
-                   float(eta or 0.0), folded)
+        _lobe_fill(S, solid, floor, largest, start, total, kept, index, code, scale, normal,
+                   v0, L, float(eta or 0.0), folded)
     return Lobes(start, index, code, scale, n, folded)
 
 
