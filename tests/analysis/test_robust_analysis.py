@@ -139,3 +139,36 @@ def test_normal_uncertainty_matches_the_scatter_of_noisy_fits():
         rms = float(np.sqrt(np.mean(err ** 2)))
         print(noise, rms, float(np.median(sigma)))
         assert 0.8 <= np.median(sigma) / rms <= 1.25
+
+
+def test_offset_shift_is_the_normal_error_a_shared_offset_causes():
+    """:func:`lobe.offset_shift` against the fitted normal's true error when every light of a
+    Lambertian function carries the same offset (a dark level taken off wrongly), and ~0
+    where the only error is noise independent from light to light. The lights a pixel sees
+    are one-sided (a cast shadow takes a random half-space of them), as on a face; over a
+    whole hemisphere around the normal an offset moves nothing."""
+    rng = np.random.default_rng(12)
+    L = fibonacci_directions(800)
+    P = 200
+    n_true = normalize(rng.normal(size=(P, 3)) * [1, 1, 0.3] + [0, 0, 1])
+    y0 = 0.4 * np.maximum(n_true @ L.T, 0.0)
+    cut = normalize(rng.normal(size=(P, 3)))
+    seen = (y0 > 0) & (cut @ L.T > -0.3)
+    offset = rng.uniform(-0.02, 0.02, P)[:, None]
+    y = np.where(seen, y0 + offset, 0.0)
+    w = seen.astype(np.float64)
+    y0 = np.where(seen, y0, 0.0)
+    normal, k = lobe.polish(y, w, L, n_true.copy(), 4)
+    err = np.radians(angles_deg(normal, n_true))
+    shift = lobe.offset_shift(y, w, L, normal, k)
+    big = err > np.radians(0.05)
+    assert big.mean() > 0.5
+    ratio = shift[big] / err[big]
+    assert abs(np.median(ratio) - 1) < 0.05 and np.all(np.abs(ratio - 1) < 0.2)
+    # independent noise only: the shared part is none on average, far below the error
+    noisy = y0 + 0.01 * rng.standard_normal(y0.shape)
+    normal, k = lobe.polish(noisy, w, L, n_true.copy(), 4)
+    E, k = lobe.lobe_objective(noisy, w, L, normal)
+    sigma = lobe.normal_uncertainty(E, k, w, L, normal)
+    shift = lobe.offset_shift(noisy, w, L, normal, k)
+    assert np.sqrt(np.mean(shift ** 2)) < 0.6 * np.sqrt(np.mean(sigma ** 2))

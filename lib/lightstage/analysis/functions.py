@@ -148,8 +148,10 @@ class AnalysisResult:
         chromaticity ``s``, so the specular RGB is ``specular[..., None] * s`` and the diffuse
         part is ``D = R - specular[..., None] * s`` (0 at shadowed and invalid lights).
     confidence : (P,) in [0, 1]: ``exp(-sigma / 1 degree)`` with ``sigma`` the normal's
-        standard error from the residual and the geometry of its lobe fit
-        (:func:`.lobe.normal_uncertainty`, :func:`confidence`); 0 for METHOD_UNLIT.
+        uncertainty from its lobe fit: the standard error from the residual and the fit's
+        geometry (:func:`.lobe.normal_uncertainty`) and, in quadrature, the shift an error
+        common to all its lights would cause, as large as the function shows it
+        (:func:`.lobe.offset_shift`); see :func:`confidence`. 0 for METHOD_UNLIT.
     method : (P,) uint8, :data:`METHOD_COLOUR`, :data:`METHOD_GREY` or :data:`METHOD_UNLIT`.
     light_chromaticity : (3,) the unit ``s`` used.
     """
@@ -269,6 +271,7 @@ def analyze_functions(R, basis: LightBasis, views, valid=None, eta: float = brdf
     k = np.zeros(P)
     E = np.zeros(P)
     T = np.zeros(P)
+    shift = np.zeros(P)
     alpha0, alpha1 = np.zeros(P), np.zeros(P)
     m_rough = np.full(P, specular.DEFAULT_ROUGHNESS)
     rho_s = np.zeros(P)
@@ -276,12 +279,14 @@ def analyze_functions(R, basis: LightBasis, views, valid=None, eta: float = brdf
         c = _analyze_colour(Rv[colour], lit[colour], w[colour], d0[colour], L, dOmega,
                             views[colour], s, opts, steps, sub, lum[colour])
         (normal[colour], k[colour], alpha0[colour], alpha1[colour], d0[colour], S[colour],
-         m_rough[colour], rho_s[colour], E[colour], T[colour], lit[colour], w_fit) = c
+         m_rough[colour], rho_s[colour], E[colour], T[colour], lit[colour], w_fit,
+         shift[colour]) = c
         w[colour] = w_fit
     if len(other):
         c = _analyze_grey(Rv[other], w[other], d0[other], L, dOmega, views[other], s, eta,
                           opts, steps)
-        normal[other], k[other], S[other], m_rough[other], rho_s[other], E[other], T[other] = c
+        (normal[other], k[other], S[other], m_rough[other], rho_s[other], E[other], T[other],
+         shift[other]) = c
 
     n_lit = np.count_nonzero(lit, axis=1)               # attached shadows now taken out
     # too few lit lights to fit a lobe: the best guess is a surface facing the camera
@@ -311,15 +316,17 @@ def analyze_functions(R, basis: LightBasis, views, valid=None, eta: float = brdf
         out.shadow[:, vi] = lit
         out.specular[:, vi] = S
     out.method = method
-    out.confidence = confidence(lobe.normal_uncertainty(E, k, w, L, normal), method)
+    out.confidence = confidence(np.hypot(lobe.normal_uncertainty(E, k, w, L, normal), shift),
+                                method)
     return out
 
 
 def confidence(sigma: np.ndarray, method: np.ndarray) -> np.ndarray:
     """Per-function confidence in [0, 1] of the normal: ``exp(-sigma / CONFIDENCE_SCALE)``
-    with ``sigma`` the normal's standard error from its lobe fit
-    (:func:`.lobe.normal_uncertainty`, radians); 0 for :data:`METHOD_UNLIT`. So a confidence
-    ``c`` means a standard error of ``-ln(c)`` times :data:`CONFIDENCE_SCALE_DEG` degrees."""
+    with ``sigma`` the normal's uncertainty in radians (the standard error of
+    :func:`.lobe.normal_uncertainty` and the :func:`.lobe.offset_shift` in quadrature);
+    0 for :data:`METHOD_UNLIT`. So a confidence ``c`` means an uncertainty of ``-ln(c)``
+    times :data:`CONFIDENCE_SCALE_DEG` degrees."""
     c = np.exp(-np.degrees(sigma) / CONFIDENCE_SCALE_DEG)
     return np.where(method == METHOD_UNLIT, 0.0, c)
 
@@ -520,7 +527,8 @@ def _analyze_colour(Rv, lit, w, d0, L, dOmega, views, s, opts, steps: _Steps, su
     """Steps 2-4 for the functions whose diffuse colour differs from the light's; ``sub`` the
     light subset of the ramp fit (None: all lights).
 
-    Returns ``(normal, k, alpha0, alpha1, d0, S, m, rho_s, E, total, lit)``."""
+    Returns ``(normal, k, alpha0, alpha1, d0, S, m, rho_s, E, total, lit, w, shift)``
+    (``shift``: :func:`.lobe.offset_shift` of the final lobe)."""
     P, m = lit.shape
     kern = kernels if steps.fast else None
     # the first separation with the uniform d0, the first normal: coarse direct search over
@@ -588,7 +596,8 @@ def _analyze_colour(Rv, lit, w, d0, L, dOmega, views, s, opts, steps: _Steps, su
                                        step=refit, kernels=kernels if steps.fast else None)
         E, k = lobe.lobe_objective(y, w, L, normal)
     m_rough, rho_s, _ = steps.fit_lobe(S, L, dOmega, normal, views)
-    return normal, k, alpha0, alpha1, base, S, m_rough, rho_s, E, T, lit, w
+    shift = lobe.offset_shift(y, w, L, normal, k)
+    return normal, k, alpha0, alpha1, base, S, m_rough, rho_s, E, T, lit, w, shift
 
 
 def _analyze_grey(Rv, w, d0, L, dOmega, views, s, eta, opts, steps: _Steps):
@@ -601,7 +610,8 @@ def _analyze_grey(Rv, w, d0, L, dOmega, views, s, eta, opts, steps: _Steps):
     prediction is taken off the function and the robust fit repeated (the highlight's tails,
     too faint to be outliers, no longer pull the normal), ``passes`` times.
 
-    Returns ``(normal, k, S, m, rho_s, E, total)`` (``E`` of the lobe on ``|D|``)."""
+    Returns ``(normal, k, S, m, rho_s, E, total, shift)`` (``E`` and the
+    :func:`.lobe.offset_shift` of the lobe on ``|D|``)."""
     s32 = s.astype(np.float32)
     y = np.linalg.norm(Rv, axis=-1)
     normal, _ = lobe.direct_search(y, w, L, views, candidates=opts.candidates,
@@ -627,4 +637,5 @@ def _analyze_grey(Rv, w, d0, L, dOmega, views, s, eta, opts, steps: _Steps):
                            axis=-1)
     Dmag = np.linalg.norm(Rv - S[..., None] * s32, axis=-1)
     E, k = lobe.lobe_objective(Dmag, w, L, normal)
-    return normal, k, S, m_rough, rho_s, E, np.sum(w * Dmag * Dmag, axis=1, dtype=np.float64)
+    return (normal, k, S, m_rough, rho_s, E, np.sum(w * Dmag * Dmag, axis=1, dtype=np.float64),
+            lobe.offset_shift(Dmag, w, L, normal, k))

@@ -254,3 +254,50 @@ def normal_uncertainty(E: np.ndarray, k: np.ndarray, w: np.ndarray, lights: np.n
         sigma = np.sqrt(np.clip(across, 0.0, None) * s2) / k
     ok = (count >= 4) & (k > 0) & np.isfinite(sigma)
     return np.where(ok, np.minimum(sigma, np.pi), np.pi)
+
+
+def offset_shift(y: np.ndarray, w: np.ndarray, lights: np.ndarray, normal: np.ndarray,
+                 k: np.ndarray) -> np.ndarray:
+    """The angle ``(P,)`` in radians by which an error common to all of a function's lights
+    moves its lobe's normal, with that error as the function's values show it.
+
+    :func:`normal_uncertainty` counts errors independent from light to light. An error
+    shared by a pixel's lights (a dark level or black level taken off wrongly, noise clipped
+    at zero, a glare or a separation error that lifts every light alike) does not average out
+    over them: an offset ``c`` on every value the lobe faces moves ``b = k n`` by
+    ``M^-1 u c`` (``u = sum w l``, ``M = sum w l l^T``), toward the lights' mean direction,
+    and the residuals do not show it (the tilted lobe absorbs most of it). The offset is
+    read from the function itself: ``y ~ b . l + c`` fitted by weighted least squares on the
+    lights the lobe faces, and ``c^2`` less its own variance from the residuals (``s^2
+    [M4^-1]_cc``, so that independent noise alone gives none on average). The angle is the
+    part of the shift across ``n``: ``|P M^-1 u| sqrt(max(c^2 - var c, 0)) / k`` with ``P =
+    I - n n^T``. Functions with fewer than 5 active lights or no lobe get 0."""
+    c = normal @ lights.T
+    wa = np.where((w > 0) & (c > 0), w, 0.0).astype(np.float64)
+    count = np.count_nonzero(wa, axis=1)
+    l4 = np.concatenate([lights, np.ones((len(lights), 1))], axis=1).astype(np.float64)
+    pairs = [(a, b) for a in range(4) for b in range(a, 4)]
+    s10 = wa @ np.stack([l4[:, a] * l4[:, b] for a, b in pairs], axis=1)         # (P, 10)
+    M4 = np.empty((len(w), 4, 4))
+    for q, (a, b) in enumerate(pairs):
+        M4[:, a, b] = M4[:, b, a] = s10[:, q]
+    ridge = 1e-12 * np.maximum(np.trace(M4, axis1=1, axis2=2), 1e-300)
+    M4 += ridge[:, None, None] * np.eye(4)
+    wy = wa * np.where(wa > 0, y, 0.0)
+    rhs = wy @ l4                                                                 # (P, 4)
+    M4inv = np.linalg.inv(M4)
+    fit = np.einsum("pij,pj->pi", M4inv, rhs)
+    offset = fit[:, 3]
+    # the residual variance of the four-term fit, and the offset's own variance from it
+    total = np.sum(wy * np.where(wa > 0, y, 0.0), axis=1)
+    s2 = np.clip(total - np.einsum("pi,pi->p", fit, rhs), 0.0, None) / np.maximum(count - 4, 1)
+    shared = np.clip(offset ** 2 - s2 * M4inv[:, 3, 3], 0.0, None)
+    # the three-term fit's sensitivity to an offset: M^-1 u, across the normal
+    M = M4[:, :3, :3]
+    u = M4[:, :3, 3]
+    g = np.linalg.solve(M, u[..., None])[..., 0]
+    g -= np.einsum("pi,pi->p", g, normal)[:, None] * normal
+    with np.errstate(divide="ignore", invalid="ignore"):
+        angle = np.linalg.norm(g, axis=1) * np.sqrt(shared) / k
+    ok = (count >= 5) & (k > 0) & np.isfinite(angle)
+    return np.where(ok, np.minimum(angle, np.pi), 0.0)
