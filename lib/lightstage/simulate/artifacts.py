@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.special import expit
 
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
@@ -180,7 +181,7 @@ def bar_image(camera: Camera, offset: float) -> np.ndarray:
     H, W = camera.height, camera.width
     yy, xx = np.mgrid[0:H, 0:W]
     s = (xx - W / 2) / W + 0.3 * (yy - H / 2) / H - 0.6 * offset
-    band = 1.0 / (1.0 + np.exp((np.abs(s) - 0.3) / 0.02))  # ~60% of the width, soft edges
+    band = expit((0.3 - np.abs(s)) / 0.02)  # ~60% of the width, soft edges
     return (1.0 - (1.0 - BAR_TRANSMISSION) * band)[..., None].astype(np.float32)
 
 
@@ -356,9 +357,9 @@ def draw_family(family: str, basis: LightBasis, camera: Camera, rng: np.random.G
                 for t, r, w, ring in ghosts:   # along the line through the centre
                     gx, gy = 0.5 + t * (cx + du - 0.5), 0.5 + t * (cy + dv - 0.5)
                     d = np.sqrt(((u - gx) * aspect) ** 2 + (v - gy) ** 2)
-                    disc = 1.0 / (1.0 + np.exp((d - r) / (0.15 * r)))
+                    disc = expit((r - d) / (0.15 * r))
                     if ring:
-                        disc = disc - 1.0 / (1.0 + np.exp((d - 0.7 * r) / (0.15 * r)))
+                        disc = disc - expit((0.7 * r - d) / (0.15 * r))
                     img += w * disc
                 draw.add[int(i)] = (s * img)[..., None] * tint
         else:
@@ -392,7 +393,7 @@ def draw_family(family: str, basis: LightBasis, camera: Camera, rng: np.random.G
         for i in on:
             pos = -0.6 + 1.2 * along[i] / max(length, 1e-9) + 0.3 * off_plane[i] / half
             s = (u - 0.5) * aspect * n_x + (v - 0.5) * n_y - pos * 0.5
-            band = 1.0 / (1.0 + np.exp((np.abs(s) - width / 2) / soft))
+            band = expit((width / 2 - np.abs(s)) / soft)
             draw.transmission[int(i)] = (1.0 - (1.0 - trans) * band)[..., None]
     elif family == "led":
         spread = rng.uniform(0.002, 0.01)
