@@ -283,13 +283,14 @@ def offset_shift(y: np.ndarray, w: np.ndarray, lights: np.ndarray, normal: np.nd
         M4[:, a, b] = M4[:, b, a] = s10[:, q]
     ridge = 1e-12 * np.maximum(np.trace(M4, axis1=1, axis2=2), 1e-300)
     M4 += ridge[:, None, None] * np.eye(4)
-    wy = wa * np.where(wa > 0, y, 0.0)
+    ya = np.where(wa > 0, y, 0.0)
+    wy = wa * ya
     rhs = wy @ l4                                                                 # (P, 4)
     M4inv = np.linalg.inv(M4)
     fit = np.einsum("pij,pj->pi", M4inv, rhs)
     offset = fit[:, 3]
     # the residual variance of the four-term fit, and the offset's own variance from it
-    total = np.sum(wy * np.where(wa > 0, y, 0.0), axis=1)
+    total = np.sum(wy * ya, axis=1)
     s2 = np.clip(total - np.einsum("pi,pi->p", fit, rhs), 0.0, None) / np.maximum(count - 4, 1)
     shared = np.clip(offset ** 2 - s2 * M4inv[:, 3, 3], 0.0, None)
     # the three-term fit's sensitivity to an offset: M^-1 u, across the normal
