@@ -39,3 +39,4 @@ schema: venv
 
 clean:
 	rm -rf $(OUT) .pytest_cache
+	find lib -name '*.nbi' -delete -o -name '*.nbc' -delete
