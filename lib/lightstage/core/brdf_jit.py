@@ -50,7 +50,7 @@ def beckmann(n_dot_h, m):
         return 0.0
     c2 = min(max(n_dot_h, 1e-6), 1.0) ** 2
     m2 = m * m
-    x = (1.0 - c2) / (c2 * m2)                           # tan^2(theta_h) / m^2
-    if x > 700.0:         # exp(-x) below 1e-304: 0 (and no underflow flag raised)
+    tan2 = (1.0 - c2) / c2
+    if tan2 > 700.0 * m2:     # exp(-tan2 / m2) below 1e-304: 0 (and no underflow flag raised)
         return 0.0
-    return math.exp(-x) / (math.pi * m2 * c2 * c2)
+    return math.exp(-tan2 / m2) / (math.pi * m2 * c2 * c2)
