@@ -16,6 +16,7 @@ import pytest
 from lightstage.capture import manifest as capture
 from lightstage.capture import photometric
 from lightstage.core.basis import LightBasis
+from lightstage.core.colour import LUMINANCE
 from lightstage.core.errors import LightstageError
 from lightstage.field import artifacts as fa
 from lightstage.field.ingest import read_lights_file
@@ -182,20 +183,24 @@ def test_added_light_is_taken_off_its_own_frame():
         basis, frames, clean, subject, added = _blob_stage(seed)
         valid = np.ones(len(basis), bool)
         valid[added] = False
-        block = np.ascontiguousarray(frames.transpose(1, 2, 0, 3))
-        raw = block[:, :, added].copy()
-        fa.apply_fill(block, fa.fill_matrix(basis, valid))
-        filled_only = block.copy()
+        raw = np.ascontiguousarray(frames.transpose(1, 2, 0, 3))
+        fill = fa.fill_matrix(basis, valid)
+        filled_only = fa.apply_fill(raw.copy(), fill)
         est = fa.estimate_added(frames, basis, added, valid, subject)
-        fa.remove_added(block, raw, est, 0, 0)
+        block = fa.fill_tile(raw.copy(), fill, est)
         truth = clean.transpose(1, 2, 0, 3)[:, :, added]
-        err, err_fill, err_raw = (float(np.sqrt(np.mean((x - truth) ** 2)))
-                                  for x in (block[:, :, added], filled_only[:, :, added], raw))
+        err, err_fill, err_raw = (float(np.sqrt(np.mean((x[:, :, added] - truth) ** 2)))
+                                  for x in (block, filled_only, raw))
         print(f"seed {seed}: RMS against the clean frames: added light taken off {err:.4f}, "
               f"filled {err_fill:.4f}, as read {err_raw:.4f}")
         assert err < 0.6 * err_raw and err < 0.85 * err_fill
-        # where the clean value is known (the light is behind the pixel), it is given back
-        known = est.at(0, 24, 0, 32)[1].transpose(1, 2, 0) == 1.0
+        # where the clean value is known (the background; the subject where the light is
+        # behind it), it is given back
+        normal = fa.first_moment_normals(
+            (frames @ LUMINANCE.astype(np.float32))[:, subject], basis.directions, valid)
+        behind = np.zeros((len(added),) + subject.shape, bool)
+        behind[:, subject] = (normal @ basis.directions[added].T < -fa.BEHIND_COS).T
+        known = (~subject[None] | behind).transpose(1, 2, 0)
         assert known[subject].mean() > 0.3
         assert np.abs(block[:, :, added] - truth)[known].max() <= 1e-6
         # no light that was not flagged added changes
@@ -211,9 +216,7 @@ def test_added_light_is_the_same_tile_by_tile():
     valid = np.ones(len(basis), bool)
     valid[added] = False
     est = fa.estimate_added(thumbs, basis, added, valid, None, factor=2)
-    whole_img, whole_cover = est.at(0, 24, 0, 32)
-    assert whole_img.shape == (len(added), 24, 32, 3)
+    whole = est.at(0, 24, 0, 32)
+    assert whole.shape == (len(added), 24, 32, 3)
     for y0, y1, x0, x1 in ((0, 8, 0, 8), (5, 24, 9, 31), (16, 24, 24, 32)):
-        img, cover = est.at(y0, y1, x0, x1)
-        np.testing.assert_array_equal(img, whole_img[:, y0:y1, x0:x1])
-        np.testing.assert_array_equal(cover, whole_cover[:, y0:y1, x0:x1])
+        np.testing.assert_array_equal(est.at(y0, y1, x0, x1), whole[:, y0:y1, x0:x1])

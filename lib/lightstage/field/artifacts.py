@@ -643,12 +643,12 @@ def apply_fill(functions: np.ndarray, fill) -> np.ndarray:
 #: The added light of a flare or glare is smooth over the frame: it is estimated from the
 #: pixels whose clean frame is known (the background, at its level under the usable lights;
 #: subject pixels the light is behind, at zero) by a normalised Gaussian blur of this width,
-#: a share of the frame's larger side ...
+#: a share of the frame's larger side, and taken off the light's own frame everywhere: such
+#: lights are behind the subject (the camera sees them), so the pixels they light, where the
+#: estimate is extrapolated, are a rim next to known ones, and a fill from usable lights
+#: 20 degrees away cannot give that rim back (blending to the fill where under 30% of the
+#: blur was known cost up to 3 dB relit against the clean frames; never gained 0.06).
 ADDED_SIGMA_SHARE = 0.03
-#: ... and taken off wherever the known pixels' share of that blur is at least
-#: ADDED_COVER[1]; under ADDED_COVER[0] the light is filled from its usable neighbours as
-#: the others; in between the two are blended.
-ADDED_COVER = (0.1, 0.3)
 
 
 @dataclass
@@ -656,30 +656,25 @@ class AddedLight:
     """The estimated added light of some lights (flare, glare) at thumbnail resolution.
 
     ``lights (k,)``; ``image (k, th, tw, 3)`` the added light (the frame minus its clean
-    value) in the field's units; ``cover (k, th, tw)`` the share of known pixels behind each
-    estimate; ``factor`` frame pixels per thumbnail pixel (thumbnails are block means)."""
+    value) in the field's units; ``factor`` frame pixels per thumbnail pixel (thumbnails are
+    block means)."""
 
     lights: np.ndarray
     image: np.ndarray
-    cover: np.ndarray
     factor: int
 
     @classmethod
     def none(cls, factor: int = 1) -> "AddedLight":
-        return cls(np.zeros(0, int), np.zeros((0, 1, 1, 3), np.float32),
-                   np.zeros((0, 1, 1), np.float32), factor)
+        return cls(np.zeros(0, int), np.zeros((0, 1, 1, 3), np.float32), factor)
 
-    def at(self, y0: int, y1: int, x0: int, x1: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(image (k, h, w, 3), cover (k, h, w))`` at the frame pixels ``[y0, y1) x [x0,
-        x1)``, bilinear between thumbnail pixel centres (held at the edges)."""
-        th, tw = self.cover.shape[1:]
+    def at(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """The added light ``(k, h, w, 3)`` at the frame pixels ``[y0, y1) x [x0, x1)``,
+        bilinear between thumbnail pixel centres (held at the edges)."""
+        th, tw = self.image.shape[1:3]
         (ya, yb, fy), (xa, xb, fx) = (_bilinear_taps(lo, hi, self.factor, size)
                                       for lo, hi, size in ((y0, y1, th), (x0, x1, tw)))
-
-        def lerp(a):                                                # (k, th, tw, C)
-            rows = a[:, ya] * (1 - fy)[:, None, None] + a[:, yb] * fy[:, None, None]
-            return rows[:, :, xa] * (1 - fx)[:, None] + rows[:, :, xb] * fx[:, None]
-        return lerp(self.image), lerp(self.cover[..., None])[..., 0]
+        rows = self.image[:, ya] * (1 - fy)[:, None, None] + self.image[:, yb] * fy[:, None, None]
+        return rows[:, :, xa] * (1 - fx)[:, None] + rows[:, :, xb] * fx[:, None]
 
 
 def _bilinear_taps(lo: int, hi: int, factor: int, size: int):
@@ -713,7 +708,6 @@ def estimate_added(thumbs: np.ndarray, basis: LightBasis, lights, valid: np.ndar
         return cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
 
     image = np.zeros((len(lights), th, tw, 3), np.float32)
-    cover = np.zeros((len(lights), th, tw), np.float32)
     for k, i in enumerate(lights):
         known = ~mask
         known[mask] = normal @ basis.directions[i] < -BEHIND_COS
@@ -722,36 +716,32 @@ def estimate_added(thumbs: np.ndarray, basis: LightBasis, lights, valid: np.ndar
         w = blur(known.astype(np.float32))
         est = blur(excess) / np.maximum(w, 1e-6)[..., None]
         image[k] = np.where(known[..., None], excess, est)
-        cover[k] = np.where(known, 1.0, w)
-    return AddedLight(lights, image, cover, factor)
+    return AddedLight(lights, image, factor)
 
 
 def fill_tile(block: np.ndarray, fill, added: AddedLight | None = None, y0: int = 0,
               x0: int = 0) -> np.ndarray:
     """A tile's functions ``(h, w, n, 3)`` as ingest keeps them, in place: the unusable lights
-    filled from usable ones (``fill`` from :func:`fill_matrix`, :func:`apply_fill`), then the
-    ``added`` ones (flare, glare) given back their own frames less the added light where it is
-    known (:func:`remove_added`); ``(y0, x0)`` the tile's corner in frame pixels."""
-    raw = None if added is None else block[:, :, added.lights].copy()
+    filled from usable ones (``fill`` from :func:`fill_matrix`, :func:`apply_fill`), but the
+    ``added`` ones (flare, glare), which keep their own frames less the added light
+    (:func:`remove_added`); ``(y0, x0)`` the tile's corner in frame pixels."""
+    if added is not None and len(added.lights):
+        targets, sources, weights = fill
+        filled = ~np.isin(targets, added.lights)
+        fill = targets[filled], sources[filled], weights[filled]
     apply_fill(block, fill)
     if added is not None:
-        remove_added(block, raw, added, y0, x0)
+        remove_added(block, added, y0, x0)
     return block
 
 
-def remove_added(block: np.ndarray, raw: np.ndarray, added: AddedLight, y0: int, x0: int
-                 ) -> np.ndarray:
-    """Take the estimated added light off the frames of a tile, in place: ``block (h, w, n,
-    3)`` the tile's functions already filled (:func:`apply_fill`), ``raw (h, w, k, 3)`` the
-    observed values of ``added.lights`` before the fill, ``(y0, x0)`` the tile's corner in
-    frame pixels. Where enough of the estimate is known (:data:`ADDED_COVER`) a light keeps
-    its own frame less the added light (never below zero), elsewhere the fill."""
+def remove_added(block: np.ndarray, added: AddedLight, y0: int, x0: int) -> np.ndarray:
+    """Take the estimated added light off the frames of ``added.lights`` in a tile, in place
+    (never below zero): ``block (h, w, n, 3)`` the tile's functions, ``(y0, x0)`` its corner
+    in frame pixels."""
     if len(added.lights) == 0:
         return block
     h, w = block.shape[:2]
-    image, cover = added.at(y0, y0 + h, x0, x0 + w)
-    lo, hi = ADDED_COVER
-    t = np.clip((cover - lo) / (hi - lo), 0.0, 1.0).transpose(1, 2, 0)[..., None]
-    own = np.maximum(raw - image.transpose(1, 2, 0, 3), 0.0)
-    block[:, :, added.lights] = t * own + (1 - t) * block[:, :, added.lights]
+    image = added.at(y0, y0 + h, x0, x0 + w).transpose(1, 2, 0, 3)
+    block[:, :, added.lights] = np.maximum(block[:, :, added.lights] - image, 0.0)
     return block

@@ -282,7 +282,7 @@ def added_light(layout: CameraLayout, cap: Capture, thumbs: np.ndarray, mask, fl
     lights = sorted(set(flagged.get("flare", [])) | set(flagged.get("glare", [])))
     if lights:
         log.info("camera %s: the added light of %d flare / glare light(s) is taken off their "
-                 "own frames where the frame around it is known", layout.camera, len(lights))
+                 "own frames", layout.camera, len(lights))
     return artifacts.estimate_added(thumbs, cap.basis, lights, valid,
                                     thumbnail_mask(layout, mask), layout.thumb_factor)
 
@@ -299,7 +299,7 @@ def assemble_tile(layout: CameraLayout, field: ReflectanceField, tile: Tile, fil
                   added: artifacts.AddedLight | None = None) -> None:
     """Pass 2 for one tile: gather every light's tile from the scratch file, fill the unusable
     lights, take the ``added`` light (:func:`added_light`) off the flare and glare lights'
-    own frames where it is known, write the tile and its mask, mark it done."""
+    own frames, write the tile and its mask, mark it done."""
     scratch = LightMajorScratch(Path(layout.scratch), layout.n_lights, layout.n_ty, layout.n_tx,
                                 layout.tile)
     try:
