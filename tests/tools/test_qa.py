@@ -101,8 +101,12 @@ def test_qa_report_names_every_flagged_light_with_its_reason(art_capture, tmp_pa
         img, _ = imageio.read_image(report / f"lights_{cam}.png")
         assert img.shape[2] >= 3
         got = data["cameras"][[c["camera"] for c in data["cameras"]].index(cam)]
-        assert len(got["filled"]) == n_flagged
-        assert {f["light"] for f in got["filled"]} == {l for c, l, _ in truth if c == cam}
+        # every flagged light is filled but the flare and glare ones, which keep their own
+        # frames less the added light
+        own = {l for c, l, why in truth if c == cam and why in ("flare", "glare")}
+        assert set(got["added_light_removed"]) == own
+        assert {f["light"] for f in got["filled"]} == {l for c, l, _ in truth if c == cam} - own
+        assert len(got["filled"]) == n_flagged - len(own)
         noise = got["noise_floor"]
         assert noise["source"].startswith("dark frame") and all(s > 0 for s in noise["sigma"])
         assert got["passes"] and got["passes"][0]["lights_measured"] == len(field.basis)

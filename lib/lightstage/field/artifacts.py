@@ -651,6 +651,13 @@ def apply_fill(functions: np.ndarray, fill) -> np.ndarray:
 ADDED_SIGMA_SHARE = 0.03
 
 
+def added_lights(flagged: dict) -> np.ndarray:
+    """The lights whose frames carry added light (those flagged ``flare`` or ``glare``; the
+    detection never flags the operator's or declared lights): they keep their own frames less
+    it (:func:`remove_added`) and are not filled."""
+    return np.array(sorted(set(flagged.get("flare", [])) | set(flagged.get("glare", []))), int)
+
+
 @dataclass
 class AddedLight:
     """The estimated added light of some lights (flare, glare) at thumbnail resolution.

@@ -279,8 +279,8 @@ def added_light(layout: CameraLayout, cap: Capture, thumbs: np.ndarray, mask, fl
     operator's or declared lights), estimated from the thumbnails
     (:func:`lightstage.field.artifacts.estimate_added`), for :func:`assemble_tile` to take
     off their own frames."""
-    lights = sorted(set(flagged.get("flare", [])) | set(flagged.get("glare", [])))
-    if lights:
+    lights = artifacts.added_lights(flagged)
+    if len(lights):
         log.info("camera %s: the added light of %d flare / glare light(s) is taken off their "
                  "own frames", layout.camera, len(lights))
     return artifacts.estimate_added(thumbs, cap.basis, lights, valid,

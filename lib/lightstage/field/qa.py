@@ -159,10 +159,14 @@ def _subject_means(frames: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
     return frames[:, mask].mean(axis=1)
 
 
-def _filled(basis: LightBasis, valid: np.ndarray) -> list:
+def _filled(basis: LightBasis, valid: np.ndarray, flagged: dict) -> list:
+    """``[(light, [source lights], [weights])]`` of the lights ingest fills: the unusable ones
+    but those that keep their own frames less their added light
+    (:func:`lightstage.field.artifacts.added_lights`)."""
     targets, sources, weights = artifacts.fill_matrix(basis, valid)
+    own = set(artifacts.added_lights(flagged).tolist())
     return [(int(t), [int(s) for s in src], [round(float(w), 4) for w in wts])
-            for t, src, wts in zip(targets, sources, weights)]
+            for t, src, wts in zip(targets, sources, weights) if int(t) not in own]
 
 
 def from_capture(cap: Capture | str | Path, threads: int = 1, detect: bool = True,
@@ -200,7 +204,7 @@ def from_capture(cap: Capture | str | Path, threads: int = 1, detect: bool = Tru
             sheet, _pass_figures(decoder, "every light"),
             None if floor is None else floor.summary(),
             decoder.clipped_pixels if len(cap.exposures) > 1 else None,
-            _filled(cap.basis, valid), spec.camera,
+            _filled(cap.basis, valid, flagged), spec.camera,
             measured_spread(_subject_means(thumbs, thumb_mask), cap.basis, valid)))
     return qa
 
@@ -252,7 +256,7 @@ def from_field(field_path, capture=None) -> CaptureQA:
         qa.cameras.append(CameraQA(
             name, flagged, valid, sheet, _pass_figures(decoder, f"{len(sample)} lights"),
             None if floor is None else floor.summary(), attrs.get("clipped_pixels"),
-            _filled(field.basis, valid), cam,
+            _filled(field.basis, valid, flagged), cam,
             measured_spread(sums / max(count, 1), field.basis, valid) if count else None))
     return qa
 
@@ -303,7 +307,8 @@ def report_data(qa: CaptureQA) -> dict:
             "passes": cam.passes, "noise_floor": cam.noise,
             "pixels_clipped_in_every_pass": cam.clipped_every_pass,
             "led_residual_spread": cam.led_residual,
-            "filled": [{"light": t, "from": s, "weights": w} for t, s, w in cam.filled]})
+            "filled": [{"light": t, "from": s, "weights": w} for t, s, w in cam.filled],
+            "added_light_removed": artifacts.added_lights(cam.flagged).tolist()})
     return {"subject": qa.subject, "source": qa.source, "lights": len(qa.basis),
             "grid": list(qa.basis.grid) if qa.basis.grid else None,
             "exposures": qa.exposures, "intensity_spread": qa.intensity_spread(),
@@ -357,10 +362,12 @@ def report_html(qa: CaptureQA, data: dict) -> str:
                   _noise_text(cam.noise),
                   _led_text(cam.led_residual),
                   f"<h3>What was filled</h3><p>{len(cam.filled)} light(s) filled for relighting"
-                  " from their usable neighbours (analysis ignores them). A flare or glare"
-                  " light keeps its own frame less the added light where the frame around"
-                  " it shows that light (the background, the subject behind the light),"
-                  " and takes this fill elsewhere.</p>",
+                  " from their usable neighbours (analysis ignores them). The flare and glare"
+                  " lights are not filled: each keeps its own frame less its added light,"
+                  " estimated where the frame shows it (the background, the subject behind"
+                  " the light) and spread between"
+                  f" ({len(artifacts.added_lights(cam.flagged))} light(s):"
+                  f" {e(' '.join(map(str, artifacts.added_lights(cam.flagged))) or 'none')}).</p>",
                   _table(["light", "from lights", "weights"],
                          [[t, " ".join(map(str, s)), " ".join(f"{w:.3f}" for w in ws)]
                           for t, s, ws in cam.filled])]
