@@ -647,7 +647,8 @@ def apply_fill(functions: np.ndarray, fill) -> np.ndarray:
 #: lights are behind the subject (the camera sees them), so the pixels they light, where the
 #: estimate is extrapolated, are a rim next to known ones, and a fill from usable lights
 #: 20 degrees away cannot give that rim back (blending to the fill where under 30% of the
-#: blur was known cost up to 3 dB relit against the clean frames; never gained 0.06).
+#: blur was known cost up to 3.2 dB relit against the clean frames on development draws, and
+#: gained at most 0.055 dB in any; docs/artifacts.md).
 ADDED_SIGMA_SHARE = 0.03
 
 
