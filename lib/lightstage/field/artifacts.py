@@ -659,6 +659,14 @@ def added_lights(flagged: dict) -> np.ndarray:
     return np.array(sorted(set(flagged.get("flare", [])) | set(flagged.get("glare", []))), int)
 
 
+def fill_except(fill, lights) -> tuple:
+    """``fill`` (:func:`fill_matrix`) without its entries for ``lights`` (those that keep
+    their own frames less the added light, :func:`added_lights`)."""
+    targets, sources, weights = fill
+    kept = ~np.isin(targets, np.asarray(lights, int))
+    return targets[kept], sources[kept], weights[kept]
+
+
 @dataclass
 class AddedLight:
     """The estimated added light of some lights (flare, glare) at thumbnail resolution.
@@ -733,10 +741,8 @@ def fill_tile(block: np.ndarray, fill, added: AddedLight | None = None, y0: int 
     filled from usable ones (``fill`` from :func:`fill_matrix`, :func:`apply_fill`), but the
     ``added`` ones (flare, glare), which keep their own frames less the added light
     (:func:`remove_added`); ``(y0, x0)`` the tile's corner in frame pixels."""
-    if added is not None and len(added.lights):
-        targets, sources, weights = fill
-        filled = ~np.isin(targets, added.lights)
-        fill = targets[filled], sources[filled], weights[filled]
+    if added is not None:
+        fill = fill_except(fill, added.lights)
     apply_fill(block, fill)
     if added is not None:
         remove_added(block, added, y0, x0)

@@ -163,10 +163,10 @@ def _filled(basis: LightBasis, valid: np.ndarray, flagged: dict) -> list:
     """``[(light, [source lights], [weights])]`` of the lights ingest fills: the unusable ones
     but those that keep their own frames less their added light
     (:func:`lightstage.field.artifacts.added_lights`)."""
-    targets, sources, weights = artifacts.fill_matrix(basis, valid)
-    own = set(artifacts.added_lights(flagged).tolist())
+    targets, sources, weights = artifacts.fill_except(artifacts.fill_matrix(basis, valid),
+                                                      artifacts.added_lights(flagged))
     return [(int(t), [int(s) for s in src], [round(float(w), 4) for w in wts])
-            for t, src, wts in zip(targets, sources, weights) if int(t) not in own]
+            for t, src, wts in zip(targets, sources, weights)]
 
 
 def from_capture(cap: Capture | str | Path, threads: int = 1, detect: bool = True,
