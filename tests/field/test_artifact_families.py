@@ -87,6 +87,35 @@ def test_fill_uses_usable_lights_only_and_reproduces_linear_functions():
     assert err < 0.75 * err_near
 
 
+def _largest_gap_deg(basis, i, pairs):
+    """The largest gap (degrees) between the axes of ``pairs`` at light ``i``, as angles
+    modulo 180 in a tangent frame of the light (any frame: gaps do not depend on it)."""
+    d = basis.directions[i]
+    e1 = np.cross(d, [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    axis = np.array([basis.directions[a] - basis.directions[c] for a, c in pairs])
+    theta = np.sort(np.degrees(np.arctan2(axis @ e2, axis @ e1)) % 180)
+    return float(np.max(np.diff(np.concatenate([theta, [theta[0] + 180]]))))
+
+
+def test_pairs_balanced_over_orientations_cross_a_row_near_the_pole():
+    """Near the pole of the paper's latitude-longitude grid the lights of a row are several
+    times closer than the rows: the nearest opposite pairs all run along the row (and so along
+    a band of lights one occluder shadows). Balanced, the first pairs cross it in every
+    orientation; both are opposite pairs of the light's neighbours."""
+    basis = LightBasis.from_grid(64, 32)
+    i = 30 * 64 + 5                                        # two rows above the lower pole
+    nearest = fa.opposite_pairs(basis, k=60, max_pairs=24)[i]
+    balanced = fa.opposite_pairs(basis, k=60, max_pairs=24, orientations=6)[i]
+    assert _largest_gap_deg(basis, i, nearest[:6]) > 120       # all within 60 degrees
+    assert _largest_gap_deg(basis, i, balanced[:6]) < 60        # one in each 30 degrees
+    assert set(balanced) <= set(fa.opposite_pairs(basis, k=60, max_pairs=10 ** 6)[i])
+    for a, c in balanced:                       # on opposite sides of the light
+        ta, tc = (basis.directions[x] - basis.directions[i] for x in (a, c))
+        assert ta @ tc < 0
+
+
 def test_lights_file_is_checked(tmp_path):
     good = tmp_path / "lights.json"
     good.write_text(json.dumps({"unusable": {"left": [3]}, "usable": {"*": [5]}}))

@@ -49,6 +49,7 @@ import numpy as np
 
 from lightstage.core.basis import LightBasis
 from lightstage.core.colour import LUMINANCE
+from lightstage.core.frame import frame_from_z
 from lightstage.core.log import get_logger
 
 log = get_logger(__name__)
@@ -73,15 +74,19 @@ RING_SHARE = 0.12
 #: share of the subject reads under half of both lights of an opposite pair (a notch).
 MIN_NOTCH_SHARE = 0.05
 #: ... or, for a light that lights a small part of the subject (from the side or behind),
-#: where at least :data:`RIM_PAIRS` of its pairs see it in a notch over :data:`DIM_COVER` of
-#: the pixels they light, the best pair's over :data:`DIM_SHARE` of the subject (a dim LED)
-#: or :data:`DEAD_COVER` of what it lights (a dead rim light that lights a few bright
-#: pixels), and that notch loses at least :data:`DETECT_SHARE` of the median light's level
-#: (the sum of ``min(V_a, V_c) - V_i`` over it, over the subject's pixels). A dim LED is in a
-#: notch against most of its pairs; a grazing light's shadow against the one or two pairs
-#: that straddle its terminator (a clean light at 160 x 120 pixels: 2 of 12 pairs; dim and
-#: dead rim LEDs at 64 x 48: 3 to 9).
-DIM_COVER, DIM_SHARE, RIM_PAIRS = 0.4, 0.01, 3
+#: where at least :data:`RIM_PAIRS_ALONE` of its pairs (balanced over orientations,
+#: :data:`PAIR_ORIENTATIONS`) see it in a notch over :data:`DIM_COVER` of the pixels they
+#: light, the best pair's over :data:`DIM_SHARE` of the subject (a dim LED) or
+#: :data:`DEAD_COVER` of what it lights (a dead rim light that lights a few bright pixels),
+#: and that notch loses at least :data:`DETECT_SHARE` of the median light's level (the sum of
+#: ``min(V_a, V_c) - V_i`` over it, over the subject's pixels). A dim LED is in a notch
+#: against nearly all of its pairs; a grazing light's shadow against the few that straddle
+#: its terminator. Next to a light already taken, :data:`RIM_PAIRS` are enough: an
+#: occluder darkens a run of lights, each in a notch only against the pairs that cross the
+#: run. On development seeds 8000-8029 at 64 x 48 under 2048 lights, with 12 balanced pairs:
+#: clean lights at most 3 (two grazing lights below the head), dead and dim LEDs 8 to 12,
+#: occluded lights in a run 3 to 12.
+DIM_COVER, DIM_SHARE, RIM_PAIRS, RIM_PAIRS_ALONE = 0.4, 0.01, 3, 6
 #: ... or where its persistent deficit (the module doc) is at least this share of the median
 #: light's subject level (clean lights' reach 0.33% at most, occluded ones' 0.8% to 30%, on
 #: development seeds 0-7 at 64 x 48 pixels under 2048 lights).
@@ -126,6 +131,9 @@ BEHIND_SHARE = 0.005
 LOCAL_LIGHTS = 24
 #: Opposite pairs used for each light's prediction (the nearest usable ones).
 PREDICT_PAIRS = 4
+#: The wider pairs that judge a light darker than its neighbours (occluders, dead lights) are
+#: balanced over this many orientations of the pair's axis (:func:`opposite_pairs`).
+PAIR_ORIENTATIONS = 6
 
 
 def _robust_sigma(x: np.ndarray) -> float:
@@ -156,7 +164,8 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
     level = float(np.median(m[~bad]))
     floor = DETECT_SHARE * level
     pairs = _pair_table(basis)
-    wide = _pair_table(basis, k=60, max_pairs=24)
+    # wider pairs, balanced over orientations, for lights darker than their neighbours
+    wide = _pair_table(basis, k=60, max_pairs=24, orientations=PAIR_ORIENTATIONS)
     nbr = basis.neighbours(min(LOCAL_LIGHTS, n - 1))[0]
     # background ring around the subject: clean lights leave it at the per-pixel median
     h, w = mask.shape
@@ -214,8 +223,10 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
         if len(cand):
             share, cover, lost, agree = _notch_share(Vs, wide, others, cand)
             # a light that lights little of the subject (from the side or behind): in a
-            # notch against most of its pairs, losing energy that counts (a dim or dead LED)
-            rim = (lost >= floor) & (agree >= RIM_PAIRS) & (
+            # notch against most of its pairs, losing energy that counts (a dim or dead LED),
+            # or against a few next to a light already taken (an occluder's run of lights)
+            runs = _near(basis, taken, cand)
+            rim = (lost >= floor) & (agree >= np.where(runs, RIM_PAIRS, RIM_PAIRS_ALONE)) & (
                 (share >= DIM_SHARE) | (cover >= DEAD_COVER))
             weak = (share < MIN_NOTCH_SHARE) & ~rim
             if weak.any():      # no notch: a thin or faint band still leaves a deficit
@@ -297,20 +308,22 @@ def _local_sigma(r: np.ndarray, nbr: np.ndarray, usable: np.ndarray) -> np.ndarr
 _PAIR_TABLES: dict = {}
 
 
-def _pair_table(basis: LightBasis, k: int = 24, max_pairs: int = 12) -> np.ndarray:
-    """``(n, P, 2)`` opposite neighbour pairs of each light, nearest first (-1: none); kept
-    for the last few light sets (every camera of a capture shares one)."""
+def _pair_table(basis: LightBasis, k: int = 24, max_pairs: int = 12,
+                orientations: int = 0) -> np.ndarray:
+    """``(n, P, 2)`` opposite neighbour pairs of each light (:func:`opposite_pairs`), -1 for
+    none; kept for the last few light sets (every camera of a capture shares one)."""
     key = (hashlib.sha1(np.ascontiguousarray(basis.directions).tobytes()).hexdigest(), k,
-           max_pairs)
+           max_pairs, orientations)
     if key not in _PAIR_TABLES:
         if len(_PAIR_TABLES) > 8:
             _PAIR_TABLES.clear()
-        _PAIR_TABLES[key] = _build_pair_table(basis, k, max_pairs)
+        _PAIR_TABLES[key] = _build_pair_table(basis, k, max_pairs, orientations)
     return _PAIR_TABLES[key]
 
 
-def _build_pair_table(basis: LightBasis, k: int, max_pairs: int) -> np.ndarray:
-    table = opposite_pairs(basis, k=k, max_pairs=max_pairs)
+def _build_pair_table(basis: LightBasis, k: int, max_pairs: int,
+                      orientations: int) -> np.ndarray:
+    table = opposite_pairs(basis, k=k, max_pairs=max_pairs, orientations=orientations)
     P = max(1, max(len(t) for t in table))
     out = np.full((len(table), P, 2), -1, int)
     for i, t in enumerate(table):
@@ -360,6 +373,16 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
                            / max(V.shape[1], 1))
         agree[k] = int(np.count_nonzero(counts >= DIM_COVER * np.maximum(lit.sum(axis=1), 1)))
     return out, cover, deficit, agree
+
+
+def _near(basis: LightBasis, lights: np.ndarray, which, spacings: float = 1.6) -> np.ndarray:
+    """Whether each of ``which`` is within ``spacings`` median light spacings of one of
+    ``lights`` (a mask)."""
+    if not lights.any() or len(which) == 0:
+        return np.zeros(len(which), bool)
+    spacing = float(np.median(basis.neighbours(1)[1]))
+    cos = basis.directions[which] @ basis.directions[lights].T
+    return cos.max(axis=1) > np.cos(spacings * spacing)
 
 
 def _lit_level(V: np.ndarray, usable: np.ndarray) -> float:
@@ -493,12 +516,20 @@ def _curves(basis: LightBasis, share: np.ndarray, level: float, min_lights: int 
     return out
 
 
-def opposite_pairs(basis: LightBasis, k: int = 24, max_pairs: int = 12) -> list[list[tuple[int, int]]]:
+def opposite_pairs(basis: LightBasis, k: int = 24, max_pairs: int = 12,
+                   orientations: int = 0) -> list[list[tuple[int, int]]]:
     """For each light, pairs of nearby lights on opposite sides of it (the tangent-plane
-    offsets point more than 150 degrees apart), nearest pairs first."""
+    offsets point more than 150 degrees apart) among its ``k`` nearest, nearest pairs first.
+
+    ``orientations`` > 0 balances the pairs over that many bins of the pair's axis in the
+    tangent plane (modulo 180 degrees): the nearest pair of each bin first, then the second
+    nearest of each, and so on. Where the lights are much denser along one way (a latitude
+    row near the pole of a latitude-longitude grid), the nearest pairs all run along it, and
+    so along a band of lights that share one shadow."""
     d = basis.directions
     k = min(k, len(d) - 1)
     nbr, ang = basis.neighbours(k)
+    s_axis, t_axis, _ = frame_from_z(d)
     out = []
     for i in range(len(d)):
         t = d[nbr[i]] - d[i]
@@ -506,7 +537,16 @@ def opposite_pairs(basis: LightBasis, k: int = 24, max_pairs: int = 12) -> list[
         t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
         cos = t @ t.T
         a, c = np.nonzero(np.triu(cos < np.cos(np.radians(150)), 1))
-        order = np.argsort(np.maximum(ang[i][a], ang[i][c]))[:max_pairs]
+        order = np.argsort(np.maximum(ang[i][a], ang[i][c]))
+        if orientations > 0 and len(order):
+            axis = t[a[order]] - t[c[order]]
+            theta = np.arctan2(axis @ t_axis[i], axis @ s_axis[i]) % np.pi
+            bins = np.minimum((theta / np.pi * orientations).astype(int), orientations - 1)
+            rank = np.zeros(len(order), int)            # how many nearer pairs share the bin
+            for b in range(orientations):
+                rank[bins == b] = np.arange(np.count_nonzero(bins == b))
+            order = order[np.lexsort((np.arange(len(order)), rank))]
+        order = order[:max_pairs]
         out.append([(int(nbr[i][a[o]]), int(nbr[i][c[o]])) for o in order])
     return out
 
