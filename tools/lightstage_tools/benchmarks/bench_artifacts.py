@@ -28,8 +28,9 @@ degrees, the median relative error of the albedo's luminance against the simulat
 Spearman rank correlation of the per-pixel confidence with minus the true normal error.
 
 ``LIGHTSTAGE_BENCH_ARTIFACT_DRAWS`` (default 50) and ``LIGHTSTAGE_BENCH_ARTIFACT_SEED`` (the
-first seed, default 7000: the README's table; seeds 0-115, 2000-2079, 3000-3049 and 6100-6109
-were used while developing, 1000-1049 and 3000-3049 gave the tables before it) set the draws.
+first seed, default 9000: the README's table; seeds 0-115, 2000-2079, 3000-3049, 6100-6109
+and 8000-8029 were used while developing, 1000-1049, 3000-3049 and 7000-7049 gave the tables
+before it) set the draws.
 """
 
 from __future__ import annotations
@@ -248,7 +249,7 @@ def _stats(values):
 def run(work, report, families=None, draws=None, first_seed=None):
     draws = draws or int(os.environ.get("LIGHTSTAGE_BENCH_ARTIFACT_DRAWS", 50))
     first_seed = first_seed if first_seed is not None else int(
-        os.environ.get("LIGHTSTAGE_BENCH_ARTIFACT_SEED", 7000))
+        os.environ.get("LIGHTSTAGE_BENCH_ARTIFACT_SEED", 9000))
     basis, cams = clean_stage(work)
     for family in families or list(sa.FAMILIES):
         rows = []
