@@ -225,7 +225,7 @@ def detect(thumbs: np.ndarray, basis: LightBasis, declared: np.ndarray,
             # a light that lights little of the subject (from the side or behind): in a
             # notch against most of its pairs, losing energy that counts (a dim or dead LED),
             # or against a few next to a light already taken (an occluder's run of lights)
-            runs = _near(basis, taken, cand)
+            runs = _near(basis, taken, cand, spacing)
             rim = (lost >= floor) & (agree >= np.where(runs, RIM_PAIRS, RIM_PAIRS_ALONE)) & (
                 (share >= DIM_SHARE) | (cover >= DEAD_COVER))
             weak = (share < MIN_NOTCH_SHARE) & ~rim
@@ -375,14 +375,14 @@ def _notch_share(V: np.ndarray, pairs: np.ndarray, usable: np.ndarray, lights,
     return out, cover, deficit, agree
 
 
-def _near(basis: LightBasis, lights: np.ndarray, which, spacings: float = 1.6) -> np.ndarray:
-    """Whether each of ``which`` is within ``spacings`` median light spacings of one of
-    ``lights`` (a mask)."""
+def _near(basis: LightBasis, lights: np.ndarray, which, spacing_deg: float,
+          spacings: float = 1.6) -> np.ndarray:
+    """Whether each of ``which`` is within ``spacings`` light spacings (``spacing_deg``, the
+    median) of one of ``lights`` (a mask)."""
     if not lights.any() or len(which) == 0:
         return np.zeros(len(which), bool)
-    spacing = float(np.median(basis.neighbours(1)[1]))
     cos = basis.directions[which] @ basis.directions[lights].T
-    return cos.max(axis=1) > np.cos(spacings * spacing)
+    return cos.max(axis=1) > np.cos(np.radians(spacings * spacing_deg))
 
 
 def _lit_level(V: np.ndarray, usable: np.ndarray) -> float:

@@ -29,7 +29,7 @@ Spearman rank correlation of the per-pixel confidence with minus the true normal
 
 ``LIGHTSTAGE_BENCH_ARTIFACT_DRAWS`` (default 50) and ``LIGHTSTAGE_BENCH_ARTIFACT_SEED`` (the
 first seed, default 9000: the README's table; seeds 0-115, 2000-2079, 3000-3049, 6100-6109
-and 8000-8029 were used while developing, 1000-1049, 3000-3049 and 7000-7049 gave the tables
+and 8000-8049 were used while developing, 1000-1049, 3000-3049 and 7000-7049 gave the tables
 before it) set the draws.
 """
 
