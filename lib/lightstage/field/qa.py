@@ -366,8 +366,8 @@ def report_html(qa: CaptureQA, data: dict) -> str:
                   " lights are not filled: each keeps its own frame less its added light,"
                   " estimated where the frame shows it (the background, the subject behind"
                   " the light) and spread between"
-                  f" ({len(artifacts.added_lights(cam.flagged))} light(s):"
-                  f" {e(' '.join(map(str, artifacts.added_lights(cam.flagged))) or 'none')}).</p>",
+                  f" ({len(cd['added_light_removed'])} light(s):"
+                  f" {e(' '.join(map(str, cd['added_light_removed'])) or 'none')}).</p>",
                   _table(["light", "from lights", "weights"],
                          [[t, " ".join(map(str, s)), " ".join(f"{w:.3f}" for w in ws)]
                           for t, s, ws in cam.filled])]

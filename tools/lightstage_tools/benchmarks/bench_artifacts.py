@@ -175,7 +175,7 @@ def one_draw(family, seed, basis, view):
     level = truth.reference
     F = frames[:, subject].transpose(1, 0, 2).copy()                  # (P, n, 3)
     C = clean[:, subject].transpose(1, 0, 2)
-    added = np.concatenate([found["flare"], found["glare"]]).astype(int)
+    added = fa.added_lights(found)
     oracle = np.zeros(n, bool)
     oracle[unusable] = True
     additive = np.array([i for i, why in truth.unusable().items()
