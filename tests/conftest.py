@@ -12,6 +12,20 @@ import pytest
 os.environ.setdefault("LIGHTSTAGE_PROGRESS", "0")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def render_cache_folder(tmp_path_factory) -> Path:
+    """The commands' render cache (``lightstage render``, ``view``) in the session's temporary
+    folder, never the user's ``~/.cache``."""
+    folder = tmp_path_factory.mktemp("render_cache")
+    previous = os.environ.get("LIGHTSTAGE_RENDER_CACHE")
+    os.environ["LIGHTSTAGE_RENDER_CACHE"] = str(folder)
+    yield folder
+    if previous is None:
+        os.environ.pop("LIGHTSTAGE_RENDER_CACHE", None)
+    else:
+        os.environ["LIGHTSTAGE_RENDER_CACHE"] = previous
+
+
 def make_sphere_obj(path: Path, radius: float = 0.1, subdivisions: int = 4) -> Path:
     import trimesh
     s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)

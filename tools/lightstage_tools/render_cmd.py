@@ -30,6 +30,27 @@ def add_arguments(p):
     p.add_argument("--looks", help="OCIO looks")
     p.add_argument("--ocio", help="OCIO config (default: the stage's colorConfiguration, $OCIO, "
                                   "ocio://default)")
+    add_cache_arguments(p)
+
+
+def add_cache_arguments(p):
+    """``--cache DIR`` / ``--no-cache``: the render cache (also ``lightstage view``'s)."""
+    from lightstage.render.cache import ENVIRONMENT
+    p.add_argument("--cache", type=Path, metavar="DIR",
+                   help="render cache: what a face asset gives that depends on neither the view "
+                        f"nor the lighting, kept for later processes (default ${ENVIRONMENT}, "
+                        "else $XDG_CACHE_HOME/lightstage/render, else "
+                        "~/.cache/lightstage/render)")
+    p.add_argument("--no-cache", action="store_true",
+                   help="no render cache: everything made in this process")
+
+
+def cache_folder(args):
+    """The render cache's folder the arguments ask for (None: none)."""
+    from lightstage.render.cache import default_root
+    if args.no_cache:
+        return None
+    return args.cache if args.cache is not None else default_root()
 
 
 def run(args):
@@ -54,6 +75,6 @@ def run(args):
             raise LightstageError(None, f"--frames {args.frames!r}: the last frame is before "
                                   "the first")
         frames = (a, b)
-    job = RenderJob(args.stage, args.camera, res, args.ocio)
+    job = RenderJob(args.stage, args.camera, res, args.ocio, cache=cache_folder(args))
     job.run(args.out, args.display, frames, args.display_name, args.view, args.looks)
     return 0

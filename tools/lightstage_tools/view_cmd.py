@@ -19,6 +19,7 @@ from pathlib import Path
 
 from lightstage.core.errors import LightstageError
 from lightstage_tools.argtypes import number
+from lightstage_tools.render_cmd import add_cache_arguments, cache_folder
 
 
 def add_arguments(p):
@@ -37,6 +38,7 @@ def add_arguments(p):
                    help="largest dropped environment file (default 2G; K, M, G suffixes)")
     p.add_argument("--max-uploads-total", default="8G",
                    help="all of the session's dropped files together (default 8G)")
+    add_cache_arguments(p)
 
 
 def parse_size(text: str, flag: str) -> int:
@@ -69,7 +71,8 @@ def run(args):
     if not export_dir.is_dir():
         raise LightstageError(export_dir, "--export-dir: not a folder")
     session = ViewSession(args.asset, res, args.ocio, args.env, export_dir=export_dir,
-                          max_upload=max_upload, max_uploads_total=max_total)
+                          max_upload=max_upload, max_uploads_total=max_total,
+                          cache=cache_folder(args))
 
     def stop(signum, frame):            # SIGTERM as Ctrl-C: the session cleans up
         raise KeyboardInterrupt

@@ -86,6 +86,28 @@ class CodedComponent:
                      np.ascontiguousarray(np.moveaxis(comp.mean[used], 2, 1), np.float32))
         self._sets: list = []
 
+    #: the arrays and the fields of :meth:`arrays`
+    _ARRAYS = ("codes", "code_power", "basis", "basis_power", "mean", "tile_row", "colour")
+    _FIELDS = ("tile", "tiles_x", "channels", "k", "n", "exact_codes")
+
+    def arrays(self) -> tuple[dict, dict]:
+        """``(arrays, meta)``: what :meth:`from_arrays` makes it again from (the renderer's
+        cache, :mod:`lightstage.render.cache`)."""
+        return ({k: getattr(self, k) for k in self._ARRAYS},
+                {k: (bool if k == "exact_codes" else int)(getattr(self, k))
+                 for k in self._FIELDS})
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, meta: dict) -> "CodedComponent":
+        """The component of :meth:`arrays`' ``(arrays, meta)`` (arrays used as given)."""
+        self = cls.__new__(cls)
+        for k in cls._ARRAYS:
+            setattr(self, k, arrays[k])
+        for k in cls._FIELDS:
+            setattr(self, k, meta[k])
+        self._sets = []
+        return self
+
     def weight_rows(self, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Eq. 4 weights ``(L, n, 3)`` as the kernels take them: ``(3 L, n)`` float32 rows,
         output channel ``q = 3 l + c`` weighted by the colour, and the basis channel each

@@ -17,9 +17,11 @@ uncompressed bake of a field, the reference the compressed asset is measured aga
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-from lightstage.asset import read
+from lightstage.asset import integrity, read
 from lightstage.asset.relight_kernel import CodedComponent, relight_layer
 from lightstage.texture.bake import WHITE, Baker, LayerTile
 from lightstage.texture.compress import Blend, Component, blend, unpack_shadow_bits
@@ -92,6 +94,19 @@ class TexelLayer:
         read, never taken for absent)."""
         source = self._source()
         return source.files.get(key) is not None or key in source.asset_paths
+
+    def has_component(self, which: str) -> bool:
+        """Whether the layer has the ``diffuse`` or ``specular`` component (without reading
+        it)."""
+        return self._has(f"{which}_coefficients")
+
+    def has_shadow_bits(self) -> bool:
+        """Whether the layer stores shadow maps (without reading them)."""
+        return self._has("shadow_maps")
+
+    def files(self) -> list:
+        """The paths of the layer's files (those found)."""
+        return [p for p in self._source().files.values() if p is not None]
 
     def _image(self, key: str) -> np.ndarray:
         if key not in self._cache:
@@ -264,6 +279,15 @@ class TexelAsset:
         self.layers = ([TexelLayer(self, lv) for lv in view.layers] if view.layers
                        else [TexelLayer(self, None)])
         self._geometry = None
+
+    def source_files(self) -> list:
+        """Every file of the asset its reader resolves: the root layer, the asset's files and
+        its layers' (what a cache of anything made from it depends on)."""
+        files = [self.path, Path(self.view.directory) / integrity.MANIFEST]
+        files += [p for p in self.view.files.values() if p is not None]
+        for layer in self.layers:
+            files.extend(layer.files())
+        return files
 
     def layer(self, camera: str) -> TexelLayer:
         for layer in self.layers:

@@ -46,12 +46,22 @@ def stage_config(stage, ocio=None):
 
 
 class RenderJob:
-    def __init__(self, stage_path, camera: str | None = None, resolution=None, ocio=None):
+    """One stage rendered frame after frame by one renderer.
+
+    stage_path:  the USD stage
+    camera:      the camera prim (None: the render settings', else the first)
+    resolution:  ``(W, H)`` (None: the render settings', else the camera's)
+    ocio:        the OCIO config (see :func:`stage_config`)
+    cache:       the render cache's folder (:mod:`lightstage.render.cache`; None: none)
+    """
+
+    def __init__(self, stage_path, camera: str | None = None, resolution=None, ocio=None,
+                 cache=None):
         self.inputs = [stage_path]
         self.reader = SceneReader(stage_path)
         self.config = stage_config(self.reader.stage, ocio)
         self.reader.config = self.config
-        self.renderer = Renderer()
+        self.renderer = Renderer(cache)
         self.camera_path = camera
         self.resolution = resolution
         # the faces' colour space is the working space: lights are read into it

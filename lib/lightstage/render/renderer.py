@@ -40,6 +40,7 @@ import hashlib
 from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse
@@ -53,11 +54,13 @@ from lightstage.core.log import get_logger
 from lightstage.core.mesh import Mesh
 from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
+from lightstage.asset.relight_kernel import CodedComponent
+from lightstage.render.cache import RenderCache, asset_key
 from lightstage.render.scene import FaceItem, RenderItems
 from lightstage.render.shading import (
     CHUNK_BYTES, LOBE_CELL_DEGREES, SLOPE_CELL_DEGREES, SLOPE_RANK, LightCells, SlopeBank,
     blend_resynthesized, blend_source, build_slope, entry_sums, light_lookup, reduce_operator,
-    lobe_samples, moved_lobes, shift_factor,
+    lobe_samples, moved_lobes, shift_factor, Lobes, ReducedOperator,
 )
 from lightstage.render.usdlights import LightRig
 from lightstage.texture.space import texel_taps
@@ -131,9 +134,13 @@ class FaceAsset:
     """A face asset as the renderer keeps it: the texel field, its texel geometry, and the
     per-layer lighting caches."""
 
-    def __init__(self, path):
+    def __init__(self, path, cache_root=None):
         self.asset = open_texel_asset(path)
         self.basis: LightBasis = self.asset.basis
+        #: the render cache of this asset (:mod:`.cache`; None: none)
+        self.cache = (None if cache_root is None else
+                      RenderCache(cache_root, asset_key(self.asset.source_files(),
+                                                        cache_parameters()), self.asset.path))
         self.geometry = self.asset.geometry()
         self.mesh: Mesh = self.asset.mesh()
         W, H = self.asset.texel_resolution
@@ -144,13 +151,20 @@ class FaceAsset:
         self.alpha0 = self.asset.image("alpha0")[..., 0].astype(np.float64)
         self.alpha1 = self.asset.image("alpha1")[..., 0].astype(np.float64)
         self.eta = float(self.asset.view.eta)       # lightStage:eta, as the analysis chose it
-        self.lut = _read_layers(self.asset.layers, lambda: light_lookup(self.basis))
+        self._coded: dict = {}
+        self._bits: dict = {}
+        kept = self._cached("light_table")
+        if kept is not None:           # a cached asset: its files read only where needed
+            self.lut = kept[0]["lut"]
+        else:
+            self.lut = _read_layers(self.asset.layers, lambda: light_lookup(self.basis))
+            self._keep("light_table", {"lut": self.lut})
         #: the cells the views' specular operators and the slope operators are kept on
         self.lobe_cells = LightCells.of(self.basis, LOBE_CELL_DEGREES)
         self.slope_cells = LightCells.of(self.basis, SLOPE_CELL_DEGREES)
         #: the compression tile edge of the layers' diffuse parts (0: one basis, or raw)
-        self.tile = max([getattr(layer.component("diffuse"), "tile", 0) or 0
-                         for layer in self.asset.layers] + [0])
+        self.tile = max([self._tile_of_diffuse(c) for c in range(len(self.asset.layers))]
+                        + [0])
         self._lighting_key = None
         self._projected: dict = {}
         self._slopes: dict[int, tuple[int, np.ndarray, list]] = {}   # version, slopes, chunks
@@ -159,6 +173,57 @@ class FaceAsset:
         self._pooled: dict[int, object] = {}
         self._lobes: OrderedDict = OrderedDict()
         self._lobe_bytes = 0
+
+    # -- the render cache (:mod:`.cache`) ---------------------------------------------------
+    def _cached(self, name: str):
+        """Entry ``name`` of the render cache, ``(arrays, meta)``, or None."""
+        return None if self.cache is None else self.cache.load(name)
+
+    def _keep(self, name: str, arrays: dict, meta: dict | None = None) -> None:
+        if self.cache is not None:
+            self.cache.save(name, arrays, meta)
+
+    def coded(self, c: int, which: str):
+        """Layer ``c``'s component ``which`` as the relight kernels read it
+        (:meth:`lightstage.asset.texel_field.TexelLayer.coded`; None: absent, or stored
+        uncompressed), from the render cache when it holds it."""
+        key = (c, which)
+        if key not in self._coded:
+            layer = self.asset.layers[c]
+            if not layer.has_component(which) or self.asset.compression == "none":
+                self._coded[key] = None
+            else:
+                kept = self._cached(f"layer{c}/coded_{which}")
+                if kept is not None:
+                    self._coded[key] = CodedComponent.from_arrays(*kept)
+                else:
+                    coded = layer.coded(which)
+                    if coded is not None:
+                        self._keep(f"layer{c}/coded_{which}", *coded.arrays())
+                    self._coded[key] = coded
+        return self._coded[key]
+
+    def shadow_bits(self, c: int):
+        """Layer ``c``'s packed shadow maps (:attr:`.TexelLayer.shadow_bits`; None: not
+        stored), from the render cache when it holds them."""
+        if c not in self._bits:
+            layer = self.asset.layers[c]
+            kept = self._cached(f"layer{c}/shadow_bits") if layer.has_shadow_bits() else None
+            if kept is not None:
+                self._bits[c] = kept[0]["bits"]
+            else:
+                bits = layer.shadow_bits
+                if bits is not None:
+                    self._keep(f"layer{c}/shadow_bits", {"bits": bits})
+                self._bits[c] = bits
+        return self._bits[c]
+
+    def _tile_of_diffuse(self, c: int) -> int:
+        """The compression tile edge of layer ``c``'s diffuse part (0: one basis, or raw)."""
+        coded = self.coded(c, "diffuse")
+        if coded is not None:
+            return int(coded.tile)
+        return int(getattr(self.asset.layers[c].component("diffuse"), "tile", 0) or 0)
 
     def set_lighting(self, key, light_map: np.ndarray) -> None:
         """Invalidate the lighting caches when the light map changes."""
@@ -204,6 +269,13 @@ class FaceAsset:
         :data:`.shading.SLOPE_RANK` directions a group):
         ``(rows, cols, [(slice, ReducedOperator)])``."""
         key = (c, tile)
+        kept = None if key in self._slope_ops else self._cached(f"slopes/{c}_{tile}")
+        if kept is not None:
+            arrays, meta = kept
+            ops = [(slice(a, b), ReducedOperator.from_arrays(
+                {k: arrays[f"{k}{i}"] for k in ("U", "groups", "V")}, {"error": e}))
+                for i, (a, b, e) in enumerate(meta["chunks"])]
+            self._slope_ops[key] = (arrays["rows"], arrays["cols"], ops)
         if key not in self._slope_ops:
             layer = self.asset.layers[c]
             r0, c0, edge = self.tile_window(tile)
@@ -220,6 +292,12 @@ class FaceAsset:
                                 self.alpha1[r, q], self.slope_cells.basis, WHITE)
                 ops.append((sl, reduce_operator(G, groups, SLOPE_RANK)))
             self._slope_ops[key] = (rows, cols, ops)
+            arrays, chunks = {"rows": rows, "cols": cols}, []
+            for i, (sl, op) in enumerate(ops):
+                a, m = op.arrays()
+                arrays.update({f"{k}{i}": v for k, v in a.items()})
+                chunks.append((sl.start, sl.stop, m["error"]))
+            self._keep(f"slopes/{c}_{tile}", arrays, {"chunks": chunks})
         return self._slope_ops[key]
 
     def pooled_diffuse(self, c: int):
@@ -266,6 +344,13 @@ class FaceAsset:
         key = (c, tile)
         kept = self._lobes.get(key)
         if kept is None:
+            cached = self._cached(f"lobes/{c}_{tile}")
+            if cached is not None:
+                arrays, meta = cached
+                kept = (int(meta["r0"]), int(meta["c0"]), arrays["place"],
+                        Lobes.from_arrays(arrays, meta))
+                self._hold_lobes(key, kept)
+        if kept is None:
             layer = self.asset.layers[c]
             r0, c0, edge = self.tile_window(tile)
             held = layer.weight[r0:r0 + edge, c0:c0 + edge] > 0
@@ -278,11 +363,10 @@ class FaceAsset:
                 S, self.basis.solid_angles, normal=self.normals[held_rows, held_cols],
                 v0=layer.view_directions[held_rows, held_cols],
                 directions=self.basis.directions, eta=self.eta))
-            self._lobes[key] = kept
-            self._lobe_bytes += _lobe_bytes(kept)
-            while self._lobe_bytes > LOBE_BYTES and len(self._lobes) > 1:
-                _, old = self._lobes.popitem(last=False)
-                self._lobe_bytes -= _lobe_bytes(old)
+            arrays, meta = kept[3].arrays()
+            self._keep(f"lobes/{c}_{tile}", {**arrays, "place": place},
+                       {**meta, "r0": int(r0), "c0": int(c0)})
+            self._hold_lobes(key, kept)
         self._lobes.move_to_end(key)
         r0, c0, place, samples = kept
         at = place[np.asarray(rows) - r0, np.asarray(cols) - c0]
@@ -290,22 +374,30 @@ class FaceAsset:
             raise LightstageError(f"texels asked of layer {c}'s lobes that it does not hold")
         return samples, at
 
+    def _hold_lobes(self, key, kept) -> None:
+        """Keep a tile's lobes, within :data:`LOBE_BYTES` (the least recently used dropped)."""
+        self._lobes[key] = kept
+        self._lobe_bytes += _lobe_bytes(kept)
+        while self._lobe_bytes > LOBE_BYTES and len(self._lobes) > 1:
+            _, old = self._lobes.popitem(last=False)
+            self._lobe_bytes -= _lobe_bytes(old)
+
     def relit_source(self, c: int, which: str, rows, cols) -> np.ndarray:
         """Component ``which`` of layer ``c`` relit at its own view (eq. 4 straight from the
         coefficients: the weights lit onto each tile's bases once per lighting, then ``k``
         multiply-adds a texel and channel from its 8-bit codes, both cores:
         :mod:`lightstage.asset.relight_kernel`): ``(m, 3)`` float32."""
         layer = self.asset.layers[c]
-        comp = layer.component(which)
-        if comp is None:
+        if not layer.has_component(which):
             return np.zeros((len(rows), 3), np.float32)
         key = (c, which)
-        coded = layer.coded(which)
+        coded = self.coded(c, which)
         if key not in self._projected:
             self._projected[key] = (None if coded is None
                                     else coded.lit(self.weights[None].astype(np.float32)))
         lit = self._projected[key]
         if lit is None:                             # stored uncompressed
+            comp = layer.component(which)
             return np.ascontiguousarray(comp.relight(self.weights[None])[0][rows, cols],
                                         np.float32)
         return coded.relight(lit, rows, cols)[0]
@@ -323,9 +415,16 @@ def _naming_face(item: FaceItem):
 
 
 class Renderer:
-    """Items to images. One renderer keeps its caches across frames."""
+    """Items to images. One renderer keeps its caches across frames.
 
-    def __init__(self):
+    cache:  the render cache's folder (:mod:`.cache`: what the faces' assets give that
+            depends on neither the view nor the lighting, kept between processes;
+            :func:`.cache.default_root` is where the command-line tools keep it); None:
+            none, everything made in this process
+    """
+
+    def __init__(self, cache=None):
+        self.cache_root = None if cache is None else Path(cache)
         self._faces: dict[str, FaceAsset] = {}
         self._tracer = None
         self._tracer_key = None
@@ -337,7 +436,7 @@ class Renderer:
         if key not in self._faces:
             log.info("loading face asset %s", key)
             with _naming_face(item):
-                self._faces[key] = FaceAsset(key)
+                self._faces[key] = FaceAsset(key, self.cache_root)
         return self._faces[key]
 
     def _scene(self, items: RenderItems):
@@ -566,7 +665,7 @@ class Renderer:
         if "specular_op" not in entry:
             ro, qo, v0o, vno, no = entry["other"]
             c = entry["c"]
-            bits = fa.asset.layers[c].shadow_bits
+            bits = fa.shadow_bits(c)
             ops = []
             for sl, tile in _tile_runs(_tile_of(fa, ro, qo)):
                 samples, rows = fa.lobes(c, tile, ro[sl], qo[sl])
@@ -598,6 +697,24 @@ class Renderer:
                 at = bank.position[ro, qo]
             entry["slope_at"] = (bank.version, np.ascontiguousarray(at, np.int32))
         return fa.slopes(c), entry["slope_at"][1]
+
+
+#: The modules whose code makes what the render cache keeps (:func:`cache_parameters`).
+CACHED_BY = ("lightstage.render.renderer", "lightstage.render.shading",
+             "lightstage.asset.relight_kernel", "lightstage.asset.texel_field",
+             "lightstage.texture.compress", "lightstage.core.brdf_jit", "lightstage.core.basis")
+
+
+def cache_parameters() -> dict:
+    """What the render cache's entries depend on besides the asset's files
+    (:func:`.cache.asset_key`): the sha256 of the code of :data:`CACHED_BY` (any change to
+    it, constants included, gives new entries) and numpy's version (its products)."""
+    import importlib
+    import inspect
+    h = hashlib.sha256()
+    for name in CACHED_BY:
+        h.update(inspect.getsource(importlib.import_module(name)).encode())
+    return {"code": h.hexdigest(), "numpy": np.__version__}
 
 
 #: Threads that read an asset's layer files at once (OpenImageIO's decoding and zlib let

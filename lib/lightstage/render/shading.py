@@ -485,6 +485,18 @@ class SparseOperator:
         out[rows, self.index] = self.code * self.scale[rows]
         return out
 
+    def arrays(self) -> tuple[dict, dict]:
+        """``(arrays, meta)``: what :meth:`from_arrays` makes it again from (the render
+        cache's entry, :mod:`.cache`)."""
+        return ({"start": self.start, "index": self.index, "code": self.code,
+                 "scale": self.scale}, {"n": int(self.n)})
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, meta: dict):
+        """The operator of :meth:`arrays`' ``(arrays, meta)`` (arrays used as given)."""
+        return cls(arrays["start"], arrays["index"], arrays["code"], arrays["scale"],
+                   int(meta["n"]))
+
 
 @dataclass
 class Lobes(SparseOperator):
@@ -494,6 +506,15 @@ class Lobes(SparseOperator):
     moving it to a view (:func:`moved_lobes`) computes only the new view's."""
 
     folded: bool = False
+
+    def arrays(self) -> tuple[dict, dict]:
+        arrays, meta = super().arrays()
+        return arrays, {**meta, "folded": bool(self.folded)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, meta: dict) -> "Lobes":
+        return cls(arrays["start"], arrays["index"], arrays["code"], arrays["scale"],
+                   int(meta["n"]), bool(meta["folded"]))
 
 
 #: Texels :func:`moved_lobes` moves in one kernel call (its scratch, ``2 x BLOCK x cells``
@@ -817,6 +838,25 @@ class ReducedOperator:
     @property
     def nbytes(self) -> int:
         return int(self.U.nbytes + sum(V.nbytes for _, _, V in self.groups))
+
+    def arrays(self) -> tuple[dict, dict]:
+        """``(arrays, meta)``: what :meth:`from_arrays` makes it again from (the render
+        cache's entry, :mod:`.cache`): ``U``, each group's ``(start, stop, rank)`` and the
+        groups' directions stacked."""
+        n = next((V.shape[1] for _, _, V in self.groups), 0)
+        bounds = np.array([(a, b, len(V)) for a, b, V in self.groups], np.int64).reshape(-1, 3)
+        V = (np.concatenate([V for _, _, V in self.groups]) if self.groups
+             else np.zeros((0, n), np.float32))
+        return {"U": self.U, "groups": bounds, "V": V}, {"error": float(self.error)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, meta: dict) -> "ReducedOperator":
+        """The operator of :meth:`arrays`' ``(arrays, meta)``."""
+        V = arrays["V"]
+        cuts = np.concatenate([[0], np.cumsum(arrays["groups"][:, 2])])
+        groups = [(int(a), int(b), V[cuts[i]:cuts[i + 1]])
+                  for i, (a, b, _) in enumerate(arrays["groups"])]
+        return cls(groups, arrays["U"], float(meta["error"]))
 
     def dense(self) -> np.ndarray:
         """The operator it stands for, ``(planes, T, n)`` float32 (for checks)."""

@@ -317,11 +317,12 @@ class ViewSession:
     export_dir:  exports are written only under this folder (default: the working directory)
     max_upload, max_uploads_total: caps in bytes on one uploaded environment and on all of
                  the session's (kept in a temporary folder removed by :meth:`close`)
+    cache:       the render cache's folder (:mod:`lightstage.render.cache`; None: none)
     """
 
     def __init__(self, asset, resolution: tuple[int, int] = (720, 480), ocio=None, env=None,
                  export_dir=None, max_upload: int = MAX_UPLOAD,
-                 max_uploads_total: int = MAX_UPLOADS_TOTAL):
+                 max_uploads_total: int = MAX_UPLOADS_TOTAL, cache=None):
         plugin_path.register()
         from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender
         from lightstage.asset.read import open_asset_view
@@ -375,7 +376,7 @@ class ViewSession:
         env = Path(env) if env else shipped_environments()[0]
         self._set_env(str(env))
         self.reader = SceneReader(stage, working_space=self.color_space, config=self.config)
-        self.renderer = Renderer()
+        self.renderer = Renderer(cache)
         log.info("viewing %s (%d lights, cameras %s) at %dx%d", self.asset_path,
                  len(self.basis), ", ".join(self.cameras), *self.resolution)
 
