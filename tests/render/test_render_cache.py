@@ -157,3 +157,28 @@ def test_render_command_fills_its_cache_and_no_cache_writes_none(view_asset, tmp
     assert code == 0, text
     assert not env_root.exists()
     np.testing.assert_array_equal(imageio.read_image(tmp_path / "c.exr")[0], a)
+
+
+def test_a_render_process_ends_without_teardown_after_its_output(view_asset, tmp_path):
+    """``lightstage render`` as a process (:func:`lightstage_tools.cli.process_main`): it
+    ends without the interpreter's teardown, yet its image is whole and its log is flushed
+    (the "wrote" line with ``-v``); a bad stage still exits 2 with its one error line."""
+    import subprocess
+    import sys
+    from lightstage.core import imageio
+    path = tmp_path / "shot.usda"
+    stage = _stage(view_asset, tmp_path, 10.0)
+    stage.GetRootLayer().Export(str(path))
+    out = tmp_path / "frame.exr"
+    r = subprocess.run([sys.executable, "-m", "lightstage_tools.cli", "-v", "render", str(path),
+                        "--camera", "/cam", "--res", "96x64", "--out", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert f"wrote {out}" in r.stderr
+    want = _render(Renderer(), _stage(view_asset, tmp_path, 10.0))
+    np.testing.assert_allclose(imageio.read_image(out)[0][..., :3], want.rgb, rtol=1e-6,
+                               atol=1e-7)
+    r = subprocess.run([sys.executable, "-m", "lightstage_tools.cli", "render",
+                        str(tmp_path / "missing.usda"), "--out", str(tmp_path / "x.exr")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "missing.usda" in r.stderr and "Traceback" not in r.stderr

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import os
 import re
 import sys
 import traceback
@@ -58,7 +59,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         p.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
                        help="only warnings and errors")
         module.add_arguments(p)
-        p.set_defaults(_run=module.run)
+        p.set_defaults(_run=module.run,
+                       _without_teardown=getattr(module, "EXIT_WITHOUT_TEARDOWN", False))
     return parser
 
 
@@ -81,11 +83,43 @@ def _command_named(argv: list[str]) -> str | None:
     return word if word in COMMANDS else None
 
 
-def main(argv: list[str] | None = None) -> int:
+def process_main() -> None:
+    """The ``lightstage`` executable: :func:`main`, and the process ends with its exit code.
+    A command whose module sets ``EXIT_WITHOUT_TEARDOWN`` (``render``: a farm runs a process
+    a frame) ends, once it has returned, its exit handlers have run and its log and output
+    are flushed, without the interpreter's teardown of its modules (0.4 to 0.6 s here, the
+    native libraries' registries freed piece by piece), as clang skips freeing its memory
+    (``-disable-free``); every file it wrote is closed before it returns."""
+    sys.exit(main(end_process=True))
+
+
+def _end_process(code: int) -> None:
+    import atexit
+    import logging
+    atexit._run_exitfuncs()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
+def main(argv: list[str] | None = None, *, end_process: bool = False) -> int:
+    """Run the command ``argv`` names (default ``sys.argv[1:]``) and return its exit code.
+    ``end_process``: the process ends when a command asks for it (:func:`process_main`)."""
     argv = _join_negative_values(sys.argv[1:] if argv is None else argv)
     parser = build_parser(_command_named(argv))
     args = parser.parse_args(argv)
     log.configure(-1 if args.quiet else args.verbose)
+    code = _run(args)
+    if end_process and getattr(args, "_without_teardown", False):
+        _end_process(code)
+    return code
+
+
+def _run(args) -> int:
     try:
         _plugin_path()
         result = args._run(args)
@@ -132,4 +166,4 @@ def _unexpected(args, e: BaseException) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    process_main()

@@ -14,6 +14,10 @@ from pathlib import Path
 from lightstage.core.errors import LightstageError
 
 
+#: The process ends without the interpreter's teardown once the frames are written
+#: (:func:`lightstage_tools.cli.process_main`): a farm runs a process a frame.
+EXIT_WITHOUT_TEARDOWN = True
+
 #: the largest image side ``--res`` takes (a 32k frame is 12 GB of float RGB)
 MAX_SIDE = 32768
 

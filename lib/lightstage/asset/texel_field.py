@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightstage.asset import integrity, read
+from lightstage.asset import read
 from lightstage.asset.relight_kernel import CodedComponent, relight_layer
 from lightstage.texture.bake import WHITE, Baker, LayerTile
 from lightstage.texture.compress import Blend, Component, blend, unpack_shadow_bits
@@ -281,9 +281,11 @@ class TexelAsset:
         self._geometry = None
 
     def source_files(self) -> list:
-        """Every file of the asset its reader resolves: the root layer, the asset's files and
-        its layers' (what a cache of anything made from it depends on)."""
-        files = [self.path, Path(self.view.directory) / integrity.MANIFEST]
+        """Every file of the asset: the root layer, every file of the version folder (the
+        payload with the mesh, its record) and whatever the asset and its layers resolve
+        elsewhere (what a cache of anything made from it depends on)."""
+        folder = Path(self.view.directory)
+        files = [self.path] + sorted(p for p in folder.rglob("*") if p.is_file())
         files += [p for p in self.view.files.values() if p is not None]
         for layer in self.layers:
             files.extend(layer.files())

@@ -42,7 +42,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import zarr
 
 from lightstage.core import writer
 from lightstage.core.basis import LightBasis
@@ -50,6 +49,14 @@ from lightstage.core.camera import Camera
 from lightstage.core.errors import FieldError
 
 FORMAT = "lightstage-field"
+def _zarr():
+    """The zarr module, imported when a field is first opened or written (the readers of a
+    published asset, such as ``lightstage render``, import this module for its tiles and never
+    pay for zarr's import)."""
+    import zarr
+    return zarr
+
+
 #: The field's format version, in its ``zarr.json`` attributes (``version``) and its writer
 #: marker; a reader refuses another version, naming both.
 VERSION = 1
@@ -135,7 +142,7 @@ class ReflectanceField:
             raise FieldError(path, "not a reflectance field (no zarr.json); run "
                              "'lightstage ingest' first")
         try:
-            group = zarr.open_group(str(path), mode=mode, zarr_format=3)
+            group = _zarr().open_group(str(path), mode=mode, zarr_format=3)
         except Exception as e:  # zarr raises several types for corrupt metadata
             raise FieldError(path, f"cannot open field: {e}") from None
         attrs = dict(group.attrs)
@@ -176,7 +183,7 @@ class ReflectanceField:
             output = writer.folder_output(final, inputs=inputs, kind=kind,
                                           format_version=VERSION)
             target = output.path
-        group = zarr.open_group(str(target), mode="a" if in_place else "w", zarr_format=3)
+        group = _zarr().open_group(str(target), mode="a" if in_place else "w", zarr_format=3)
         if "format" not in group.attrs:
             group.attrs.update({
                 "format": FORMAT, "version": VERSION, "complete": False,
@@ -189,7 +196,7 @@ class ReflectanceField:
     def commit(self) -> Path:
         """Mark the field complete and swap it in; returns its final path."""
         # re-read first: other handles (the plan's steps) may have written attributes since
-        self._group = zarr.open_group(str(self.path), mode="r+", zarr_format=3)
+        self._group = _zarr().open_group(str(self.path), mode="r+", zarr_format=3)
         for name in self._group.attrs.get("cameras", []):
             self.record_integrity(name)
         self._group.attrs["complete"] = True
@@ -198,7 +205,7 @@ class ReflectanceField:
         final = self._output.commit()
         self.path = final
         self._output = None
-        self._group = zarr.open_group(str(final), mode="r+", zarr_format=3)
+        self._group = _zarr().open_group(str(final), mode="r+", zarr_format=3)
         return final
 
     def discard(self) -> None:
@@ -538,7 +545,7 @@ class ReflectanceField:
         if "maps" not in g:
             g.create_group("maps")
         with writer.replace_piece(self.path / name / "maps" / key) as tmp:
-            zarr.create_array(str(tmp), shape=(cam.height, cam.width) + tuple(channels),
+            _zarr().create_array(str(tmp), shape=(cam.height, cam.width) + tuple(channels),
                               chunks=(self.tile, self.tile) + tuple(channels), dtype=dtype,
                               fill_value=fill_value, compressors="auto" if compress else None,
                               zarr_format=3)

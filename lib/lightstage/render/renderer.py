@@ -63,7 +63,10 @@ from lightstage.render.shading import (
     lobe_samples, moved_lobes, shift_factor, Lobes, ReducedOperator,
 )
 from lightstage.render.usdlights import LightRig
-from lightstage.texture.space import texel_taps
+from lightstage.texture.space import TexelGeometry, texel_taps
+
+#: The arrays of a :class:`TexelGeometry` the render cache keeps.
+GEOMETRY_ARRAYS = ("prim", "bary", "points", "normals", "face_normals")
 
 log = get_logger(__name__)
 
@@ -141,8 +144,8 @@ class FaceAsset:
         self.cache = (None if cache_root is None else
                       RenderCache(cache_root, asset_key(self.asset.source_files(),
                                                         cache_parameters()), self.asset.path))
-        self.geometry = self.asset.geometry()
         self.mesh: Mesh = self.asset.mesh()
+        self.geometry = self._texel_geometry()
         W, H = self.asset.texel_resolution
         self.shape = (H, W)
         self.normals = self.asset.image("normal")[..., :3].astype(np.float64)
@@ -182,6 +185,19 @@ class FaceAsset:
     def _keep(self, name: str, arrays: dict, meta: dict | None = None) -> None:
         if self.cache is not None:
             self.cache.save(name, arrays, meta)
+
+    def _texel_geometry(self) -> TexelGeometry:
+        """The asset's texel geometry (:meth:`.TexelAsset.geometry`), from the render cache
+        when it holds it."""
+        kept = self._cached("texel_geometry")
+        if kept is not None:
+            arrays, meta = kept
+            return TexelGeometry(int(meta["width"]), int(meta["height"]),
+                                 **{k: arrays[k] for k in GEOMETRY_ARRAYS})
+        geometry = self.asset.geometry()
+        self._keep("texel_geometry", {k: getattr(geometry, k) for k in GEOMETRY_ARRAYS},
+                   {"width": geometry.width, "height": geometry.height})
+        return geometry
 
     def coded(self, c: int, which: str):
         """Layer ``c``'s component ``which`` as the relight kernels read it
@@ -702,7 +718,8 @@ class Renderer:
 #: The modules whose code makes what the render cache keeps (:func:`cache_parameters`).
 CACHED_BY = ("lightstage.render.renderer", "lightstage.render.shading",
              "lightstage.asset.relight_kernel", "lightstage.asset.texel_field",
-             "lightstage.texture.compress", "lightstage.core.brdf_jit", "lightstage.core.basis")
+             "lightstage.texture.compress", "lightstage.texture.space", "lightstage.core.brdf_jit",
+             "lightstage.core.basis", "lightstage.core.mesh")
 
 
 def cache_parameters() -> dict:

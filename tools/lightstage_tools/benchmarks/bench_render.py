@@ -100,7 +100,11 @@ def cold_render_figures(asset: Path, work: Path, report, frames: int = 4) -> dic
     one-frame process (start, imports, asset read, first frame, EXR written) and of a
     ``frames``-frame sequence (the camera turning 2 degrees a frame), whose frames after the
     first cost ``(sequence - one frame) / (frames - 1)`` each; and the processes' peak resident
-    size. The stages are written under ``work``."""
+    size. Three ways: without the render cache (``--no-cache``), the first process on the
+    asset (it fills an empty cache) and the processes after it (they read it:
+    :mod:`lightstage.render.cache`; the sequence once as it adds the tiles its later frames
+    see, and again, as a re-render of the shot). The stages and the cache are written under
+    ``work``."""
     import os
     import resource
     import subprocess
@@ -138,17 +142,40 @@ def cold_render_figures(asset: Path, work: Path, report, frames: int = 4) -> dic
             raise RuntimeError(r.stderr)
         return time.perf_counter() - t0
 
-    one = run(shot("cold_one.usda", 1), work / "cold_one.exr")
-    seq = run(shot("cold_sequence.usda", frames), work / "cold_seq.exr", "--frames",
-              f"1:{frames}")
-    further = (seq - one) / (frames - 1)
+    import shutil
+    one_stage, seq_stage = shot("cold_one.usda", 1), shot("cold_sequence.usda", frames)
+    sequence = ("--frames", f"1:{frames}")
+    cache = work / "render_cache"
+    shutil.rmtree(cache, ignore_errors=True)
+    figures = {}
+    for label, first, then in (
+            ("without the render cache", ("--no-cache",), ("--no-cache",)),
+            ("the first process on the asset (fills the render cache)", ("--cache", str(cache)),
+             None),
+            ("a process after it (reads the render cache)", ("--cache", str(cache)),
+             ("--cache", str(cache)))):
+        one = run(one_stage, work / "cold_one.exr", *first)
+        row = {"one": one}
+        report.add(f"`lightstage render`, one new-view frame, cold process, {label}", one, "s",
+                   "aim <= 3 s")
+        if then is not None:
+            seq = run(seq_stage, work / "cold_seq.exr", *then, *sequence)
+            row["further"] = (seq - one) / (frames - 1)
+            report.add(f"each further frame of a {frames}-frame sequence (2 degrees a frame), "
+                       f"{label}", row["further"], "s", "aim <= 1 s")
+            if "--cache" in then:          # the shot again (a new lighting, a re-render):
+                again = run(seq_stage, work / "cold_seq.exr", *then, *sequence)
+                row["again"] = (again - one) / (frames - 1)
+                report.add(f"the same, the sequence rendered again (its tiles cached)",
+                           row["again"], "s", "aim <= 1 s")
+        figures[label] = row
+    size = sum(p.stat().st_size for p in cache.rglob("*") if p.is_file())
+    report.add("render cache of the asset after those processes", size / 2**20, "MiB",
+               f"{sum(1 for _ in cache.rglob('entry.json'))} entries")
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
-    report.add("`lightstage render` of one new-view frame, cold process", one, "s",
-               "aim <= 3 s")
-    report.add(f"each further frame of a {frames}-frame sequence (2 degrees a frame)", further,
-               "s", "aim <= 1 s")
     report.add("peak resident size of the render processes", peak, "MiB", "")
-    return {"one": one, "further": further, "peak": peak}
+    shutil.rmtree(cache, ignore_errors=True)
+    return {"figures": figures, "peak": peak, "cache_bytes": size}
 
 
 def kept_operators(renderer) -> tuple[list, list]:
