@@ -24,11 +24,12 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import statistics
+import time
 from pathlib import Path
 
 from lightstage_tools.viewer.launch import CHROMIUM, CHROMIUM_ARGS, viewer_process
 
-from .bench_compress import prepared_field
+from lightstage_tools.benchmarks.bench_compress import prepared_field
 
 RES = (720, 480)
 STEPS = 20
@@ -181,11 +182,63 @@ def screenshot(page, path: Path) -> None:
         path, optimize=True)
 
 
+def session_start(asset: Path, cache: Path | None) -> dict:
+    """Seconds to open a :class:`ViewSession` on ``asset`` with the render cache ``cache``
+    (None: none), to its first image (the first capture camera, the default view) and to its
+    first orbit view (20 degrees round, 10 up), in this process."""
+    from lightstage.core import colour
+    from lightstage_tools.viewer.session import ViewSession, ViewState, orbit_from_camera
+    t = time.perf_counter()
+    session = ViewSession(asset, RES, cache=cache)
+    out = {"open": time.perf_counter() - t}
+    try:
+        info = session.info()
+        cam = session.cameras[info["cameras"][0]["name"]]
+        display = colour.default_display(session.config)
+        base = ViewState(env=info["env"], camera=cam.name, display=display,
+                         view=session.config.getDefaultView(display))
+        t = time.perf_counter()
+        session.render(base)
+        out["first image"] = time.perf_counter() - t
+        orbit = dataclasses.replace(orbit_from_camera(cam, *RES), azimuth=20.0, elevation=10.0)
+        t = time.perf_counter()
+        session.render(dataclasses.replace(base, camera="orbit", orbit=orbit))
+        out["first orbit view"] = time.perf_counter() - t
+    finally:
+        session.close()
+    return out
+
+
+def session_start_figures(asset: Path, work: Path, report) -> None:
+    """:func:`session_start` in a new process each: without the render cache, filling an
+    empty one, and reading it (a later session on the same asset)."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+    cache = work / "render_cache"
+    shutil.rmtree(cache, ignore_errors=True)
+    for label, folder in (("without the render cache", None),
+                          ("the first session (fills the render cache)", cache),
+                          ("a later session (reads it)", cache)):
+        argv = [sys.executable, "-m", "lightstage_tools.benchmarks.bench_view",
+                "--session-start", str(asset)] + ([] if folder is None else
+                                                  ["--cache", str(folder)])
+        r = subprocess.run(argv, capture_output=True, text=True)
+        if r.returncode:
+            raise RuntimeError(r.stderr)
+        t = json.loads(r.stdout.strip().splitlines()[-1])
+        report.add(f"viewer start, {label}: first image / first orbit view",
+                   f"{t['first image']:.2f} / {t['first orbit view']:.2f}", "s",
+                   f"session opened in {t['open']:.2f} s")
+    shutil.rmtree(cache, ignore_errors=True)
+
+
 def asset_size() -> tuple[int, int]:
     """The capture size of the view and render benchmarks' asset: the paper's, or
     ``$LIGHTSTAGE_BENCH_VIEW_SIZE`` (``WxH``)."""
     import os
-    from .bench_compress import PAPER_SIZE
+    from lightstage_tools.benchmarks.bench_compress import PAPER_SIZE
     size = os.environ.get("LIGHTSTAGE_BENCH_VIEW_SIZE")
     return tuple(int(v) for v in size.split("x")) if size else PAPER_SIZE
 
@@ -196,8 +249,20 @@ def run(work: Path, report) -> None:
     asset = prepared_asset(work.parent / "compress", size)   # the compression bench's data
     report.add("asset", f"published from 2 cameras x {size[0]}x{size[1]} x 2048 lights", "")
     load = os.getloadavg()[0]
+    session_start_figures(asset, work, report)
     server_figures(asset, report)
     browser_figures(asset, work, report)
     report.add("load average (1 min) before / after", f"{load:.1f} / {os.getloadavg()[0]:.1f}",
                "", "other work on the machine slows every figure")
     report.add("screenshot", str(work / "view.png"))
+
+
+if __name__ == "__main__":
+    import argparse
+    import json
+    parser = argparse.ArgumentParser(description="bench_view's parts: --session-start ASSET "
+                                     "prints session_start's seconds as JSON")
+    parser.add_argument("--session-start", type=Path, metavar="ASSET", required=True)
+    parser.add_argument("--cache", type=Path, help="the render cache (default: none)")
+    args = parser.parse_args()
+    print(json.dumps(session_start(args.session_start, args.cache)))
