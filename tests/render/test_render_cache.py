@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -182,3 +183,31 @@ def test_a_render_process_ends_without_teardown_after_its_output(view_asset, tmp
                         str(tmp_path / "missing.usda"), "--out", str(tmp_path / "x.exr")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "missing.usda" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cache_command_fills_every_tile_so_no_view_makes_any(view_asset, tmp_path, capfd,
+                                                              monkeypatch):
+    """``lightstage cache ASSET --cache DIR`` makes every entry: renders from views all round
+    the face then read the cache only (no miss), with the pixels of a renderer without one
+    (which opens the asset by its payload's absolute path, the command by a relative path to
+    its root layer: one key); run again it makes none; a missing asset is refused (exit 2,
+    named)."""
+    from tests.conftest import assert_refused
+    root = tmp_path / "cache"
+    monkeypatch.chdir(view_asset.parent.parent)
+    relative = Path(view_asset.parent.name) / view_asset.name
+    code, text = run_cli(["cache", relative, "--cache", root], capfd)
+    assert code == 0, text
+    made = len(_entries(root))
+    assert f"{made} entries made" in text or made > 0
+    renderer = Renderer(root)
+    for azimuth in (-60.0, 0.0, 35.0, 70.0):
+        got = _render(renderer, _stage(view_asset, tmp_path, azimuth))
+        want = _render(Renderer(), _stage(view_asset, tmp_path, azimuth))
+        np.testing.assert_array_equal(got.rgb, want.rgb)
+    assert _face(renderer).cache.misses == 0 and _face(renderer).cache.hits > 0
+    code, text = run_cli(["cache", view_asset, "--cache", root], capfd)
+    assert code == 0 and "0 entries made" in text, text
+    assert len(_entries(root)) == made
+    code, text = run_cli(["cache", tmp_path / "missing.usd", "--cache", root], capfd)
+    assert_refused(code, text, "missing.usd")

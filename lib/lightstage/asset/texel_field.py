@@ -281,11 +281,12 @@ class TexelAsset:
         self._geometry = None
 
     def source_files(self) -> list:
-        """Every file of the asset: the root layer, every file of the version folder (the
-        payload with the mesh, its record) and whatever the asset and its layers resolve
-        elsewhere (what a cache of anything made from it depends on)."""
+        """Every file of the asset's version: those of its version folder (the payload with
+        the mesh, the field's files, their record) and whatever the asset and its layers
+        resolve elsewhere (what a cache of anything made from it depends on). The same
+        whether the asset was opened by its root layer or its payload."""
         folder = Path(self.view.directory)
-        files = [self.path] + sorted(p for p in folder.rglob("*") if p.is_file())
+        files = sorted(p for p in folder.rglob("*") if p.is_file())
         files += [p for p in self.view.files.values() if p is not None]
         for layer in self.layers:
             files.extend(layer.files())

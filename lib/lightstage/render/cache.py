@@ -67,13 +67,13 @@ def asset_key(files, parameters: dict) -> str:
     the renderer reads) with its size and modification time (a missing file: none)."""
     h = hashlib.sha256()
     h.update(json.dumps({"format": FORMAT, "parameters": parameters}, sort_keys=True).encode())
-    for path in sorted({os.fspath(p) for p in files if p is not None}):
-        try:
+    for path in sorted({os.path.realpath(p) for p in files if p is not None}):
+        try:                                    # each file once, however it was named
             st = os.stat(path)
             stamp = f"{st.st_size} {st.st_mtime_ns}"
         except OSError:
             stamp = "missing"
-        h.update(f"\n{os.path.abspath(path)} {stamp}".encode())
+        h.update(f"\n{path} {stamp}".encode())
     return h.hexdigest()
 
 
@@ -82,16 +82,18 @@ class RenderCache:
 
     root:   the cache folder (:func:`default_root`)
     key:    the asset's key (:func:`asset_key`): its entries lie in ``root / key``
-    asset:  the asset's root layer, recorded in ``root / key / OWNER`` when the first entry
-            is written; the folders of other keys recording the same asset (made from its
-            earlier files, or by other code) are removed then: they would never be read
+    asset:  what the entries are made from (the asset's version folder), recorded in
+            ``root / key / OWNER`` when the first entry is written; the folders of other keys
+            recording the same (made from its earlier files, or by other code) are removed
+            then: they would never be read. Another version of the asset is another owner:
+            a shot that still references it keeps its entries
     """
 
     def __init__(self, root: Path, key: str, asset: Path | None = None):
         self.root = Path(root)
         self.key = key
         self.folder = self.root / key
-        self.asset = None if asset is None else os.path.abspath(asset)
+        self.asset = None if asset is None else os.path.realpath(asset)
         self.hits = 0
         self.misses = 0
         self._warned = False

@@ -50,7 +50,7 @@ from lightstage.core import sphere
 from lightstage.core.basis import LightBasis
 from lightstage.core.camera import Camera
 from lightstage.core.errors import LightstageError
-from lightstage.core.log import get_logger
+from lightstage.core.log import get_logger, progress
 from lightstage.core.mesh import Mesh
 from lightstage.core.raytrace import Tracer
 from lightstage.core.skin import WHITE
@@ -143,7 +143,8 @@ class FaceAsset:
         #: the render cache of this asset (:mod:`.cache`; None: none)
         self.cache = (None if cache_root is None else
                       RenderCache(cache_root, asset_key(self.asset.source_files(),
-                                                        cache_parameters()), self.asset.path))
+                                                        cache_parameters()),
+                                  self.asset.view.directory))
         self.mesh: Mesh = self.asset.mesh()
         self.geometry = self._texel_geometry()
         W, H = self.asset.texel_resolution
@@ -389,6 +390,38 @@ class FaceAsset:
         if np.any(at < 0):
             raise LightstageError(f"texels asked of layer {c}'s lobes that it does not hold")
         return samples, at
+
+    def fill_cache(self, desc: str = "render cache") -> dict:
+        """Make every entry of the render cache the renderer may ask of this asset (each
+        layer's codes and shadow maps, and every tile it holds texels in: its lobes and slope
+        operator), so that no later view makes any: what a pipeline runs once after publishing,
+        before a farm's processes (each would otherwise fill the tiles its view sees). Returns
+        ``{"entries": made, "kept": already there}``."""
+        if self.cache is None:
+            raise LightstageError(self.asset.path, "no render cache to fill")
+        before = self.cache.hits + self.cache.misses
+        misses = self.cache.misses
+        edge = self.tile or GROUP_TILE
+        H, W = self.shape
+        jobs = []
+        for c, layer in enumerate(self.asset.layers):
+            for which in ("diffuse", "specular"):
+                self.coded(c, which)
+            self.shadow_bits(c)
+            for tile in range(-(-H // edge) * -(-W // edge)):
+                r0, c0, e = self.tile_window(tile)
+                if np.any(layer.weight[r0:r0 + e, c0:c0 + e] > 0):
+                    jobs.append((c, tile))
+        for c, tile in progress(jobs, desc=desc, unit="tile"):
+            r0, c0, e = self.tile_window(tile)
+            rr, cc = np.nonzero(self.asset.layers[c].weight[r0:r0 + e, c0:c0 + e] > 0)
+            self.lobes(c, tile, rr + r0, cc + c0)
+            self._lobes.pop((c, tile), None)        # written; not kept in this process
+            self._lobe_bytes = sum(map(_lobe_bytes, self._lobes.values()))
+            self.slope_operator(c, tile)
+            self._slope_ops.pop((c, tile), None)
+        made = self.cache.misses - misses
+        return {"entries": made, "kept": self.cache.hits + self.cache.misses - before - made}
 
     def _hold_lobes(self, key, kept) -> None:
         """Keep a tile's lobes, within :data:`LOBE_BYTES` (the least recently used dropped)."""

@@ -101,10 +101,9 @@ def cold_render_figures(asset: Path, work: Path, report, frames: int = 4) -> dic
     ``frames``-frame sequence (the camera turning 2 degrees a frame), whose frames after the
     first cost ``(sequence - one frame) / (frames - 1)`` each; and the processes' peak resident
     size. Three ways: without the render cache (``--no-cache``), the first process on the
-    asset (it fills an empty cache) and the processes after it (they read it:
-    :mod:`lightstage.render.cache`; the sequence once as it adds the tiles its later frames
-    see, and again, as a re-render of the shot). The stages and the cache are written under
-    ``work``."""
+    asset (it fills an empty cache with what its view needs) and the processes after
+    ``lightstage cache ASSET`` (every entry made once: :mod:`lightstage.render.cache`). The
+    stages and the cache are written under ``work``."""
     import os
     import resource
     import subprocess
@@ -148,26 +147,34 @@ def cold_render_figures(asset: Path, work: Path, report, frames: int = 4) -> dic
     cache = work / "render_cache"
     shutil.rmtree(cache, ignore_errors=True)
     figures = {}
-    for label, first, then in (
-            ("without the render cache", ("--no-cache",), ("--no-cache",)),
+
+    def fill() -> None:
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "lightstage_tools.cli", "-q", "cache",
+                            str(asset), "--cache", str(cache)], capture_output=True, text=True)
+        if r.returncode:
+            raise RuntimeError(r.stderr)
+        figures["fill"] = time.perf_counter() - t0
+        report.add("`lightstage cache ASSET` (every tile's entries, once after publishing)",
+                   figures["fill"], "s", "")
+
+    for label, extra, before, with_sequence in (
+            ("without the render cache", ("--no-cache",), None, True),
             ("the first process on the asset (fills the render cache)", ("--cache", str(cache)),
-             None),
-            ("a process after it (reads the render cache)", ("--cache", str(cache)),
-             ("--cache", str(cache)))):
-        one = run(one_stage, work / "cold_one.exr", *first)
+             None, False),
+            ("after `lightstage cache` (every entry cached)", ("--cache", str(cache)), fill,
+             True)):
+        if before is not None:
+            before()
+        one = run(one_stage, work / "cold_one.exr", *extra)
         row = {"one": one}
         report.add(f"`lightstage render`, one new-view frame, cold process, {label}", one, "s",
                    "aim <= 3 s")
-        if then is not None:
-            seq = run(seq_stage, work / "cold_seq.exr", *then, *sequence)
+        if with_sequence:
+            seq = run(seq_stage, work / "cold_seq.exr", *extra, *sequence)
             row["further"] = (seq - one) / (frames - 1)
             report.add(f"each further frame of a {frames}-frame sequence (2 degrees a frame), "
                        f"{label}", row["further"], "s", "aim <= 1 s")
-            if "--cache" in then:          # the shot again (a new lighting, a re-render):
-                again = run(seq_stage, work / "cold_seq.exr", *then, *sequence)
-                row["again"] = (again - one) / (frames - 1)
-                report.add(f"the same, the sequence rendered again (its tiles cached)",
-                           row["again"], "s", "aim <= 1 s")
         figures[label] = row
     size = sum(p.stat().st_size for p in cache.rglob("*") if p.is_file())
     report.add("render cache of the asset after those processes", size / 2**20, "MiB",
