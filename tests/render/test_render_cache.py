@@ -211,3 +211,25 @@ def test_cache_command_fills_every_tile_so_no_view_makes_any(view_asset, tmp_pat
     assert len(_entries(root)) == made
     code, text = run_cli(["cache", tmp_path / "missing.usd", "--cache", root], capfd)
     assert_refused(code, text, "missing.usd")
+
+
+def test_two_processes_filling_one_cache_at_once(view_asset, tmp_path):
+    """Two ``lightstage cache`` processes on one asset and one cache at the same time (as a
+    farm's first frames): both succeed, every entry is whole (no temporary folder left), and
+    a render then reads it only, with the pixels of a renderer without one."""
+    import subprocess
+    import sys
+    root = tmp_path / "cache"
+    argv = [sys.executable, "-m", "lightstage_tools.cli", "-q", "cache", str(view_asset),
+            "--cache", str(root)]
+    running = [subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+               for _ in range(2)]
+    for p in running:
+        out, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    assert not [p for p in root.rglob("*.tmp")]
+    renderer = Renderer(root)
+    got = _render(renderer, _stage(view_asset, tmp_path, 25.0))
+    np.testing.assert_array_equal(got.rgb, _render(Renderer(), _stage(view_asset, tmp_path,
+                                                                         25.0)).rgb)
+    assert _face(renderer).cache.misses == 0
