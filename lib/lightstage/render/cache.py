@@ -105,6 +105,9 @@ class RenderCache:
         if self._claimed:
             return
         self._claimed = True
+        if not self.folder.is_dir():
+            log.info("render cache: writing %s's entries under %s", self.asset or "the asset",
+                     self.folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         if self.asset is None:
             return
