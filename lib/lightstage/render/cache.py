@@ -7,22 +7,25 @@ What it holds (:class:`lightstage.render.renderer.FaceAsset` decides, the entrie
 by it): per layer and compression tile the specular lobes (:func:`.shading.lobe_samples`) and
 the reduced chroma-shift slope operators (:func:`.shading.reduce_operator`), per layer its
 components' 8-bit codes (:class:`lightstage.asset.relight_kernel.CodedComponent`) and packed
-shadow maps, and the light table (:func:`.shading.light_lookup`). Each is exactly what the
+shadow maps, and the asset's texel geometry and light table (:func:`.shading.light_lookup`).
+``lightstage cache ASSET`` makes every entry of an asset at once
+(:meth:`~lightstage.render.renderer.FaceAsset.fill_cache`). Each is exactly what the
 renderer would compute (the same arrays, so the same pixels), stored uncompressed and mapped
 by the processes that use it (copy-on-write: nothing written back).
 
 Where: ``$LIGHTSTAGE_RENDER_CACHE``, else ``$XDG_CACHE_HOME/lightstage/render``, else
 ``~/.cache/lightstage/render`` (:func:`default_root`). An asset's entries lie in
-``ROOT/<key>/``, ``key`` a sha256 of :data:`FORMAT`, the renderer's parameters and every file
-of the asset the renderer reads (its path, size and modification time): a republished or
-changed file, or another setting of the renderer, gives another folder, never a stale entry.
+``ROOT/<key>/``, ``key`` a sha256 of :data:`FORMAT`, the renderer's parameters (the code that
+makes the entries) and every file of the asset's version (its real path, size and
+modification time): a changed file, or other code, gives another folder, never a stale entry.
 An entry is a folder of ``.npy`` files and ``entry.json`` (what it holds), written in a
 temporary folder beside it and renamed into place, so a reader sees a whole entry or none; of
 two processes writing the same entry, the first rename stands. A damaged entry (a file
 missing, truncated or of another shape than ``entry.json`` says) is never read as zeros: it is
 logged as a warning naming it, removed, and made again. The cache only ever deletes what it
-wrote (the folders of its keys, each naming its asset in ``asset.json``): when an asset's
-first entry under a new key is written, the folders of its older keys go. The whole cache
+wrote (the folders of its keys, each naming the asset's version folder in ``asset.json``):
+when the first entry under a new key is written, the older keys of the same version folder
+go (another version of the asset keeps its own). The whole cache
 folder may be deleted at any time; it is made again as the renderer needs it.
 """
 

@@ -399,8 +399,7 @@ class FaceAsset:
         ``{"entries": made, "kept": already there}``."""
         if self.cache is None:
             raise LightstageError(self.asset.path, "no render cache to fill")
-        before = self.cache.hits + self.cache.misses
-        misses = self.cache.misses
+        hits, misses = self.cache.hits, self.cache.misses
         edge = self.tile or GROUP_TILE
         H, W = self.shape
         jobs = []
@@ -420,8 +419,7 @@ class FaceAsset:
             self._lobe_bytes = sum(map(_lobe_bytes, self._lobes.values()))
             self.slope_operator(c, tile)
             self._slope_ops.pop((c, tile), None)
-        made = self.cache.misses - misses
-        return {"entries": made, "kept": self.cache.hits + self.cache.misses - before - made}
+        return {"entries": self.cache.misses - misses, "kept": self.cache.hits - hits}
 
     def _hold_lobes(self, key, kept) -> None:
         """Keep a tile's lobes, within :data:`LOBE_BYTES` (the least recently used dropped)."""
