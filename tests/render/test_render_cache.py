@@ -201,7 +201,7 @@ def test_cache_command_fills_every_tile_so_no_view_makes_any(view_asset, tmp_pat
     made = len(_entries(root))
     assert f"{made} entries made" in text or made > 0
     renderer = Renderer(root)
-    for azimuth in (-60.0, 0.0, 35.0, 70.0):
+    for azimuth in (-60.0, 0.0, 35.0, 70.0):       # exact: run_cli made them in this process
         got = _render(renderer, _stage(view_asset, tmp_path, azimuth))
         want = _render(Renderer(), _stage(view_asset, tmp_path, azimuth))
         np.testing.assert_array_equal(got.rgb, want.rgb)
@@ -216,7 +216,9 @@ def test_cache_command_fills_every_tile_so_no_view_makes_any(view_asset, tmp_pat
 def test_two_processes_filling_one_cache_at_once(view_asset, tmp_path):
     """Two ``lightstage cache`` processes on one asset and one cache at the same time (as a
     farm's first frames): both succeed, every entry is whole (no temporary folder left), and
-    a render then reads it only, with the pixels of a renderer without one."""
+    a render then reads it only, with the pixels of a renderer without one in this process
+    within float rounding (entries made in another process may differ by an ulp: the BLAS
+    products of the decoding sum in the order its threads take, 3e-8 relative seen)."""
     import subprocess
     import sys
     root = tmp_path / "cache"
@@ -230,6 +232,6 @@ def test_two_processes_filling_one_cache_at_once(view_asset, tmp_path):
     assert not [p for p in root.rglob("*.tmp")]
     renderer = Renderer(root)
     got = _render(renderer, _stage(view_asset, tmp_path, 25.0))
-    np.testing.assert_array_equal(got.rgb, _render(Renderer(), _stage(view_asset, tmp_path,
-                                                                         25.0)).rgb)
+    want = _render(Renderer(), _stage(view_asset, tmp_path, 25.0))
+    np.testing.assert_allclose(got.rgb, want.rgb, rtol=1e-6, atol=1e-7 * want.rgb.max())
     assert _face(renderer).cache.misses == 0
