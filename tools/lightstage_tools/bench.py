@@ -47,8 +47,12 @@ def main(argv=None) -> int:
     if args.only:
         topics = [t for t in topics if t in args.only]
     report = Report()
+    from lightstage_tools.benchmarks.common import first_touch_seconds_per_gib
     print(f"lightstage benchmarks on {platform.node()} ({os.cpu_count()} cores, "
           f"{platform.machine()}, Python {platform.python_version()})")
+    touch = first_touch_seconds_per_gib()
+    report.add("fresh memory, first touch in a new process (before the topics)", touch,
+               "s/GiB", "every process that grows pays it: 0.1 to 0.3 on a workstation")
     for topic in topics:
         print(f"\n[{topic}]", flush=True)
         report.topic = topic
@@ -57,6 +61,9 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         importlib.import_module(f"lightstage_tools.benchmarks.bench_{topic}").run(work, report)
         print(f"  ({time.perf_counter() - t0:.0f} s)")
+    report.topic = ""
+    report.add("fresh memory, first touch in a new process (after the topics)",
+               first_touch_seconds_per_gib(), "s/GiB", "")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench.json").write_text(json.dumps(report.rows, indent=1))
     print(f"\nfigures saved to {args.out / 'bench.json'}")

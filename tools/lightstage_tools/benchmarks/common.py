@@ -30,6 +30,17 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def first_touch_seconds_per_gib(mib: int = 256) -> float:
+    """Seconds a GiB of fresh memory costs a new process to touch (``np.ones`` of ``mib``
+    MiB in a child process, scaled): what every figure of a process that grows pays on this
+    machine. About 0.1 to 0.3 on a workstation; a VM whose host takes back freed memory
+    charges far more (3.5 here after 20 idle seconds), and varies with what ran before."""
+    code = ("import time, numpy as np; t = time.perf_counter(); "
+            f"a = np.ones({mib} << 18, np.float32); print(time.perf_counter() - t)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(r.stdout.strip()) * 1024.0 / mib
+
+
 def run_measured(argv: list[str]) -> tuple[float, float]:
     """Run ``lightstage ARGV`` in a child process; returns ``(seconds, peak resident memory
     in MiB)`` of that process (its own VmHWM, reported as it exits)."""
