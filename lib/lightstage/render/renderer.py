@@ -270,6 +270,21 @@ class FaceAsset:
             self._slopes[c] = known
         return known[1]
 
+    def tile_order(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(rank, texel_of_rank)``, both ``(H W,)`` int64: each texel's (row-major flat
+        index's) rank when texels are ordered by compression tile (:meth:`tile_window`'s
+        numbering) and row-major within a tile, and its inverse; made once."""
+        if getattr(self, "_tile_order", None) is None:
+            H, W = self.shape
+            flat = np.arange(H * W, dtype=np.int64)
+            r, c = np.divmod(flat, W)
+            edge = self.tile or GROUP_TILE
+            texel_of_rank = np.lexsort((flat, (r // edge) * (-(-W // edge)) + c // edge))
+            rank = np.empty(H * W, np.int64)
+            rank[texel_of_rank] = flat
+            self._tile_order = (rank, texel_of_rank.astype(np.int64))
+        return self._tile_order
+
     def tile_window(self, tile: int) -> tuple[int, int, int]:
         """``(row, column, edge)`` of ``tile``'s first texel and its edge: the compression
         tile (or :data:`GROUP_TILE` block), row-major over the texture (:func:`_tile_of`)."""
@@ -580,15 +595,18 @@ class Renderer:
             Ht, Wt = fa.shape
             taps = texel_taps(uv, None, Wt, Ht)
             taps_r, taps_c, taps_w = taps.rows, taps.cols, taps.weights
-            flat = taps_r * Wt + taps_c
-            need, inverse = np.unique(flat.ravel(), return_inverse=True)
-            rows, cols = np.divmod(need, Wt)
-            # grouped by compression tile, for the decoding and the operators' groups
-            tile = fa.tile or GROUP_TILE
-            order = np.argsort((rows // tile) * (-(-Wt // tile)) + cols // tile, kind="stable")
-            rows, cols = rows[order], cols[order]
-            inverse = np.argsort(order)[inverse]
-            cache["footprint"] = (taps_w, inverse.reshape(flat.shape), rows, cols)
+            # the texels the taps reach, each once, grouped by compression tile (for the
+            # decoding and the operators' groups) and row-major within a tile: marked at
+            # their rank in that order (no sort of the taps)
+            rank, texel_of_rank = fa.tile_order()
+            key = rank[taps_r * Wt + taps_c]
+            marked = np.zeros(Ht * Wt, bool)
+            marked[key.ravel()] = True
+            need = np.flatnonzero(marked)
+            place = np.empty(Ht * Wt, np.int64)
+            place[need] = np.arange(len(need))
+            rows, cols = np.divmod(texel_of_rank[need], Wt)
+            cache["footprint"] = (taps_w, place[key], rows, cols)
         taps_w, inverse, rows, cols = cache["footprint"]
         relit, weight = self._relit(fa, M, camera, rows, cols, components, cache, light_map)
         stats["texels"] += len(rows)
