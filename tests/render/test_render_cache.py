@@ -211,6 +211,11 @@ def test_cache_command_fills_every_tile_so_no_view_makes_any(view_asset, tmp_pat
     assert len(_entries(root)) == made
     code, text = run_cli(["cache", tmp_path / "missing.usd", "--cache", root], capfd)
     assert_refused(code, text, "missing.usd")
+    blocked = tmp_path / "a-file"
+    blocked.write_bytes(b"mine")
+    code, text = run_cli(["cache", relative, "--cache", blocked], capfd)
+    assert_refused(code, text, blocked, "cannot be written")
+    assert blocked.read_bytes() == b"mine"
 
 
 def test_two_processes_filling_one_cache_at_once(view_asset, tmp_path):

@@ -37,6 +37,9 @@ def run(args):
     for asset in args.assets:
         face = FaceAsset(asset, root)
         done = face.fill_cache(desc=f"render cache {Path(asset).name}")
+        if face.cache.failed:
+            raise LightstageError(root, "the render cache cannot be written there (see the "
+                                        "warning above)")
         folder = face.cache.folder
         size = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
         log.info("render cache of %s: %d entries made, %d already there; %s (%.0f MiB)", asset,

@@ -102,6 +102,11 @@ class RenderCache:
         self._warned = False
         self._claimed = False
 
+    @property
+    def failed(self) -> bool:
+        """Whether an entry could not be written (the folder not writable, the disk full)."""
+        return self._warned
+
     def _claim(self) -> None:
         """Make the key's folder, record its asset, and remove the stale folders of the same
         asset (entries of this cache only: folders with an :data:`OWNER` naming it)."""

@@ -422,6 +422,9 @@ class FaceAsset:
             for which in ("diffuse", "specular"):
                 self.coded(c, which)
             self.shadow_bits(c)
+            if self.cache.failed:               # before the tiles' work, not after it
+                raise LightstageError(self.cache.root, "the render cache cannot be written "
+                                                       "there (see the warning above)")
             for tile in range(-(-H // edge) * -(-W // edge)):
                 r0, c0, e = self.tile_window(tile)
                 if np.any(layer.weight[r0:r0 + e, c0:c0 + e] > 0):
