@@ -211,6 +211,11 @@ def test_cache_command_fills_every_tile_so_no_view_makes_any(view_asset, tmp_pat
     assert len(_entries(root)) == made
     code, text = run_cli(["cache", tmp_path / "missing.usd", "--cache", root], capfd)
     assert_refused(code, text, "missing.usd")
+    inside = view_asset.parent / "head.data" / "v0001" / "cache"
+    before = sorted(p.name for p in inside.parent.iterdir())
+    code, text = run_cli(["cache", relative, "--cache", inside], capfd)
+    assert_refused(code, text, inside, "inside the asset")
+    assert sorted(p.name for p in inside.parent.iterdir()) == before
     blocked = tmp_path / "a-file"
     blocked.write_bytes(b"mine")
     code, text = run_cli(["cache", relative, "--cache", blocked], capfd)

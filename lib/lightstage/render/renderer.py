@@ -140,6 +140,9 @@ class FaceAsset:
     def __init__(self, path, cache_root=None):
         self.asset = open_texel_asset(path)
         self.basis: LightBasis = self.asset.basis
+        if cache_root is not None and _inside(cache_root, self.asset.view.directory):
+            raise LightstageError(cache_root, "the render cache may not be inside the asset it "
+                                              f"caches ({self.asset.view.directory})")
         #: the render cache of this asset (:mod:`.cache`; None: none)
         self.cache = (None if cache_root is None else
                       RenderCache(cache_root, asset_key(self.asset.source_files(),
@@ -810,6 +813,12 @@ def _read_layers(layers, also):
         for f in pending:
             f.result()
     return out
+
+
+def _inside(path, folder) -> bool:
+    """Whether ``path`` is ``folder`` or lies under it (paths resolved)."""
+    p, f = Path(path).resolve(), Path(folder).resolve()
+    return p == f or f in p.parents
 
 
 def _kept_bytes(view: dict) -> int:
