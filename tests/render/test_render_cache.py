@@ -156,6 +156,9 @@ def test_render_command_fills_its_cache_and_no_cache_writes_none(view_asset, tmp
     monkeypatch.setenv(rcache.ENVIRONMENT, str(env_root))
     code, text = run_cli([*common, "--out", tmp_path / "c.exr", "--no-cache"], capfd)
     assert code == 0, text
+    code, text = run_cli([*common, "--out", tmp_path / "d.exr", "--no-cache", "--cache", root],
+                         capfd)
+    assert code == 2 and "not allowed with argument" in text and not (tmp_path / "d.exr").exists()
     assert not env_root.exists()
     np.testing.assert_array_equal(imageio.read_image(tmp_path / "c.exr")[0], a)
 

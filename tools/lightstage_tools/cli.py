@@ -94,6 +94,8 @@ def process_main() -> None:
 
 
 def _end_process(code: int) -> None:
+    """End the process with ``code`` after the exit handlers and the log's and streams'
+    flushing, skipping the interpreter's teardown (:func:`process_main`)."""
     import atexit
     import logging
     atexit._run_exitfuncs()

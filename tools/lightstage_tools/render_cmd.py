@@ -40,6 +40,7 @@ def add_arguments(p):
 def add_cache_arguments(p):
     """``--cache DIR`` / ``--no-cache``: the render cache (also ``lightstage view``'s)."""
     from lightstage.render.cache import ENVIRONMENT
+    p = p.add_mutually_exclusive_group()
     p.add_argument("--cache", type=Path, metavar="DIR",
                    help="render cache: what a face asset gives that depends on neither the view "
                         f"nor the lighting, kept for later processes (default ${ENVIRONMENT}, "
