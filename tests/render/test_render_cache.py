@@ -14,7 +14,7 @@ import pytest
 
 from lightstage.render import cache as rcache
 from lightstage.render.renderer import Renderer
-from tests.conftest import damage, run_cli
+from tests.conftest import assert_refused, damage, run_cli
 from tests.render.test_view_operator import _render, _stage
 
 pytestmark = pytest.mark.slow           # the shared published asset (tests/tools/test_view.py's)
@@ -159,6 +159,10 @@ def test_render_command_fills_its_cache_and_no_cache_writes_none(view_asset, tmp
     code, text = run_cli([*common, "--out", tmp_path / "d.exr", "--no-cache", "--cache", root],
                          capfd)
     assert code == 2 and "not allowed with argument" in text and not (tmp_path / "d.exr").exists()
+    code, text = run_cli([*common, "--out", tmp_path / "e.exr", "--cache", tmp_path / "e.exr"],
+                         capfd)                   # the cache would take the output's place
+    assert_refused(code, text, tmp_path / "e.exr", "names an output")
+    assert not (tmp_path / "e.exr").exists()
     assert not env_root.exists()
     np.testing.assert_array_equal(imageio.read_image(tmp_path / "c.exr")[0], a)
 
@@ -195,7 +199,6 @@ def test_cache_command_fills_every_tile_so_no_view_makes_any(view_asset, tmp_pat
     (which opens the asset by its payload's absolute path, the command by a relative path to
     its root layer: one key); run again it makes none; a missing asset is refused (exit 2,
     named)."""
-    from tests.conftest import assert_refused
     root = tmp_path / "cache"
     monkeypatch.chdir(view_asset.parent.parent)
     relative = Path(view_asset.parent.name) / view_asset.name

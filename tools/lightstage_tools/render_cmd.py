@@ -80,6 +80,13 @@ def run(args):
             raise LightstageError(None, f"--frames {args.frames!r}: the last frame is before "
                                   "the first")
         frames = (a, b)
-    job = RenderJob(args.stage, args.camera, res, args.ocio, cache=cache_folder(args))
+    cache = cache_folder(args)
+    if cache is not None:                 # the cache is written from the asset's first read
+        from lightstage.render.job import frame_path
+        outputs = [frame_path(p, t) for p in (args.out, args.display) if p is not None
+                   for t in ([None] if frames is None else range(frames[0], frames[1] + 1))]
+        if any(Path(cache).resolve() == Path(o).resolve() for o in outputs):
+            raise LightstageError(cache, "--cache names an output of this render")
+    job = RenderJob(args.stage, args.camera, res, args.ocio, cache=cache)
     job.run(args.out, args.display, frames, args.display_name, args.view, args.looks)
     return 0

@@ -436,8 +436,8 @@ class FaceAsset:
             r0, c0, e = self.tile_window(tile)
             rr, cc = np.nonzero(self.asset.layers[c].weight[r0:r0 + e, c0:c0 + e] > 0)
             self.lobes(c, tile, rr + r0, cc + c0)
-            self._lobes.pop((c, tile), None)        # written; not kept in this process
-            self._lobe_bytes = sum(map(_lobe_bytes, self._lobes.values()))
+            kept = self._lobes.pop((c, tile), None)  # written; not kept in this process
+            self._lobe_bytes -= 0 if kept is None else _lobe_bytes(kept)
             self.slope_operator(c, tile)
             self._slope_ops.pop((c, tile), None)
         return {"entries": self.cache.misses - misses, "kept": self.cache.hits - hits}

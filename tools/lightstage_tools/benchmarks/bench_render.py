@@ -106,6 +106,7 @@ def cold_render_figures(asset: Path, work: Path, report, frames: int = 4) -> dic
     stages and the cache are written under ``work``."""
     import os
     import resource
+    import shutil
     import subprocess
     import sys
     from lightstage.asset import plugin_path
@@ -131,17 +132,19 @@ def cold_render_figures(asset: Path, work: Path, report, frames: int = 4) -> dic
         stage.GetRootLayer().Save()
         return path
 
-    def run(stage: Path, out: Path, *extra) -> float:
+    def command(*argv) -> float:
+        """Seconds of a ``lightstage ARGV`` process."""
         t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "lightstage_tools.cli", "-q", "render",
-                            str(stage), "--camera", "/cam", "--res", f"{RES[0]}x{RES[1]}",
-                            "--out", str(out), *extra], capture_output=True, text=True,
-                           env=os.environ.copy())
+        r = subprocess.run([sys.executable, "-m", "lightstage_tools.cli", "-q", *argv],
+                           capture_output=True, text=True, env=os.environ.copy())
         if r.returncode:
             raise RuntimeError(r.stderr)
         return time.perf_counter() - t0
 
-    import shutil
+    def run(stage: Path, out: Path, *extra) -> float:
+        return command("render", str(stage), "--camera", "/cam", "--res",
+                       f"{RES[0]}x{RES[1]}", "--out", str(out), *extra)
+
     one_stage, seq_stage = shot("cold_one.usda", 1), shot("cold_sequence.usda", frames)
     sequence = ("--frames", f"1:{frames}")
     cache = work / "render_cache"
@@ -149,12 +152,7 @@ def cold_render_figures(asset: Path, work: Path, report, frames: int = 4) -> dic
     figures = {}
 
     def fill() -> None:
-        t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "lightstage_tools.cli", "-q", "cache",
-                            str(asset), "--cache", str(cache)], capture_output=True, text=True)
-        if r.returncode:
-            raise RuntimeError(r.stderr)
-        figures["fill"] = time.perf_counter() - t0
+        figures["fill"] = command("cache", str(asset), "--cache", str(cache))
         report.add("`lightstage cache ASSET` (every tile's entries, once after publishing)",
                    figures["fill"], "s", "")
 
